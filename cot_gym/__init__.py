@@ -1,0 +1,1 @@
+"""cot-gym: the Gymnasium side (environments, experts, demo collection, wrappers, evaluation)."""
