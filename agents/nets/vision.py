@@ -1,0 +1,136 @@
+"""Observation encoder for dict observations: one ResNet-18 per camera plus low-dim keys.
+
+``shape_meta`` follows Diffusion Policy's convention::
+
+    {"obs": {"image": {"shape": (3, 96, 96), "type": "rgb"},
+             "agent_pos": {"shape": (2,), "type": "low_dim"}}}
+
+(``type`` defaults to ``"low_dim"``; other top-level keys such as ``"action"`` are ignored).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from math import prod
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from agents.nets.resnet import ResNet18
+
+OBS_TYPES = ("rgb", "low_dim")
+
+
+class ImageCrop(nn.Module):
+    """Crop ``(N, C, H, W)`` images to ``(N, C, h, w)``: random in training, centred in eval.
+
+    Each image gets its own offset (frames of one window too), drawn from torch's global
+    generator, so ``torch.manual_seed`` makes training crops reproducible.
+    """
+
+    def __init__(self, crop_shape: Sequence[int]) -> None:
+        super().__init__()
+        self.crop_shape = (int(crop_shape[0]), int(crop_shape[1]))
+
+    def forward(self, images: Tensor) -> Tensor:
+        n, c, height, width = images.shape
+        h, w = self.crop_shape
+        if h > height or w > width:
+            raise ValueError(f"crop {self.crop_shape} is larger than the image {(height, width)}")
+        if not self.training:
+            top, left = (height - h) // 2, (width - w) // 2
+            return images[:, :, top : top + h, left : left + w]
+        top = torch.randint(0, height - h + 1, (n, 1), device=images.device)
+        left = torch.randint(0, width - w + 1, (n, 1), device=images.device)
+        rows = top + torch.arange(h, device=images.device)
+        cols = left + torch.arange(w, device=images.device)
+        images = images.gather(2, rows[:, None, :, None].expand(n, c, h, width))
+        return images.gather(3, cols[:, None, None, :].expand(n, c, h, w))
+
+
+class MultiImageObsEncoder(nn.Module):
+    """Encode an observation window ``dict[str, Tensor]`` into one vector ``(B, output_dim)``.
+
+    Inputs: each ``"rgb"`` key ``(B, To, C, H, W)`` float in ``[-1, 1]`` (already normalised);
+    each ``"low_dim"`` key ``(B, To, *shape)``. Every frame of a camera goes through that
+    camera's own ResNet-18 (after :class:`ImageCrop`); per frame, the camera features (keys
+    sorted) and the flattened low-dim keys (sorted) are concatenated, and the ``To`` frames
+    are flattened time-major: ``output_dim = To * (512 * n_cameras + sum(low_dim sizes))``.
+
+    Args:
+        shape_meta: see the module docstring.
+        n_obs_steps: ``To``, frames per observation window.
+        crop_shape: ``(h, w)`` crop of every image, or ``None`` to use the full frame.
+    """
+
+    def __init__(
+        self,
+        shape_meta: Mapping[str, Any],
+        n_obs_steps: int,
+        crop_shape: Sequence[int] | None = (84, 84),
+    ) -> None:
+        super().__init__()
+        if "obs" not in shape_meta:
+            raise ValueError(f"shape_meta needs an 'obs' entry, got keys {list(shape_meta)}")
+        if n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+        self.n_obs_steps = n_obs_steps
+        self.shapes: dict[str, tuple[int, ...]] = {}
+        rgb_keys, low_dim_keys = [], []
+        for key, meta in sorted(shape_meta["obs"].items()):
+            kind = meta.get("type", "low_dim")
+            if kind not in OBS_TYPES:
+                raise ValueError(f"obs key {key!r}: type must be one of {OBS_TYPES}, got {kind!r}")
+            shape = tuple(int(s) for s in meta["shape"])
+            if kind == "rgb":
+                if len(shape) != 3:
+                    raise ValueError(f"rgb key {key!r} needs a (C, H, W) shape, got {shape}")
+                if crop_shape is not None and (
+                    crop_shape[0] > shape[1] or crop_shape[1] > shape[2]
+                ):
+                    raise ValueError(
+                        f"crop_shape {tuple(crop_shape)} does not fit rgb key {key!r} "
+                        f"of size {shape[1:]}"
+                    )
+                rgb_keys.append(key)
+            else:
+                low_dim_keys.append(key)
+            self.shapes[key] = shape
+        if not self.shapes:
+            raise ValueError("shape_meta['obs'] declares no observation key")
+        self.rgb_keys = tuple(rgb_keys)
+        self.low_dim_keys = tuple(low_dim_keys)
+        self.crop = nn.Identity() if crop_shape is None else ImageCrop(crop_shape)
+        self.backbones = nn.ModuleDict({k: ResNet18(self.shapes[k][0]) for k in self.rgb_keys})
+        frame_dim = ResNet18.output_dim * len(self.rgb_keys) + sum(
+            prod(self.shapes[k]) for k in self.low_dim_keys
+        )
+        self.output_dim = n_obs_steps * frame_dim
+
+    def forward(self, obs: Mapping[str, Tensor]) -> Tensor:
+        """``obs`` as in the class docstring -> ``(B, output_dim)``."""
+        if set(obs) != set(self.shapes):
+            raise ValueError(f"obs keys must be {sorted(self.shapes)}, got {sorted(obs)}")
+        batch = next(iter(obs.values())).shape[0]
+        features = []
+        for key in self.rgb_keys:
+            images = self._checked(key, obs[key], batch)
+            if not images.is_floating_point():
+                raise ValueError(
+                    f"rgb key {key!r} must be float in [-1, 1], got dtype {images.dtype}"
+                )
+            frames = self.crop(images.flatten(0, 1))
+            features.append(self.backbones[key](frames).unflatten(0, (batch, self.n_obs_steps)))
+        for key in self.low_dim_keys:
+            features.append(self._checked(key, obs[key], batch).flatten(2))
+        return torch.cat(features, dim=-1).flatten(1)
+
+    def _checked(self, key: str, value: Tensor, batch: int) -> Tensor:
+        expected = (batch, self.n_obs_steps, *self.shapes[key])
+        if tuple(value.shape) != expected:
+            raise ValueError(
+                f"obs key {key!r}: expected shape (B, To, ...) = {expected}, "
+                f"got {tuple(value.shape)}"
+            )
+        return value
