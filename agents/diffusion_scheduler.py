@@ -55,13 +55,9 @@ class DiffusionScheduler:
         self.betas = squaredcos_cap_v2_betas(num_train_timesteps)
         self.alphas_cumprod = torch.cumprod(1 - self.betas, dim=0)
 
-    def _alpha_bar(self, t: Tensor, like: Tensor) -> Tensor:
-        """``alpha_bar_t`` (1 for ``t < 0``), shaped to broadcast against ``like (B, ...)``."""
-        t = t.to("cpu", torch.long)
-        a = torch.where(
-            t >= 0, self.alphas_cumprod[t.clamp(min=0)], torch.ones((), dtype=torch.float64)
-        )
-        return a.to(like.device, like.dtype).reshape(-1, *([1] * (like.ndim - 1)))
+    def _alpha_bar(self, t: int) -> float:
+        """``alpha_bar_t`` of one step; 1 before the first (``t < 0``: the clean sample)."""
+        return 1.0 if t < 0 else float(self.alphas_cumprod[t])
 
     def sample_timesteps(
         self,
@@ -78,7 +74,9 @@ class DiffusionScheduler:
 
         ``x0`` and ``noise`` are ``(B, ...)``; ``t`` is ``(B,)`` integer steps.
         """
-        a = self._alpha_bar(t, x0)
+        # Index on the data's device so a CUDA training step needs no host sync.
+        a = self.alphas_cumprod.to(x0.device, x0.dtype)[t.to(x0.device)]
+        a = a.reshape(-1, *([1] * (x0.ndim - 1)))
         return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
     def training_pair(self, x0: Tensor, noise: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
@@ -110,16 +108,17 @@ class DiffusionScheduler:
         """
         if not 0 <= eta <= 1:
             raise ValueError(f"eta must be in [0, 1], got {eta}")
-        a_t = self._alpha_bar(torch.tensor([t]), x_t)
-        a_prev = self._alpha_bar(torch.tensor([prev_t]), x_t)
-        x0_hat = (x_t - (1 - a_t).sqrt() * eps) / a_t.sqrt()
+        a_t, a_prev = self._alpha_bar(t), self._alpha_bar(prev_t)
+        x0_hat = (x_t - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)
         if self.clip_sample:
             x0_hat = x0_hat.clamp(-self.clip_range, self.clip_range)
         if eta == 0:
-            return a_prev.sqrt() * x0_hat + (1 - a_prev).sqrt() * eps
+            return math.sqrt(a_prev) * x0_hat + math.sqrt(1 - a_prev) * eps
         var = eta**2 * (1 - a_prev) / (1 - a_t) * (1 - a_t / a_prev)
         z = torch.randn(x_t.shape, generator=generator, dtype=x_t.dtype, device=x_t.device)
-        return a_prev.sqrt() * x0_hat + (1 - a_prev - var).sqrt() * eps + var.sqrt() * z
+        # max(): at eta = 1 the eps share is 0 up to rounding, which may make it negative.
+        eps_scale = math.sqrt(max(1 - a_prev - var, 0.0))
+        return math.sqrt(a_prev) * x0_hat + eps_scale * eps + math.sqrt(var) * z
 
     def ddim_sample(
         self,
