@@ -1,0 +1,265 @@
+"""The task registry: one name -> how to build its env, its expert, and how to score it.
+
+>>> from cot_gym.tasks import get_task, make_env, list_tasks
+>>> env = make_env("pointmaze-medium", obs_mode="state")
+>>> spec = get_task("mw-push")
+>>> expert = spec.make_expert(env := spec.make_env(), seed=0)
+
+Every task env is a registered Gymnasium id with a string entry point and JSON-serialisable
+kwargs, so ``env.spec`` can be stored by Minari and ``gym.make(env.spec)`` rebuilds the env.
+Besides the tasks listed by :func:`list_tasks`, ``mw-<name>`` is any Meta-World V3 env
+``<name>-v3`` (e.g. ``mw-reach``, ``mw-peg-insert-side``).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import gymnasium as gym
+
+from cot_gym.experts.base import Expert
+
+PIXEL_POLICY = "CnnUnetPolicy"
+STATE_POLICY = "UnetPolicy"
+
+_SUITE_IDS = {
+    "cot_gym/PointMaze-v0": "cot_gym.suites.pointmaze:make_pointmaze_env",
+    "cot_gym/Fetch-v0": "cot_gym.suites.fetch:make_fetch_env",
+    "cot_gym/MetaWorld-v0": "cot_gym.suites.metaworld:make_metaworld_env",
+}
+for _env_id, _entry_point in _SUITE_IDS.items():
+    if _env_id not in gym.registry:
+        gym.register(id=_env_id, entry_point=_entry_point)
+
+
+class UnknownTaskError(KeyError):
+    """A task name that is not in the registry; the message lists the known names."""
+
+    def __str__(self) -> str:  # KeyError would print the message in quotes
+        return str(self.args[0])
+
+
+def _frozen(mapping: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
+    return MappingProxyType(dict(mapping or {}))
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything cot-gym knows about one task.
+
+    :param name: the registry name, e.g. ``"pusht"``.
+    :param env_id: the Gymnasium id the env is made from.
+    :param env_kwargs: fixed kwargs of that id (e.g. ``{"maze": "medium"}``).
+    :param obs_modes: the observation modes, the first being the default. ``"state"`` is
+        flat low-dimensional; ``"dict"`` the goal env's own ``Dict``; ``"pixels"`` an
+        ``(H, W, 3)`` uint8 image; ``"pixels_agent_pos"`` ``{"pixels", "agent_pos"}``.
+    :param max_episode_steps: the time limit, in env steps.
+    :param expert: ``"module:Class"`` of the scripted expert, built as ``Class(env, seed=...)``
+        (imported only when an expert is made).
+    :param success_key: the ``info`` entry that is true at a successful step.
+    :param obs_keys: for goal envs, the ``Dict`` keys the flat ``state`` observation
+        concatenates, in order; ``None`` when the observation is not a dict.
+    :param agent_kwargs: default ``CotAgent`` keyword arguments for this task, ``policy``
+        included (see :meth:`agent_settings`).
+    :param score_key: an ``info`` entry whose per-episode maximum is reported beside the
+        reward (push-T's ``"coverage"``), or ``None``.
+    :param obs_mode_kwarg: the env kwarg that selects the observation mode.
+    :param description: one line for listings.
+    """
+
+    name: str
+    env_id: str
+    env_kwargs: Mapping[str, Any]
+    obs_modes: tuple[str, ...]
+    max_episode_steps: int
+    expert: str
+    success_key: str
+    obs_keys: tuple[str, ...] | None = None
+    agent_kwargs: Mapping[str, Any] = field(default_factory=_frozen)
+    score_key: str | None = None
+    obs_mode_kwarg: str = "obs_type"
+    description: str = ""
+
+    @property
+    def default_obs_mode(self) -> str:
+        return self.obs_modes[0]
+
+    def is_success(self, info: Mapping[str, Any]) -> bool:
+        """Whether a step's ``info`` marks the task as solved."""
+        return bool(info.get(self.success_key, False))
+
+    def make_env(
+        self, obs_mode: str | None = None, render_mode: str | None = None, **kwargs: Any
+    ) -> gym.Env:
+        """A new env in ``obs_mode`` (default: the first of :attr:`obs_modes`).
+
+        ``render_mode="rgb_array"`` enables ``env.render()`` frames (for videos); further
+        ``kwargs`` go to the env (e.g. ``width``/``height`` of rendered frames).
+        """
+        obs_mode = obs_mode or self.default_obs_mode
+        if obs_mode not in self.obs_modes:
+            raise ValueError(
+                f"task {self.name!r} has observation modes {list(self.obs_modes)}, got {obs_mode!r}"
+            )
+        if self.env_id not in gym.registry:
+            # push-T registers itself when cot_gym.envs is imported.
+            importlib.import_module("cot_gym.envs")
+        if self.env_id not in gym.registry:
+            raise gym.error.NameNotFound(f"{self.env_id} is not registered (task {self.name!r})")
+        if render_mode is not None:
+            kwargs["render_mode"] = render_mode
+        return gym.make(
+            self.env_id,
+            max_episode_steps=self.max_episode_steps,
+            **{**self.env_kwargs, self.obs_mode_kwarg: obs_mode, **kwargs},
+        )
+
+    def env_factory(self, obs_mode: str | None = None, **kwargs: Any) -> Callable[[], gym.Env]:
+        """A picklable zero-argument ``make_env`` (what vector envs take)."""
+        return functools.partial(make_env, self.name, obs_mode, **kwargs)
+
+    def make_expert(self, env: gym.Env, seed: int | None = None) -> Expert:
+        """This task's scripted expert bound to ``env`` (one made by :meth:`make_env`)."""
+        module, _, cls = self.expert.partition(":")
+        return getattr(importlib.import_module(module), cls)(env, seed=seed)
+
+    def agent_settings(self, obs_mode: str | None = None) -> dict[str, Any]:
+        """``CotAgent`` kwargs for ``obs_mode``: image modes use :data:`PIXEL_POLICY`."""
+        settings = dict(self.agent_kwargs)
+        if (obs_mode or self.default_obs_mode).startswith("pixels"):
+            settings["policy"] = PIXEL_POLICY
+        return settings
+
+
+def _agent(horizon: int, n_obs_steps: int, n_action_steps: int) -> Mapping[str, Any]:
+    return _frozen(
+        {
+            "policy": STATE_POLICY,
+            "horizon": horizon,
+            "n_obs_steps": n_obs_steps,
+            "n_action_steps": n_action_steps,
+        }
+    )
+
+
+_MUJOCO_GOAL_MODES = ("state", "dict", "pixels", "pixels_agent_pos")
+_METAWORLD_MODES = ("state", "pixels", "pixels_agent_pos")
+# Diffusion Policy's push-T / low-dim setting; Fetch episodes are 50 steps, so shorter chunks.
+_DP_AGENT = _agent(horizon=16, n_obs_steps=2, n_action_steps=8)
+_FETCH_AGENT = _agent(horizon=8, n_obs_steps=2, n_action_steps=4)
+
+
+def _pointmaze(maze: str, steps: int) -> TaskSpec:
+    return TaskSpec(
+        name=f"pointmaze-{maze}",
+        env_id="cot_gym/PointMaze-v0",
+        env_kwargs=_frozen({"maze": maze}),
+        obs_modes=_MUJOCO_GOAL_MODES,
+        max_episode_steps=steps,
+        expert="cot_gym.experts.maze:PointMazeExpert",
+        success_key="success",
+        obs_keys=("observation", "desired_goal"),
+        agent_kwargs=_DP_AGENT,
+        description=f"PointMaze {maze.capitalize()}, fixed start/goal with two shortest routes",
+    )
+
+
+def _fetch(name: str, task: str, expert: str) -> TaskSpec:
+    return TaskSpec(
+        name=name,
+        env_id="cot_gym/Fetch-v0",
+        env_kwargs=_frozen({"task": task}),
+        obs_modes=_MUJOCO_GOAL_MODES,
+        max_episode_steps=50,
+        expert=f"cot_gym.experts.fetch:{expert}",
+        success_key="is_success",
+        obs_keys=("observation", "desired_goal"),
+        agent_kwargs=_FETCH_AGENT,
+        description=f"gymnasium-robotics Fetch {task.replace('_', ' ')}, ends on success",
+    )
+
+
+def _metaworld(env_name: str) -> TaskSpec:
+    return TaskSpec(
+        name=f"mw-{env_name.removesuffix('-v3')}",
+        env_id="cot_gym/MetaWorld-v0",
+        env_kwargs=_frozen({"env_name": env_name}),
+        obs_modes=_METAWORLD_MODES,
+        max_episode_steps=500,
+        expert="cot_gym.experts.metaworld:MetaWorldExpert",
+        success_key="success",
+        agent_kwargs=_DP_AGENT,
+        description=f"Meta-World {env_name}, goal observable, ends on success",
+    )
+
+
+_PUSHT = TaskSpec(
+    name="pusht",
+    env_id="cot_gym/PushT-v0",
+    env_kwargs=_frozen(),
+    obs_modes=("state", "keypoints", "pixels", "pixels_agent_pos"),
+    max_episode_steps=300,
+    expert="cot_gym.experts.pusht:PushTExpert",
+    success_key="is_success",
+    agent_kwargs=_DP_AGENT,
+    score_key="coverage",
+    description="push-T (Diffusion Policy dynamics), success at coverage > 0.95",
+)
+
+_TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        _PUSHT,
+        _pointmaze("medium", 600),
+        _pointmaze("large", 800),
+        _fetch("fetch-reach", "reach", "FetchReachExpert"),
+        _fetch("fetch-push", "push", "FetchPushExpert"),
+        _fetch("fetch-pick-place", "pick_and_place", "FetchPickAndPlaceExpert"),
+        *(
+            _metaworld(f"{name}-v3")
+            for name in (
+                "push",
+                "pick-place",
+                "drawer-open",
+                "button-press",
+                "door-open",
+                "assembly",
+            )
+        ),
+    )
+}
+
+
+def list_tasks() -> list[str]:
+    """The registered task names (any ``mw-<name>`` Meta-World V3 task works as well)."""
+    return list(_TASKS)
+
+
+def get_task(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` called ``name``; raises :class:`UnknownTaskError` listing the known."""
+    if name in _TASKS:
+        return _TASKS[name]
+    if name.startswith("mw-"):
+        from cot_gym.suites.metaworld import metaworld_env_names
+
+        env_name = f"{name.removeprefix('mw-')}-v3"
+        if env_name in metaworld_env_names():
+            return _metaworld(env_name)
+        known = ", ".join(f"mw-{n.removesuffix('-v3')}" for n in metaworld_env_names())
+        raise UnknownTaskError(f"unknown Meta-World task {name!r}; known Meta-World tasks: {known}")
+    raise UnknownTaskError(
+        f"unknown task {name!r}; known tasks: {', '.join(_TASKS)}"
+        " (and mw-<name> for any Meta-World V3 env)"
+    )
+
+
+def make_env(
+    name: str, obs_mode: str | None = None, render_mode: str | None = None, **kwargs: Any
+) -> gym.Env:
+    """``get_task(name).make_env(obs_mode, render_mode, **kwargs)``."""
+    return get_task(name).make_env(obs_mode, render_mode, **kwargs)
