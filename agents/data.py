@@ -1,0 +1,245 @@
+"""Demonstrations -> normalised (observation window, action chunk) training samples.
+
+Episodes are concatenated into flat per-key arrays once; a sample is a pair of index rows
+into them, so a batch gathers only what it uses and images stay ``uint8`` until then
+(a 25k-frame 96x96 RGB set is held once, as bytes, never as a float copy).
+
+Windows follow Diffusion Policy's sequence sampler: a sample anchored at step ``t`` of an
+episode of length ``L`` covers steps ``t - n_obs_steps + 1 .. t - n_obs_steps + horizon``;
+indices before the episode repeat its first step and after it its last step. Row
+``n_obs_steps - 1`` of the chunk is the action taken at ``t``. Anchors run from 0 to
+``L - horizon + n_action_steps + n_obs_steps - 2`` (so every sample executes at least
+one real action), clipped to ``L - 1``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.common.normalize import MinMaxNormalizer, normalize_image
+
+#: The key a plain (non-dict) observation is stored under.
+DEFAULT_OBS_KEY = "obs"
+
+#: What `learn` accepts: a MinariDataset, a Minari id or folder, or a list of episode dicts.
+DatasetLike = Any
+
+
+def is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
+    """An observation is an image when it is uint8 and shaped (H, W, C) with C in {1, 3, 4}."""
+    return np.dtype(dtype) == np.uint8 and len(shape) == 3 and shape[-1] in (1, 3, 4)
+
+
+def _flatten_obs(obs: Any, prefix: str = "") -> dict[str, np.ndarray]:
+    """Nested dicts of per-step arrays -> one flat dict, keys joined with '/'."""
+    if isinstance(obs, Mapping):
+        flat: dict[str, np.ndarray] = {}
+        for key, value in obs.items():
+            flat.update(_flatten_obs(value, f"{prefix}{key}/"))
+        return flat
+    return {prefix.rstrip("/") or DEFAULT_OBS_KEY: np.asarray(obs)}
+
+
+def _episodes_from_minari(dataset: Any) -> list[dict[str, Any]]:
+    return [
+        {"observations": ep.observations, "actions": ep.actions}
+        for ep in dataset.iterate_episodes()
+    ]
+
+
+def _resolve(dataset: DatasetLike) -> list[Mapping[str, Any]]:
+    """Accept a MinariDataset, a Minari id, a Minari dataset folder, or a list of episodes."""
+    if isinstance(dataset, (str, os.PathLike)):
+        import minari
+
+        path = Path(dataset)
+        if path.is_dir():
+            data_dir = path / "data" if (path / "data").is_dir() else path
+            return _episodes_from_minari(minari.MinariDataset(data_dir))
+        try:
+            return _episodes_from_minari(minari.load_dataset(str(dataset)))
+        except FileNotFoundError as err:
+            raise FileNotFoundError(
+                f"dataset {str(dataset)!r} is neither a folder nor a local Minari dataset id "
+                f"(looked under MINARI_DATASETS_PATH={os.environ.get('MINARI_DATASETS_PATH')!r})"
+            ) from err
+    if hasattr(dataset, "iterate_episodes"):
+        return _episodes_from_minari(dataset)
+    if isinstance(dataset, Mapping):
+        return [dataset]
+    if isinstance(dataset, Sequence):
+        return list(dataset)
+    raise TypeError(
+        "dataset must be a minari.MinariDataset, a Minari dataset id or folder, or a list of "
+        f"episode dicts with 'observations' and 'actions'; got {type(dataset).__name__}"
+    )
+
+
+@dataclass
+class Demonstrations:
+    """Episodes concatenated along time.
+
+    Attributes:
+        observations: key -> ``(N, *shape)`` array, one row per step (raw dtype).
+        actions: ``(N, act_dim)`` float32.
+        episode_ends: ``(E,)`` exclusive end row of each episode (cumulative lengths).
+    """
+
+    observations: dict[str, np.ndarray]
+    actions: np.ndarray
+    episode_ends: np.ndarray
+
+    @classmethod
+    def from_dataset(cls, dataset: DatasetLike) -> Demonstrations:
+        episodes = _resolve(dataset)
+        if not episodes:
+            raise ValueError("the dataset holds no episodes")
+        obs_parts: dict[str, list[np.ndarray]] = {}
+        act_parts: list[np.ndarray] = []
+        lengths: list[int] = []
+        for i, episode in enumerate(episodes):
+            missing = {"observations", "actions"} - set(episode)
+            if missing:
+                raise KeyError(f"episode {i} lacks {sorted(missing)}; it has {sorted(episode)}")
+            actions = np.asarray(episode["actions"], dtype=np.float32)
+            if actions.ndim == 1:
+                actions = actions[:, None]
+            if actions.ndim != 2 or actions.shape[0] == 0:
+                raise ValueError(
+                    f"episode {i}: actions must be (T, act_dim) with T >= 1, got {actions.shape}"
+                )
+            steps = actions.shape[0]
+            obs = _flatten_obs(episode["observations"])
+            if i == 0:
+                obs_parts = {key: [] for key in obs}
+            elif set(obs) != set(obs_parts):
+                raise KeyError(
+                    f"episode {i} has observation keys {sorted(obs)}, episode 0 has "
+                    f"{sorted(obs_parts)}"
+                )
+            for key, value in obs.items():
+                if value.ndim == 1:
+                    value = value[:, None]
+                if value.shape[0] not in (steps, steps + 1):
+                    raise ValueError(
+                        f"episode {i}: observation {key!r} has {value.shape[0]} rows for "
+                        f"{steps} actions; expected {steps} or {steps + 1}"
+                    )
+                ref = obs_parts[key][0] if obs_parts[key] else None
+                if ref is not None and value.shape[1:] != ref.shape[1:]:
+                    raise ValueError(
+                        f"episode {i}: observation {key!r} has per-step shape {value.shape[1:]},"
+                        f" earlier episodes {ref.shape[1:]}"
+                    )
+                obs_parts[key].append(value[:steps])
+            if act_parts and actions.shape[1] != act_parts[0].shape[1]:
+                raise ValueError(
+                    f"episode {i}: action dim {actions.shape[1]}, earlier episodes "
+                    f"{act_parts[0].shape[1]}"
+                )
+            act_parts.append(actions)
+            lengths.append(steps)
+        demos = cls(
+            observations={k: np.concatenate(v) for k, v in obs_parts.items()},
+            actions=np.concatenate(act_parts),
+            episode_ends=np.cumsum(lengths),
+        )
+        demos.check_finite()
+        return demos
+
+    def check_finite(self) -> None:
+        for name, array in [("actions", self.actions), *self.observations.items()]:
+            if array.dtype != np.uint8 and not np.isfinite(array).all():
+                rows = np.unique(np.nonzero(~np.isfinite(array))[0])
+                raise ValueError(
+                    f"{name} holds NaN or inf in {rows.size} rows (first at row {rows[0]})"
+                )
+
+    @property
+    def obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {key: value.shape[1:] for key, value in self.observations.items()}
+
+    @property
+    def image_keys(self) -> list[str]:
+        return [k for k, v in self.observations.items() if is_image(v.shape[1:], v.dtype)]
+
+    @property
+    def lowdim_keys(self) -> list[str]:
+        images = set(self.image_keys)
+        return [k for k in self.observations if k not in images]
+
+
+def sequence_indices(
+    episode_ends: np.ndarray, horizon: int, n_obs_steps: int, n_action_steps: int
+) -> np.ndarray:
+    """Row indices ``(n_samples, horizon)`` of every training window, padded at the edges."""
+    starts = np.concatenate([[0], episode_ends[:-1]])
+    rows = []
+    offsets = np.arange(horizon) - (n_obs_steps - 1)
+    for start, end in zip(starts, episode_ends, strict=True):
+        length = end - start
+        last_anchor = min(length - 1, length - horizon + n_action_steps + n_obs_steps - 2)
+        anchors = np.arange(max(last_anchor, 0) + 1)
+        rows.append(start + np.clip(anchors[:, None] + offsets[None, :], 0, length - 1))
+    return np.concatenate(rows).astype(np.int64)
+
+
+class WindowDataset:
+    """Normalised (obs window, action chunk) samples over `Demonstrations`.
+
+    ``batch(indices)`` returns ``obs``: key -> float32 ``(B, n_obs_steps, *shape)`` (images
+    ``(B, n_obs_steps, C, H, W)`` in [-1, 1], low-dim min-max normalised) and ``actions``:
+    float32 ``(B, horizon, act_dim)`` in [-1, 1].
+    """
+
+    def __init__(
+        self,
+        demos: Demonstrations,
+        horizon: int,
+        n_obs_steps: int,
+        n_action_steps: int,
+        obs_normalizers: dict[str, MinMaxNormalizer] | None = None,
+        action_normalizer: MinMaxNormalizer | None = None,
+    ) -> None:
+        self.demos = demos
+        self.horizon, self.n_obs_steps = horizon, n_obs_steps
+        self.indices = sequence_indices(demos.episode_ends, horizon, n_obs_steps, n_action_steps)
+        self.image_keys = demos.image_keys
+        self.lowdim_keys = demos.lowdim_keys
+        self.obs_normalizers = obs_normalizers or {
+            k: MinMaxNormalizer.fit(demos.observations[k]) for k in self.lowdim_keys
+        }
+        self.action_normalizer = action_normalizer or MinMaxNormalizer.fit(demos.actions)
+        self._lowdim = {
+            k: self.obs_normalizers[k].normalize(demos.observations[k]) for k in self.lowdim_keys
+        }
+        self._actions = self.action_normalizer.normalize(demos.actions)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def obs_rows(self, samples: np.ndarray) -> np.ndarray:
+        """``(B, n_obs_steps)`` buffer rows of the observation windows of ``samples``."""
+        return self.indices[samples, : self.n_obs_steps]
+
+    def batch(self, samples: np.ndarray) -> dict[str, Any]:
+        rows = self.indices[samples]
+        obs_rows = rows[:, : self.n_obs_steps]
+        obs = {k: self._lowdim[k][obs_rows] for k in self.lowdim_keys}
+        for key in self.image_keys:
+            obs[key] = normalize_image(self.demos.observations[key][obs_rows])
+        return {"obs": obs, "actions": self._actions[rows]}
+
+    def lowdim_condition_features(self) -> np.ndarray:
+        """Normalised low-dim observation windows, flattened: ``(n_samples, To * D)``."""
+        obs_rows = self.indices[:, : self.n_obs_steps]
+        parts = [self._lowdim[k][obs_rows].reshape(len(self), -1) for k in self.lowdim_keys]
+        if not parts:
+            return np.zeros((len(self), 0), dtype=np.float32)
+        return np.concatenate(parts, axis=1)

@@ -1,0 +1,85 @@
+"""Policy networks by SB3-style name: an observation encoder plus a chunk network."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import nn
+
+from agents.nets.lowdim import LowDimObsEncoder
+from agents.nets.mlp import MlpNet
+
+POLICY_NAMES = ("MlpPolicy", "UnetPolicy", "CnnUnetPolicy")
+
+
+class ChunkPolicy(nn.Module):
+    """``encode(obs) -> global_cond (B, G)``; ``forward(sample, timestep, global_cond)``.
+
+    ``sample`` and the output are ``(B, horizon, A)`` normalised chunks; ``timestep`` is
+    ``(B,)``, already in the network's units (flow time x 100, or the diffusion step).
+    """
+
+    def __init__(self, obs_encoder: nn.Module, net: nn.Module) -> None:
+        super().__init__()
+        self.obs_encoder, self.net = obs_encoder, net
+
+    def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return self.obs_encoder(obs)
+
+    def forward(
+        self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor
+    ) -> torch.Tensor:
+        return self.net(sample, timestep, global_cond)
+
+
+def build_policy(
+    name: str,
+    obs_shapes: Mapping[str, tuple[int, ...]],
+    image_keys: list[str],
+    action_dim: int,
+    horizon: int,
+    n_obs_steps: int,
+    policy_kwargs: Mapping[str, Any] | None = None,
+) -> ChunkPolicy:
+    """Build the network ``name`` for per-step observation shapes and chunk size.
+
+    ``policy_kwargs`` go to the chunk network (`MlpNet`, or ConditionalUnet1D where a
+    ``preset`` name may be given with overrides); for ``CnnUnetPolicy`` the key
+    ``obs_encoder_kwargs`` goes to the image encoder.
+    """
+    kwargs = dict(policy_kwargs or {})
+    lowdim = {k: tuple(s) for k, s in obs_shapes.items() if k not in image_keys}
+    if name in ("MlpPolicy", "UnetPolicy") and image_keys:
+        raise ValueError(
+            f"{name} takes low-dimensional observations but {image_keys} are images; "
+            "use 'CnnUnetPolicy'"
+        )
+    if name == "MlpPolicy":
+        encoder = LowDimObsEncoder(lowdim, n_obs_steps)
+        return ChunkPolicy(encoder, MlpNet(action_dim, horizon, encoder.output_dim, **kwargs))
+    from agents.nets.unet1d import ConditionalUnet1D
+
+    if name == "UnetPolicy":
+        encoder = LowDimObsEncoder(lowdim, n_obs_steps)
+    elif name == "CnnUnetPolicy":
+        from agents.nets.vision import MultiImageObsEncoder
+
+        if not image_keys:
+            raise ValueError("CnnUnetPolicy needs at least one image observation (uint8 HxWxC)")
+        obs_meta = {
+            k: {"shape": (s[-1], *s[:-1]), "type": "rgb"}
+            for k, s in obs_shapes.items()
+            if k in image_keys
+        }
+        obs_meta.update({k: {"shape": s, "type": "low_dim"} for k, s in lowdim.items()})
+        encoder = MultiImageObsEncoder(
+            {"obs": obs_meta}, n_obs_steps, **kwargs.pop("obs_encoder_kwargs", {})
+        )
+    else:
+        raise ValueError(f"unknown policy {name!r}; expected one of {list(POLICY_NAMES)}")
+    preset = kwargs.pop("preset", "dp-image" if name == "CnnUnetPolicy" else "dp")
+    net = ConditionalUnet1D.from_preset(preset, action_dim, encoder.output_dim, **kwargs)
+    net.check_horizon(horizon)
+    return ChunkPolicy(encoder, net)
