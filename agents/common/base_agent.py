@@ -270,11 +270,12 @@ class BaseAgent(ABC):
         )
         scheduler = self._scheduler(n_steps)
         model = self.policy
-        model.train()
         callback.on_training_start(locals(), globals())
         bar = tqdm(total=n_steps, disable=not progress_bar, desc=type(self).__name__)
         start, window_loss = time.perf_counter(), []
         for step, batch in enumerate(loader, start=1):
+            # A callback may have called predict (which puts a non-EMA network in eval mode).
+            model.train()
             batch = self._to_device(batch)
             loss = self._loss(model, batch)
             self.optimizer.zero_grad(set_to_none=True)
