@@ -133,8 +133,8 @@ class DiffusionAgent(BaseAgent):
         return DiffusionBatchBuilder(windows, self.num_train_timesteps, self.batch_size)
 
     def _loss(self, model: ChunkPolicy, batch: dict[str, Any]) -> torch.Tensor:
-        timesteps = batch["timesteps"]
-        x_t, target = self.noise_scheduler.training_pair(batch["actions"], batch["noise"], timesteps)
+        timesteps, noise = batch["timesteps"], batch["noise"]
+        x_t, target = self.noise_scheduler.training_pair(batch["actions"], noise, timesteps)
         eps = model(x_t, timesteps, model.encode(batch["obs"]))
         return F.mse_loss(eps, target)
 
