@@ -33,7 +33,8 @@ class FlowBatchBuilder:
         batch = self.windows.batch(samples)
         x1 = batch["actions"]
         x0 = rng.standard_normal(x1.shape, dtype=np.float32)
+        batch["t"] = rng.random(len(samples), dtype=np.float32)
+        # The coupling draws from rng last, so every coupling sees the same x0, x1 and t.
         cond = None if self.conditions is None else self.conditions[samples]
         batch["noise"] = self.coupling.couple(x0, x1, cond, rng)
-        batch["t"] = rng.random(len(samples), dtype=np.float32)
         return batch

@@ -1,6 +1,6 @@
 """Minibatch couplings: which noise sample each target action is trained against.
 
-Every coupling returns the noise batch *reordered*, so that row ``j`` of the result is the
+Every coupling gives the noise batch *reordered*, so that row ``j`` of the result is the
 noise paired with target ``j``; observations and targets never move, and a coupling is
 always a permutation (no duplicated or dropped pairs, unlike sampling from the OT plan).
 
@@ -48,11 +48,11 @@ def solve_assignment(cost: np.ndarray, backend: AssignmentBackend = "scipy") -> 
     raise ValueError(f"unknown assignment backend {backend!r}; expected 'scipy' or 'pot'")
 
 
-def _noise_for_targets(x0: np.ndarray, col: np.ndarray) -> np.ndarray:
-    """Reorder noise so that row ``col[i]`` holds ``x0[i]``."""
-    paired = np.empty_like(x0)
-    paired[col] = x0
-    return paired
+def _noise_index(col: np.ndarray) -> np.ndarray:
+    """Invert an assignment (noise ``i`` -> target ``col[i]``) into target -> noise."""
+    index = np.empty_like(col)
+    index[col] = np.arange(len(col))
+    return index
 
 
 def _flat(x: np.ndarray) -> np.ndarray:
@@ -60,11 +60,28 @@ def _flat(x: np.ndarray) -> np.ndarray:
 
 
 class Coupling(ABC):
-    """Pairs a batch of noise ``x0`` with a batch of targets ``x1`` (same shape ``(B, ...)``)."""
+    """Pairs a batch of noise ``x0`` with a batch of targets ``x1`` (same shape ``(B, ...)``).
+
+    Args of `pair` / `couple`:
+        x0: noise, ``(B, ...)``.
+        x1: targets (normalised action chunks), same shape as ``x0``.
+        cond: ``(B, C)`` condition of each target (only COT reads it).
+        rng: randomness for the condition permutation (only COT uses it).
+    """
 
     name: ClassVar[str]
 
     @abstractmethod
+    def pair(
+        self,
+        x0: np.ndarray,
+        x1: np.ndarray,
+        cond: np.ndarray | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """``noise_index`` (a permutation of ``range(B)``): target ``j`` trains on
+        ``x0[noise_index[j]]``."""
+
     def couple(
         self,
         x0: np.ndarray,
@@ -72,14 +89,8 @@ class Coupling(ABC):
         cond: np.ndarray | None = None,
         rng: np.random.Generator | None = None,
     ) -> np.ndarray:
-        """Return ``x0`` reordered so that row ``j`` is the noise paired with ``x1[j]``.
-
-        Args:
-            x0: noise, ``(B, ...)``.
-            x1: targets (normalised action chunks), same shape as ``x0``.
-            cond: ``(B, C)`` condition of each target (only COT reads it).
-            rng: randomness for the condition permutation (only COT uses it).
-        """
+        """``x0`` reordered so that row ``j`` is the noise paired with ``x1[j]``."""
+        return x0[self.pair(x0, x1, cond, rng)]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -88,9 +99,9 @@ class Coupling(ABC):
 class IndependentCoupling(Coupling):
     name = "independent"
 
-    def couple(self, x0, x1, cond=None, rng=None):
+    def pair(self, x0, x1, cond=None, rng=None):
         _check_pair(x0, x1)
-        return x0
+        return np.arange(len(x1))
 
 
 class OTCoupling(Coupling):
@@ -99,10 +110,10 @@ class OTCoupling(Coupling):
     def __init__(self, backend: AssignmentBackend = "scipy") -> None:
         self.backend = backend
 
-    def couple(self, x0, x1, cond=None, rng=None):
+    def pair(self, x0, x1, cond=None, rng=None):
         _check_pair(x0, x1)
         cost = cdist(_flat(x0), _flat(x1), "sqeuclidean")
-        return _noise_for_targets(x0, solve_assignment(cost, self.backend))
+        return _noise_index(solve_assignment(cost, self.backend))
 
 
 class ConditionalOTCoupling(Coupling):
@@ -129,7 +140,17 @@ class ConditionalOTCoupling(Coupling):
     def __repr__(self) -> str:
         return f"ConditionalOTCoupling(gamma={self.gamma!r})"
 
-    def couple(self, x0, x1, cond=None, rng=None):
+    def pair(self, x0, x1, cond=None, rng=None):
+        return self.pair_with_conditions(x0, x1, cond, rng)[0]
+
+    def pair_with_conditions(
+        self,
+        x0: np.ndarray,
+        x1: np.ndarray,
+        cond: np.ndarray | None,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(noise_index, cond0)``: the pairing and the condition drawn for each noise row."""
         _check_pair(x0, x1)
         if cond is None:
             raise ValueError("the COT coupling needs the targets' conditions, got cond=None")
@@ -149,7 +170,7 @@ class ConditionalOTCoupling(Coupling):
             # Both terms scaled by one constant: the optimum is unchanged, the values stay O(1).
             cost = (spatial + gamma**2 * condition) / (spatial_scale * (1.0 + ratio))
             col = solve_assignment(cost, self.backend)
-        return _noise_for_targets(x0, col)
+        return _noise_index(col), cond0
 
     def resolve_gamma(self, spatial: np.ndarray, condition: np.ndarray) -> float:
         """The gamma used for a batch, given its squared spatial and condition distances."""
