@@ -17,7 +17,16 @@ import shapely
 from gymnasium import spaces
 from PIL import Image, ImageDraw
 
-__all__ = ["GOAL_POSE", "OBS_TYPES", "T_KEYPOINTS", "PushTEnv", "SimState"]
+__all__ = [
+    "AGENT_RADIUS",
+    "GOAL_POSE",
+    "OBS_TYPES",
+    "T_KEYPOINTS",
+    "T_OUTLINE",
+    "PushTEnv",
+    "SimState",
+    "pose_to_world",
+]
 
 #: Observation modes, named as gym-pusht names them.
 OBS_TYPES = ("state", "keypoints", "pixels", "pixels_agent_pos")
@@ -30,7 +39,8 @@ _SIM_DT = 0.01  # 100 Hz physics
 _CONTROL_HZ = 10
 _SUBSTEPS = round(1.0 / (_SIM_DT * _CONTROL_HZ))
 _KP, _KV = 100.0, 20.0  # PD gains of the pusher
-_AGENT_RADIUS = 15.0
+#: Radius of the pusher disc, px.
+AGENT_RADIUS = 15.0
 _SUCCESS_COVERAGE = 0.95
 _WALL_SEGMENTS = (
     ((5, 506), (5, 5)),
@@ -44,13 +54,13 @@ _WALL_RADIUS = 2.0
 # the stem. Vertex order is that of the original, so pymunk builds identical polygons.
 _BAR = ((-60.0, 30.0), (60.0, 30.0), (60.0, 0.0), (-60.0, 0.0))
 _STEM = ((-15.0, 30.0), (-15.0, 120.0), (15.0, 120.0), (15.0, 30.0))
-# Outline of the union, counter-clockwise in a y-down frame.
-_T_OUTLINE = np.array(
+#: Outline of the T in the block frame (px), clockwise on screen (y pointing down).
+T_OUTLINE = np.array(
     [(-60, 0), (60, 0), (60, 30), (15, 30), (15, 120), (-15, 120), (-15, 30), (-60, 30)],
     dtype=np.float64,
 )
 #: Keypoints in the block frame (px): the 8 outline corners, then the centre of gravity.
-T_KEYPOINTS = np.vstack([_T_OUTLINE, [(0.0, 45.0)]])
+T_KEYPOINTS = np.vstack([T_OUTLINE, [(0.0, 45.0)]])
 
 _COLORS = {
     "background": (255, 255, 255),
@@ -175,7 +185,7 @@ class PushTEnv(gym.Env):
             self.observation_space = spaces.Dict({"pixels": pixels_box, "agent_pos": agent_box})
 
         self.goal_pose = GOAL_POSE.copy()
-        goal_outline = pose_to_world(_T_OUTLINE, self.goal_pose)
+        goal_outline = pose_to_world(T_OUTLINE, self.goal_pose)
         self._goal_geom = shapely.Polygon(goal_outline)
         shapely.prepare(self._goal_geom)
         self._goal_area = self._goal_geom.area
@@ -207,7 +217,7 @@ class PushTEnv(gym.Env):
 
         agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         agent.position = (256.0, 400.0)
-        space.add(agent, pymunk.Circle(agent, _AGENT_RADIUS))
+        space.add(agent, pymunk.Circle(agent, AGENT_RADIUS))
 
         space.on_collision(0, 0, post_solve=self._count_contacts)
         self.space, self.agent, self.block = space, agent, block
@@ -261,7 +271,7 @@ class PushTEnv(gym.Env):
     def coverage(self, pose: np.ndarray | None = None) -> float:
         """Fraction of the goal T's area covered by the block at ``pose`` (default: now)."""
         pose = self.block_pose if pose is None else np.asarray(pose, dtype=np.float64)
-        block_geom = shapely.Polygon(pose_to_world(_T_OUTLINE, pose))
+        block_geom = shapely.Polygon(pose_to_world(T_OUTLINE, pose))
         return float(shapely.intersection(self._goal_geom, block_geom).area / self._goal_area)
 
     # -- gymnasium API ------------------------------------------------------------------
@@ -360,7 +370,7 @@ class PushTEnv(gym.Env):
         pose = self.block_pose
         for shape in (_BAR, _STEM):
             poly(pose_to_world(np.array(shape), pose), _COLORS["block"])
-        (cx, cy), (rx, ry) = self.agent_pos * scale, _AGENT_RADIUS * scale
+        (cx, cy), (rx, ry) = self.agent_pos * scale, AGENT_RADIUS * scale
         draw.ellipse([cx - rx, cy - ry, cx + rx, cy + ry], fill=_COLORS["agent"])
         return np.asarray(image.reduce(ss), dtype=np.uint8)
 

@@ -2,13 +2,16 @@
 
 The planner repeats one move until the episode ends: pick a contact point on the T's
 outline, a push direction and a push length, go around the block to the contact, push,
-and plan again. Candidates are scored by rolling the real physics out from a snapshot of
-the current state (:meth:`PushTEnv.get_sim_state`), so the scores include every contact
-effect the environment has; the cheapest candidate that brings the T's keypoints closest to
-the (intermediate) target pose wins, or one of the near-best at random (``temperature``).
-Large rotations are split into intermediate targets at most 50 degrees apart, turning in
-one direction for the whole episode; when the start is more than 120 degrees from the goal
-that direction is a choice (``rotation``), which makes the demonstrations multimodal.
+back off, and plan again. Candidates are scored with the environment's own physics, rolled
+out from a snapshot of the current state (:meth:`PushTEnv.get_sim_state`) and restored
+after: first 32 contact points x 3 push skews at one length, the pusher placed at the
+contact (cheap); then the 8 best pairs again at 5 lengths, simulated exactly as they would
+be executed, from the pusher's actual state through the approach. The score is the mean
+distance of the T's keypoints to those of the (intermediate) target pose plus a small cost
+per control step; the best candidate is executed, or one of the near-best at random
+(``temperature``). Large rotations are split into targets at most 50 degrees apart,
+turning one way for the whole episode; when the start is more than 120 degrees from the
+goal angle that way is a choice (``rotation``), which makes the demonstrations multimodal.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 import shapely
 
-from cot_gym.envs.pusht import _AGENT_RADIUS, _T_OUTLINE, GOAL_POSE, T_KEYPOINTS, PushTEnv
+from cot_gym.envs.pusht import AGENT_RADIUS, GOAL_POSE, T_KEYPOINTS, T_OUTLINE, PushTEnv
 from cot_gym.envs.pusht import pose_to_world as _to_world
 
 __all__ = ["ROTATIONS", "PushTExpert"]
@@ -35,19 +38,18 @@ _GAP = 3.0  # pusher surface to block before a push, px
 _CLEARANCE = 9.0  # extra distance kept from the block while going around it, px
 _PUSH_SPEED = 20.0  # px per control step while pushing
 _MOVE_SPEED = 30.0  # px per control step while going to a contact
-_LEAD = 0.2  # s: the PD's lag behind a moving target (kv / kp), fed forward
+_LEAD_STEPS = 2.0  # the PD's lag behind a moving target, kv / kp = 0.2 s = 2 control steps
 _MAX_STEP_ROT = math.radians(50.0)
 _CHOICE_ROT = math.radians(120.0)
 _N_REFINE = 8  # contact/skew pairs re-scored at every push length
 _STEP_COST = 0.05  # px of keypoint error worth one control step
-_CONTROL_HZ = 10
-_WALL_LO, _WALL_HI = 5.0 + 2.0 + _AGENT_RADIUS + 1.0, 506.0 - 2.0 - _AGENT_RADIUS - 1.0
+_WALL_LO, _WALL_HI = 5.0 + 2.0 + AGENT_RADIUS + 1.0, 506.0 - 2.0 - AGENT_RADIUS - 1.0
 
 
 def _outline_contacts(spacing: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
     """Points along the T outline (block frame) and their outward unit normals."""
     points, normals = [], []
-    for a, b in zip(_T_OUTLINE, np.roll(_T_OUTLINE, -1, axis=0), strict=True):
+    for a, b in zip(T_OUTLINE, np.roll(T_OUTLINE, -1, axis=0), strict=True):
         edge = b - a
         length = float(np.hypot(*edge))
         n = max(1, round(length / spacing))
@@ -158,10 +160,10 @@ class PushTExpert:
         current = cost(pose)
         contacts = _to_world(_CONTACTS, pose)
         normals = _to_world(_NORMALS, np.array([0.0, 0.0, pose[2]]))
-        block = shapely.Polygon(_to_world(_T_OUTLINE, pose))
-        starts = contacts + normals * (_AGENT_RADIUS + _GAP)
+        block = shapely.Polygon(_to_world(T_OUTLINE, pose))
+        starts = contacts + normals * (AGENT_RADIUS + _GAP)
         valid = np.all((starts > _WALL_LO) & (starts < _WALL_HI), axis=1) & (
-            shapely.distance(block, shapely.points(starts)) > _AGENT_RADIUS + _GAP - 0.5
+            shapely.distance(block, shapely.points(starts)) > AGENT_RADIUS + _GAP - 0.5
         )
         router = _Router(block, sim.agent_pos)
         approach = {
@@ -246,7 +248,7 @@ def _follow(waypoints: list[np.ndarray], speed: float) -> list[np.ndarray]:
     total = float(arc[-1])
     if total == 0.0:
         return [points[-1]]
-    lead = _LEAD * _CONTROL_HZ * speed
+    lead = _LEAD_STEPS * speed
     s = np.arange(1, math.ceil(total / speed) + 1) * speed
     # Lead only up to the next corner, so the pusher does not cut corners near the block.
     next_corner = arc[np.minimum(np.searchsorted(arc, s - 1e-9), len(arc) - 1)]
@@ -260,7 +262,7 @@ class _Router:
     """Shortest paths for the pusher around the block (visibility graph on a padded T)."""
 
     def __init__(self, block: shapely.Polygon, agent: np.ndarray) -> None:
-        pad = _AGENT_RADIUS + _CLEARANCE
+        pad = AGENT_RADIUS + _CLEARANCE
         self.obstacle = block.buffer(pad - 1.0, join_style="mitre")
         shapely.prepare(self.obstacle)
         nodes = np.array(block.buffer(pad + 1.0, join_style="mitre").exterior.coords[:-1])
