@@ -500,8 +500,14 @@ class BaseAgent(ABC):
         model = self.inference_model
         global_cond = model.encode(self._normalize_obs(windows))
         n = global_cond.shape[0]
-        generator = torch.Generator().manual_seed(self.seed) if deterministic else self._predict_rng
-        noise = torch.randn((n, self.horizon, self.action_dim), generator=generator)
+        shape = (self.horizon, self.action_dim)
+        if deterministic:
+            # One fixed noise for every row: an obs gets the same action whatever its batch
+            # (torch.randn's values depend on the tensor size, so rows of one draw would not).
+            noise = torch.randn((1, *shape), generator=torch.Generator().manual_seed(self.seed))
+            noise = noise.expand(n, *shape).contiguous()
+        else:
+            noise = torch.randn((n, *shape), generator=self._predict_rng)
         chunks = self._sample(model, global_cond, noise.to(self.device))
         return self.action_normalizer.unnormalize_torch(chunks).cpu().numpy()
 
