@@ -6,6 +6,7 @@ Nothing here imports `cot_gym`: the agent tests must not depend on the environme
 from __future__ import annotations
 
 import functools
+from collections import deque
 from typing import Any
 
 import gymnasium as gym
@@ -47,6 +48,41 @@ class PointGoalEnv(gym.Env):
         self._t += 1
         dist = float(np.linalg.norm(self._pos))
         return self._pos.copy(), -dist, dist < self.RADIUS, self._t >= self.MAX_STEPS, {}
+
+
+class ChunkEnv(gym.Wrapper):
+    """A minimal stand-in for ``cot_gym.wrappers.ActionChunk`` (without ensembling).
+
+    Observation: the last ``n_obs_steps`` frames ``(n_obs_steps, *obs_shape)`` (the first
+    frame repeated at reset); action: a chunk ``(horizon, A)``, of which rows
+    ``n_obs_steps - 1 .. n_obs_steps - 2 + n_action_steps`` are executed, rewards summed.
+    """
+
+    def __init__(self, env: gym.Env, horizon: int, n_obs_steps: int, n_action_steps: int):
+        super().__init__(env)
+        self.horizon, self.n_obs_steps, self.n_action_steps = horizon, n_obs_steps, n_action_steps
+        obs, act = env.observation_space, env.action_space
+        self.observation_space = gym.spaces.Box(
+            np.repeat(obs.low[None], n_obs_steps, 0), np.repeat(obs.high[None], n_obs_steps, 0)
+        )
+        self.action_space = gym.spaces.Box(
+            np.repeat(act.low[None], horizon, 0), np.repeat(act.high[None], horizon, 0)
+        )
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self._frames = deque([obs] * self.n_obs_steps, maxlen=self.n_obs_steps)
+        return np.stack(self._frames), info
+
+    def step(self, chunk: np.ndarray):
+        total, first = 0.0, self.n_obs_steps - 1
+        for action in chunk[first : first + self.n_action_steps]:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self._frames.append(obs)
+            total += reward
+            if terminated or truncated:
+                break
+        return np.stack(self._frames), total, terminated, truncated, info
 
 
 def expert_action(pos: np.ndarray) -> np.ndarray:
