@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import doctest
 import warnings
 from typing import Any
 
@@ -12,7 +13,7 @@ from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
 import cot_gym  # noqa: F401  (registers cot_gym/PushT-v0)
-from cot_gym.wrappers import ActionChunk
+from cot_gym.wrappers import ActionChunk, action_chunk
 
 WRAPPED_ADVICE = "is different from the unwrapped version"
 
@@ -224,3 +225,7 @@ def test_works_in_sb3_dummy_vec_env() -> None:
     assert obs.shape == (1, 2, 20)
     obs, reward, _, info = vec.step(np.full((1, 16, 2), 256.0, dtype=np.float32))
     assert obs.shape == (1, 2, 20) and reward.shape == (1,) and info[0]["n_env_steps"] == 8
+
+
+def test_docstring_example_runs() -> None:
+    assert doctest.testmod(action_chunk).failed == 0

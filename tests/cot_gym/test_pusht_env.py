@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import doctest
 import math
 import time
 import warnings
@@ -13,6 +14,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import cot_gym  # noqa: F401  (registers cot_gym/PushT-v0)
+from cot_gym.envs import pusht
 from cot_gym.envs.pusht import GOAL_POSE, OBS_TYPES, T_KEYPOINTS, PushTEnv, pose_to_world
 
 REFERENCE = Path(__file__).parent / "fixtures" / "pusht_reference.npz"
@@ -189,15 +191,28 @@ def test_block_pose_follows_gym_pusht_over_50_steps_with_contacts() -> None:
     assert worst_angle < math.radians(1.0)
 
 
-@pytest.mark.slow
-def test_state_mode_runs_at_least_2000_steps_per_second() -> None:
+def steps_per_second(n_steps: int) -> float:
+    """Env steps per CPU second in ``state`` mode, the pusher kept pushing the block."""
     env = PushTEnv()
     rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=0)
-    n, start = 0, time.process_time()
-    while n < 3000:
-        obs, _, terminated, _, _ = env.step(obs[2:4] + rng.normal(0, 30, 2))  # keep contact
-        n += 1
+    env.reset(seed=0)
+    start = time.process_time()
+    for n in range(1, n_steps + 1):
+        _, _, terminated, _, _ = env.step(env.block_pose[:2] + rng.normal(0, 30, 2))
         if terminated or n % 300 == 0:
-            obs, _ = env.reset(seed=n)
-    assert n / (time.process_time() - start) >= 2000
+            env.reset(seed=n)
+    return n_steps / (time.process_time() - start)
+
+
+def test_state_mode_is_fast() -> None:
+    # Half the target, on a short run: the default suite shares its cores.
+    assert steps_per_second(600) >= 1000
+
+
+@pytest.mark.slow
+def test_state_mode_runs_at_least_2000_steps_per_second() -> None:
+    assert steps_per_second(5000) >= 2000
+
+
+def test_docstring_example_runs() -> None:
+    assert doctest.testmod(pusht).failed == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import doctest
 import math
 import time
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 import cot_gym  # noqa: F401  (registers cot_gym/PushT-v0)
+from cot_gym.experts import pusht
 from cot_gym.experts.base import Expert
 from cot_gym.experts.pusht import PushTExpert
 
@@ -90,6 +92,10 @@ def test_bad_arguments_raise_clear_errors() -> None:
         PushTExpert(env, temperature=-1.0)
     with pytest.raises(TypeError, match="needs a PushTEnv, got CartPoleEnv"):
         PushTExpert(gym.make("CartPole-v1"))
+
+
+def test_docstring_example_runs() -> None:
+    assert doctest.testmod(pusht).failed == 0
 
 
 @pytest.mark.slow
