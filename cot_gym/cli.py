@@ -59,6 +59,11 @@ def _add_collect(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--info-keys", nargs="*", default=[], help="info entries to store, e.g. coverage"
     )
+    parser.add_argument(
+        "--jpeg",
+        action="store_true",
+        help="JPEG-encode image observations (much smaller, lossy; default: exact arrays)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_collect)
@@ -88,6 +93,7 @@ def _collect(args: argparse.Namespace) -> int:
             root=args.out,
             overwrite=args.overwrite,
             progress=not args.no_progress,
+            jpeg_encoding=args.jpeg,
             description=f"{spec.description}; obs mode {obs_mode}",
         )
     except FileExistsError as err:
