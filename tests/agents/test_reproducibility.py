@@ -1,0 +1,82 @@
+"""A seeded `learn` is reproducible, whether batches are built in workers or in-process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from agent_test_utils import make_agent, random_episodes
+
+from agents import CotAgent, DiffusionAgent
+from agents.common.base_agent import BaseAgent
+from agents.common.batches import batch_loader
+from agents.data import Demonstrations
+
+
+def weights(agent: BaseAgent) -> dict[str, torch.Tensor]:
+    state = {f"policy.{k}": v for k, v in agent.policy.state_dict().items()}
+    state.update({f"ema.{k}": v for k, v in agent.ema.averaged.state_dict().items()})
+    return state
+
+
+def assert_same_weights(a: BaseAgent, b: BaseAgent) -> None:
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for key in wa:
+        torch.testing.assert_close(wa[key], wb[key], rtol=0, atol=0, msg=key)
+
+
+def run(agent_cls: type[BaseAgent], policy: str, seed: int, num_workers: int = 0) -> BaseAgent:
+    agent = make_agent(agent_cls, policy, seed=seed, num_workers=num_workers, batch_size=8)
+    episodes = random_episodes(images=policy == "CnnUnetPolicy")
+    return agent.learn(episodes, n_steps=3, progress_bar=False)
+
+
+@pytest.mark.parametrize(
+    ("agent_cls", "policy"),
+    [
+        (CotAgent, "MlpPolicy"),
+        (CotAgent, "UnetPolicy"),
+        (DiffusionAgent, "UnetPolicy"),
+        (CotAgent, "CnnUnetPolicy"),  # random crops come from torch's seeded generator
+    ],
+)
+def test_two_seeded_runs_give_identical_weights(agent_cls: type[BaseAgent], policy: str) -> None:
+    first = run(agent_cls, policy, seed=3)
+    assert_same_weights(first, run(agent_cls, policy, seed=3))
+    other = weights(run(agent_cls, policy, seed=4))
+    assert any(not torch.equal(v, other[k]) for k, v in weights(first).items())
+
+
+@pytest.mark.parametrize("agent_cls", [CotAgent, DiffusionAgent])
+def test_worker_and_in_process_batches_are_identical(agent_cls: type[BaseAgent]) -> None:
+    agent = make_agent(agent_cls, batch_size=8)
+    windows = agent._setup(Demonstrations.from_dataset(random_episodes()))
+    builder = agent._batch_builder(windows)
+    in_process = list(batch_loader(builder, seed=11, start=0, stop=6, num_workers=0))
+    # Two workers interleave their batches back into order.
+    for workers in (1, 2):
+        in_workers = list(batch_loader(builder, seed=11, start=0, stop=6, num_workers=workers))
+        assert len(in_workers) == len(in_process) == 6
+        for a, b in zip(in_process, in_workers, strict=True):
+            flat_a, flat_b = _flatten(a), _flatten(b)
+            assert flat_a.keys() == flat_b.keys()
+            for key in flat_a:
+                torch.testing.assert_close(flat_a[key], flat_b[key], rtol=0, atol=0, msg=key)
+    # Batches differ from each other (the per-batch generator really is per batch).
+    assert not torch.equal(in_process[0]["actions"], in_process[1]["actions"])
+
+
+@pytest.mark.parametrize("policy", ["UnetPolicy", "CnnUnetPolicy"])
+def test_learn_with_a_worker_gives_the_in_process_weights(policy: str) -> None:
+    assert_same_weights(run(CotAgent, policy, 5, 0), run(CotAgent, policy, 5, 1))
+
+
+def _flatten(batch: dict, prefix: str = "") -> dict[str, torch.Tensor]:
+    out = {}
+    for key, value in batch.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}/"))
+        else:
+            out[prefix + key] = torch.as_tensor(np.asarray(value))
+    return out
