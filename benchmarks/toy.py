@@ -263,8 +263,12 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="DataLoader workers building batches (0: in the trainer)",
     )
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads (a small MLP gains nothing from more)"
+    )
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     args.seeds = args.seeds or (1 if args.quick else 3)
     args.steps = args.steps or (800 if args.quick else 3000)
     args.n_eval = args.n_eval or (500 if args.quick else 2000)
