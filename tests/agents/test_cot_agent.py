@@ -39,7 +39,7 @@ def test_cot_at_one_step_is_far_better_than_independent(moons, coupling):
         scores = []
         for label in (0, 1):
             obs = np.full((500, 1), label, np.float32)
-            actions, _ = agent.predict(obs, deterministic=True)
+            actions, _ = agent.predict(obs)  # stochastic: 500 different noise draws
             scores.append(w2(actions, moons["actions"][moons["observations"][:, 0] == label]))
         results[name] = np.mean(scores)
     assert results["cot"] < 0.5 * results["independent"]
