@@ -36,12 +36,12 @@ def is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     return np.dtype(dtype) == np.uint8 and len(shape) == 3 and shape[-1] in (1, 3, 4)
 
 
-def _flatten_obs(obs: Any, prefix: str = "") -> dict[str, np.ndarray]:
+def flatten_obs(obs: Any, prefix: str = "") -> dict[str, np.ndarray]:
     """Nested dicts of per-step arrays -> one flat dict, keys joined with '/'."""
     if isinstance(obs, Mapping):
         flat: dict[str, np.ndarray] = {}
         for key, value in obs.items():
-            flat.update(_flatten_obs(value, f"{prefix}{key}/"))
+            flat.update(flatten_obs(value, f"{prefix}{key}/"))
         return flat
     return {prefix.rstrip("/") or DEFAULT_OBS_KEY: np.asarray(obs)}
 
@@ -115,7 +115,7 @@ class Demonstrations:
                     f"episode {i}: actions must be (T, act_dim) with T >= 1, got {actions.shape}"
                 )
             steps = actions.shape[0]
-            obs = _flatten_obs(episode["observations"])
+            obs = flatten_obs(episode["observations"])
             if i == 0:
                 obs_parts = {key: [] for key in obs}
             elif set(obs) != set(obs_parts):

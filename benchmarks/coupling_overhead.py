@@ -15,13 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
+from _machine import describe_machine
 from scipy.spatial.distance import cdist
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -131,21 +129,6 @@ def assignment_times(repeats: int) -> list[dict]:
     return rows
 
 
-def machine() -> str:
-    cpu = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in open("/proc/cpuinfo")
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    return (
-        f"{os.cpu_count()} cores ({cpu}), torch {torch.__version__}, "
-        f"{torch.get_num_threads()} torch threads"
-    )
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=400)
@@ -161,8 +144,8 @@ def main() -> None:
     lines = [
         "# Coupling overhead",
         "",
-        f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Wall time: {wall:.0f} s."
-        + (f" {args.note}" if args.note else ""),
+        f"Machine: {describe_machine()}. Date: {time.strftime('%Y-%m-%d')}. "
+        f"Wall time: {wall:.0f} s." + (f" {args.note}" if args.note else ""),
         f"Training step: median over steps {args.warmup}..{args.steps} of one `learn` call, "
         "MlpPolicy (width 256, 3 blocks), batch 256, synthetic data (50 episodes x 200 steps). "
         "Produced by `python benchmarks/coupling_overhead.py`.",

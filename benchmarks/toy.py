@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -33,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import ot
 import torch
+from _machine import describe_machine
 from sklearn.datasets import make_moons
 
 from agents import CotAgent
@@ -181,21 +180,6 @@ def check(results: dict) -> list[str]:
     return failures
 
 
-def machine() -> str:
-    cpu = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in open("/proc/cpuinfo")
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    return (
-        f"{os.cpu_count()} cores ({cpu}), torch {torch.__version__}, "
-        f"{torch.get_num_threads()} torch threads, Python {platform.python_version()}"
-    )
-
-
 def to_markdown(results: dict, failures: list[str]) -> str:
     table = summary(results)
     cfg = results["config"]
@@ -203,7 +187,7 @@ def to_markdown(results: dict, failures: list[str]) -> str:
     lines = [
         "# Toy benchmark: paper Table 5 (W2^2, lower is better)",
         "",
-        f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. "
+        f"Machine: {describe_machine()}. Date: {time.strftime('%Y-%m-%d')}. "
         f"Wall time: {results['wall_seconds'] / 60:.1f} min.",
         f"Budget per method and seed: {cfg['steps']} AdamW steps, batch 256, lr 1e-3, "
         f"MlpPolicy (width 256, 3 residual blocks), EMA; {cfg['n_train']} training rows; "

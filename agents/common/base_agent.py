@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -27,7 +27,13 @@ from agents.common.ema import EMA
 from agents.common.normalize import MinMaxNormalizer, normalize_image
 from agents.common.predict_state import PredictState
 from agents.common.save_util import load_archive, save_archive, space_from_json, space_to_json
-from agents.data import DEFAULT_OBS_KEY, DatasetLike, Demonstrations, WindowDataset
+from agents.data import (
+    DEFAULT_OBS_KEY,
+    DatasetLike,
+    Demonstrations,
+    WindowDataset,
+    flatten_obs,
+)
 from agents.policies import POLICY_NAMES, ChunkPolicy, build_policy
 
 SelfAgent = TypeVar("SelfAgent", bound="BaseAgent")
@@ -38,15 +44,6 @@ def _resolve_device(device: str | torch.device) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
-
-
-def _flatten_obs(obs: Any, prefix: str = "") -> dict[str, np.ndarray]:
-    if isinstance(obs, Mapping):
-        flat: dict[str, np.ndarray] = {}
-        for key, value in obs.items():
-            flat.update(_flatten_obs(value, f"{prefix}{key}/"))
-        return flat
-    return {prefix.rstrip("/") or DEFAULT_OBS_KEY: np.asarray(obs)}
 
 
 def _flatten_space(space: gym.Space, prefix: str = "") -> dict[str, gym.spaces.Box]:
@@ -451,7 +448,7 @@ class BaseAgent(ABC):
         """Flatten to key -> array with a batch axis; raise on unknown keys or shapes."""
         if self.policy is None:
             raise RuntimeError("the agent has no network yet: call learn() or load() first")
-        obs = _flatten_obs(observation)
+        obs = flatten_obs(observation)
         if set(obs) != set(self.obs_shapes):
             raise KeyError(
                 f"observation has keys {sorted(obs)}, expected {sorted(self.obs_shapes)}"
