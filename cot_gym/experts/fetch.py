@@ -97,8 +97,7 @@ class FetchPushExpert(_FetchExpert):
     centre before travelling (the fingertips reach about 3 cm below the grip point), and
     descends ``standoff`` [m] behind the block centre, clear of its edge. Pushing follows the
     block: the gripper aims ``lead`` [m] past the point behind the block on the current line
-    to the goal; it re-stages once it drifts
-    more than ``max_lateral`` [m] off that line.
+    to the goal; it re-stages once it drifts more than ``max_lateral`` [m] off that line.
     """
 
     def __init__(

@@ -13,7 +13,8 @@ class MetaWorldExpert:
 
     The policy needs the 39-D state, which :class:`cot_gym.suites.metaworld.SeededMetaWorld`
     keeps as ``last_observation`` whatever the observation mode. ``env_name`` defaults to the
-    wrapped Meta-World env's own name (e.g. ``"push-v3"``). The policies are deterministic;
+    wrapped Meta-World env's own name (e.g. ``"push-v3"``). Actions are clipped to the action
+    space, as the env would clip them. The policies are deterministic;
     ``seed`` is accepted for the protocol.
     """
 
@@ -31,7 +32,8 @@ class MetaWorldExpert:
 
     def act(self, observation: Any) -> np.ndarray:
         state = self.env.get_wrapper_attr("last_observation")
-        return np.asarray(self.policy.get_action(state), dtype=np.float32)
+        # The policies overshoot [-1, 1]; the env clips them the same way.
+        return np.clip(self.policy.get_action(state), -1.0, 1.0).astype(np.float32)
 
 
 def _env_name(env: gym.Env) -> str:
