@@ -1,0 +1,55 @@
+"""Trajectory variance (DESIGN.md 5.3): how spread out a set of executed action trajectories is.
+
+TV = mean_i DTW(a_i, b)^2, where b is the DTW barycenter (DBA) of the trajectories a_i and
+DTW the dynamic-time-warping distance (square root of the summed squared Euclidean costs
+along the best alignment). Trajectories may differ in length. A policy that commits to one
+of two routes per episode has a large TV on a bimodal task; one that averages the routes,
+or always takes the same one, a small TV.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def normalize_actions(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Min-max scale ``(T, act_dim)`` actions from ``[low, high]`` to ``[-1, 1]`` per dimension.
+
+    Using the action space's bounds (not the data's range) keeps TV comparable across
+    methods and runs. Dimensions whose range is not finite and positive are left as is.
+    """
+    actions = np.asarray(actions, dtype=np.float64)
+    low, high = np.broadcast_to(low, actions.shape[-1:]), np.broadcast_to(high, actions.shape[-1:])
+    span = high - low
+    ok = np.isfinite(span) & (span > 0)
+    out = actions.copy()
+    out[..., ok] = 2.0 * (actions[..., ok] - low[ok]) / span[ok] - 1.0
+    return out
+
+
+def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 50) -> float:
+    """Mean squared DTW distance of each ``(T_i, d)`` trajectory to their DBA barycenter.
+
+    Uses ``tslearn.barycenters.dtw_barycenter_averaging`` (``max_iter`` iterations, its
+    deterministic Euclidean-mean initialisation) and ``tslearn.metrics.dtw``. Needs at least
+    two trajectories of at least one step, all with the same ``d``; 1-D inputs are one
+    dimension. Units: squared (normalised) action units.
+    """
+    from tslearn.barycenters import dtw_barycenter_averaging
+    from tslearn.metrics import dtw
+    from tslearn.utils import to_time_series_dataset
+
+    series = [np.asarray(t, dtype=np.float64) for t in trajectories]
+    series = [s[:, None] if s.ndim == 1 else s for s in series]
+    if len(series) < 2:
+        raise ValueError(f"trajectory variance needs at least 2 trajectories, got {len(series)}")
+    dims = {s.shape[1] for s in series}
+    if len(dims) != 1 or any(s.ndim != 2 or len(s) == 0 for s in series):
+        shapes = sorted({s.shape for s in series})
+        raise ValueError(
+            f"expected non-empty (T_i, d) trajectories with one d, got shapes {shapes}"
+        )
+    barycenter = dtw_barycenter_averaging(to_time_series_dataset(series), max_iter=max_iter)
+    return float(np.mean([dtw(s, barycenter) ** 2 for s in series]))
