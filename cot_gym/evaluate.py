@@ -1,0 +1,436 @@
+"""Evaluate an SB3-style policy on seeded episodes, vectorised over subprocesses.
+
+>>> from cot_gym.evaluate import evaluate
+>>> result = evaluate(agent, "pointmaze-medium", n_episodes=50, n_envs=2)
+>>> print(result.table()); result.save_json("eval.json")
+
+Each episode i runs from ``reset(seed=seeds[i])`` and its result depends only on that seed
+and the policy, not on which sub-env ran it or on ``n_envs``: a vectorised run gives the
+same per-seed results as a sequential one (for a policy whose action for one env does not
+depend on the other rows of the batch, as with ``deterministic=True``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+
+from cot_gym.tasks import TaskSpec, get_task
+from cot_gym.trajectory_variance import normalize_actions, trajectory_variance
+
+
+class Policy(Protocol):
+    """Anything with Stable-Baselines3's ``predict``: ``CotAgent``, SB3 models, adapters."""
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, Any]: ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode. ``length`` counts env steps (not chunks); ``score`` is the max of
+    ``info[score_name]`` over the episode (push-T coverage), or None."""
+
+    seed: int
+    success: bool
+    length: int
+    total_reward: float
+    max_reward: float
+    score: float | None
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Summary of an evaluation; ``episodes`` are in seed order.
+
+    ``success_rate`` is the share of episodes with a successful step; ``mean_max_reward`` the
+    mean over episodes of the per-step reward's maximum (Diffusion Policy's push-T score);
+    ``mean_score`` the same for ``info[score_name]`` (push-T: ``"coverage"``).
+    ``trajectory_variance`` is DESIGN.md 5.3's TV of the executed actions, normalised to
+    [-1, 1] by the action space's bounds. Latencies are wall-clock milliseconds per
+    ``predict`` call on a batch of ``predict_batch_size`` observations, and that call's time
+    divided by the env steps it drove (amortised over the batch and the chunk).
+    """
+
+    task: str
+    n_episodes: int
+    success_rate: float
+    mean_max_reward: float
+    mean_length: float
+    trajectory_variance: float | None
+    predict_ms_median: float
+    predict_ms_p95: float
+    predict_ms_per_env_step_median: float
+    predict_ms_per_env_step_p95: float
+    predict_batch_size: int
+    wall_s: float
+    score_name: str | None = None
+    mean_score: float | None = None
+    video_path: str | None = None
+    episodes: tuple[EpisodeResult, ...] = field(default_factory=tuple)
+
+    def summary(self) -> dict[str, Any]:
+        """The headline numbers as ``{label: value}``, in table order."""
+        rows: dict[str, Any] = {
+            "episodes": self.n_episodes,
+            "success rate": self.success_rate,
+            "mean max reward": self.mean_max_reward,
+        }
+        if self.score_name is not None:
+            rows[f"mean max {self.score_name}"] = self.mean_score
+        rows.update(
+            {
+                "mean episode length [steps]": self.mean_length,
+                "trajectory variance": self.trajectory_variance,
+                "predict ms/call median": self.predict_ms_median,
+                "predict ms/call p95": self.predict_ms_p95,
+                "predict ms/env step median": self.predict_ms_per_env_step_median,
+                "predict ms/env step p95": self.predict_ms_per_env_step_p95,
+                "predict batch size": self.predict_batch_size,
+                "wall time [s]": self.wall_s,
+            }
+        )
+        return rows
+
+    def table(self) -> str:
+        """A plain-text two-column table of :meth:`summary`."""
+        return results_table([self], [self.task])
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def save_json(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` as JSON (parents created); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        return path
+
+
+def results_table(results: Sequence[EvalResult], labels: Sequence[str]) -> str:
+    """Several results side by side (one column each, headed by ``labels``) as plain text."""
+    if len(results) != len(labels):
+        raise ValueError(f"got {len(results)} results but {len(labels)} labels")
+    summaries = [r.summary() for r in results]
+    keys = list(dict.fromkeys(k for s in summaries for k in s))
+
+    def fmt(value: Any) -> str:
+        if value is None:
+            return "-"
+        if isinstance(value, float):
+            return f"{value:.3f}" if abs(value) < 1e4 else f"{value:.3g}"
+        return str(value)
+
+    cells = [[fmt(s.get(k)) for s in summaries] for k in keys]
+    width0 = max(len(k) for k in keys)
+    widths = [max(len(lab), *(len(row[j]) for row in cells)) for j, lab in enumerate(labels)]
+    lines = [
+        " | ".join([" " * width0, *(lab.rjust(w) for lab, w in zip(labels, widths, strict=True))]),
+        "-+-".join(["-" * width0, *("-" * w for w in widths)]),
+    ]
+    lines += [
+        " | ".join([k.ljust(width0), *(c.rjust(w) for c, w in zip(row, widths, strict=True))])
+        for k, row in zip(keys, cells, strict=True)
+    ]
+    return "\n".join(lines)
+
+
+def default_success(info: dict[str, Any]) -> bool:
+    """``info["is_success"]`` or ``info["success"]``: the two names Gymnasium envs use."""
+    return bool(info.get("is_success", info.get("success", False)))
+
+
+def evaluate(
+    policy: Policy,
+    task: str | TaskSpec | Callable[[], gym.Env],
+    n_episodes: int = 50,
+    seeds: Sequence[int] | None = None,
+    n_envs: int = 2,
+    *,
+    obs_mode: str | None = None,
+    deterministic: bool = True,
+    success_fn: Callable[[dict[str, Any]], bool] | None = None,
+    score_name: str | None = None,
+    video_path: str | Path | None = None,
+    n_video_episodes: int = 3,
+    video_fps: int = 10,
+    tv_max_iter: int = 50,
+    vectorization: str = "async",
+    context: str | None = "forkserver",
+) -> EvalResult:
+    """Run one episode per seed with ``policy`` and summarise them.
+
+    :param policy: has SB3's ``predict(obs, state, episode_start, deterministic)``; it gets the
+        batched observations of all ``n_envs`` sub-envs and ``episode_start`` true for those
+        just reset (so it can clear per-env history kept in ``state``).
+    :param task: a registry name, a :class:`TaskSpec`, or a zero-argument env factory (e.g.
+        one returning an ``ActionChunk``-wrapped env; it must pickle for subprocesses).
+    :param n_episodes: episodes to run; ignored when ``seeds`` is given.
+    :param seeds: one reset seed per episode (default ``0 .. n_episodes - 1``).
+    :param n_envs: sub-envs stepped in parallel (1: sequential, in this process).
+    :param obs_mode: the task's observation mode (registry tasks only).
+    :param success_fn: ``info -> bool`` for a successful step; default: the task's rule, or
+        :func:`default_success` for a factory.
+    :param score_name: an ``info`` entry whose per-episode max is reported (default: the
+        task's ``score_key``, e.g. push-T's ``"coverage"``).
+    :param video_path: if given, the first ``n_video_episodes`` episodes are rendered
+        (``env.render()`` frames after every step) and written there; ``.gif`` needs only
+        Pillow, ``.mp4`` needs ``imageio-ffmpeg``.
+    :param tv_max_iter: DBA iterations for the trajectory variance.
+    :param vectorization: ``"async"`` (subprocesses, one per sub-env) or ``"sync"``.
+    :param context: multiprocessing start method of the subprocesses. The default,
+        ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
+        (MuJoCo rendering) and OpenMP (torch) state and can hang on its first render.
+    """
+    seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("nothing to evaluate: no seeds / n_episodes = 0")
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    if vectorization not in ("async", "sync"):
+        raise ValueError(f"vectorization must be 'async' or 'sync', got {vectorization!r}")
+    record = video_path is not None and n_video_episodes > 0
+    if isinstance(task, str):
+        task = get_task(task)
+    if isinstance(task, TaskSpec):
+        factory = task.env_factory(obs_mode, render_mode="rgb_array" if record else None)
+        name, success_fn = task.name, success_fn or task.is_success
+        score_name = score_name or task.score_key
+    elif callable(task):
+        if obs_mode is not None:
+            raise ValueError("obs_mode applies to registry tasks; build it into the env factory")
+        factory, name, success_fn = (
+            task,
+            getattr(task, "__name__", "env"),
+            success_fn or default_success,
+        )
+    else:
+        raise TypeError(f"task must be a task name, a TaskSpec or an env factory, got {task!r}")
+
+    n_envs = min(n_envs, len(seeds))
+    if vectorization == "async" and n_envs > 1:
+        envs: gym.vector.VectorEnv = AsyncVectorEnv(
+            [factory] * n_envs, autoreset_mode=AutoresetMode.DISABLED, context=context
+        )
+    else:
+        envs = SyncVectorEnv([factory] * n_envs, autoreset_mode=AutoresetMode.DISABLED)
+    try:
+        run = _Rollouts(envs, policy, seeds, success_fn, score_name, deterministic, record,
+                        n_video_episodes)  # fmt: skip
+        start = time.perf_counter()
+        run.run()
+        wall_s = time.perf_counter() - start
+    finally:
+        envs.close()
+
+    episodes = tuple(run.results[i] for i in range(len(seeds)))
+    low, high = _action_bounds(envs.single_action_space)
+    trajectories = [normalize_actions(a, low, high) for a in run.actions]
+    tv = trajectory_variance(trajectories, tv_max_iter) if len(trajectories) > 1 else None
+    if record:
+        video_path = str(_write_video(video_path, run.video_frames(), video_fps))
+    call_ms, step_ms = np.array(run.call_ms), np.array(run.step_ms)
+    return EvalResult(
+        task=name,
+        n_episodes=len(episodes),
+        success_rate=float(np.mean([e.success for e in episodes])),
+        mean_max_reward=float(np.mean([e.max_reward for e in episodes])),
+        mean_length=float(np.mean([e.length for e in episodes])),
+        trajectory_variance=tv,
+        predict_ms_median=float(np.median(call_ms)),
+        predict_ms_p95=float(np.percentile(call_ms, 95)),
+        predict_ms_per_env_step_median=float(np.median(step_ms)),
+        predict_ms_per_env_step_p95=float(np.percentile(step_ms, 95)),
+        predict_batch_size=n_envs,
+        wall_s=wall_s,
+        score_name=score_name,
+        mean_score=None if score_name is None else float(np.mean([e.score for e in episodes])),
+        video_path=video_path if record else None,
+        episodes=episodes,
+    )
+
+
+class _Rollouts:
+    """The episode loop: hands seeds to sub-envs as they free up and records each episode.
+
+    Sub-envs never auto-reset; a finished one is reset with the next seed. Once the seeds
+    run out, finished sub-envs replay a seed as padding (the vector env steps all of them
+    together) and their results are dropped.
+    """
+
+    def __init__(
+        self,
+        envs: gym.vector.VectorEnv,
+        policy: Policy,
+        seeds: list[int],
+        success_fn: Callable[[dict[str, Any]], bool],
+        score_name: str | None,
+        deterministic: bool,
+        record: bool,
+        n_video_episodes: int,
+    ):
+        self.envs, self.policy, self.seeds = envs, policy, seeds
+        self.success_fn, self.score_name, self.deterministic = success_fn, score_name, deterministic
+        self.n_record = n_video_episodes if record else 0
+        self.results: dict[int, EpisodeResult] = {}
+        self.actions: list[np.ndarray] = [np.zeros((0, 0))] * len(seeds)
+        self.frames: dict[int, list[np.ndarray]] = {}
+        self.call_ms: list[float] = []
+        self.step_ms: list[float] = []
+        self._next = 0
+        self._episode: list[int | None] = [None] * envs.num_envs
+        self._stats: list[dict[str, Any]] = [{} for _ in range(envs.num_envs)]
+        self._first_row = self._chunk_first_row()
+
+    def _chunk_first_row(self) -> int:
+        """Row of a chunk that is executed first (``n_obs_steps - 1`` under ``ActionChunk``)."""
+        if len(self.envs.single_action_space.shape) < 2:
+            return 0
+        try:
+            n_obs_steps = self.envs.call("get_wrapper_attr", "n_obs_steps")[0]
+        except AttributeError:
+            return 0
+        return int(n_obs_steps) - 1
+
+    def _assign(self, slot: int) -> int:
+        """Give ``slot`` the next episode (or padding) and return the seed to reset it with."""
+        if self._next < len(self.seeds):
+            self._episode[slot], self._next = self._next, self._next + 1
+            seed = self.seeds[self._episode[slot]]
+        else:
+            self._episode[slot], seed = None, self.seeds[-1]
+        self._stats[slot] = {"reward": 0.0, "max_reward": -np.inf, "score": -np.inf,
+                             "success": False, "actions": []}  # fmt: skip
+        return seed
+
+    def run(self) -> None:
+        n = self.envs.num_envs
+        obs, _ = self.envs.reset(seed=[self._assign(i) for i in range(n)])
+        episode_start = np.ones(n, dtype=bool)
+        state = None
+        self._record_frames(np.ones(n, dtype=bool))
+        while any(e is not None for e in self._episode):
+            start = time.perf_counter()
+            actions, state = self.policy.predict(
+                obs, state=state, episode_start=episode_start, deterministic=self.deterministic
+            )
+            elapsed_ms = 1e3 * (time.perf_counter() - start)
+            actions = np.asarray(actions)
+            obs, rewards, terminated, truncated, infos = self.envs.step(actions)
+            done = terminated | truncated
+            env_steps = 0
+            for i in range(n):
+                info = _info_at(infos, i)
+                executed = self._executed(actions[i], info)
+                env_steps += len(executed)
+                if self._episode[i] is not None:
+                    self._update(i, executed, float(rewards[i]), info)
+                    if done[i]:
+                        self._finish(i)
+            self.call_ms.append(elapsed_ms)
+            self.step_ms.append(elapsed_ms / max(env_steps, 1))
+            self._record_frames(np.ones(n, dtype=bool))
+            episode_start = done.copy()
+            if done.any():
+                reset_seeds = [self._assign(i) if done[i] else None for i in range(n)]
+                obs, _ = self.envs.reset(seed=reset_seeds, options={"reset_mask": done.copy()})
+                self._record_frames(done)
+
+    def _executed(self, action: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        """The ``(k, act_dim)`` env actions one vector step executed in a sub-env."""
+        if "executed_actions" in info:
+            return np.asarray(info["executed_actions"], dtype=np.float64).reshape(
+                -1, action.shape[-1]
+            )
+        if action.ndim == 1:
+            return action[None].astype(np.float64)
+        k = int(info.get("n_env_steps", 1))
+        return action[self._first_row : self._first_row + k].astype(np.float64)
+
+    def _update(self, slot: int, executed: np.ndarray, reward: float, info: dict[str, Any]) -> None:
+        s = self._stats[slot]
+        s["actions"].append(executed)
+        s["reward"] += reward
+        s["max_reward"] = max(s["max_reward"], float(info.get("reward_max", reward)))
+        if self.score_name is not None and self.score_name in info:
+            s["score"] = max(s["score"], float(info[self.score_name]))
+        s["success"] = s["success"] or self.success_fn(info)
+
+    def _finish(self, slot: int) -> None:
+        episode, s = self._episode[slot], self._stats[slot]
+        actions = np.concatenate(s["actions"])
+        self.actions[episode] = actions
+        self.results[episode] = EpisodeResult(
+            seed=self.seeds[episode],
+            success=bool(s["success"]),
+            length=len(actions),
+            total_reward=s["reward"],
+            max_reward=s["max_reward"],
+            score=None if self.score_name is None else s["score"],
+        )
+
+    def _record_frames(self, mask: np.ndarray) -> None:
+        slots = [i for i in range(len(mask)) if mask[i] and _below(self._episode[i], self.n_record)]
+        if not slots:
+            return
+        frames = self.envs.call("render")
+        for i in slots:
+            self.frames.setdefault(self._episode[i], []).append(np.asarray(frames[i]))
+
+    def video_frames(self) -> list[np.ndarray]:
+        return [f for episode in sorted(self.frames) for f in self.frames[episode]]
+
+
+def _below(episode: int | None, limit: int) -> bool:
+    return episode is not None and episode < limit
+
+
+def _info_at(infos: dict[str, Any], i: int) -> dict[str, Any]:
+    """Sub-env ``i``'s entries of a vector env's batched ``info`` dict."""
+    out = {}
+    for key, value in infos.items():
+        if key.startswith("_"):
+            continue
+        mask = infos.get(f"_{key}")
+        if mask is not None and not mask[i]:
+            continue
+        out[key] = _info_at(value, i) if isinstance(value, dict) else value[i]
+    return out
+
+
+def _action_bounds(space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension ``(low, high)`` of an action Box, or of one row of a chunk Box."""
+    if not isinstance(space, gym.spaces.Box):
+        raise TypeError(f"trajectory variance needs a Box action space, got {space}")
+    low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+    return low.reshape(-1, low.shape[-1])[0], high.reshape(-1, high.shape[-1])[0]
+
+
+def _write_video(path: str | Path, frames: list[np.ndarray], fps: int) -> Path:
+    import imageio.v3 as iio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        iio.imwrite(path, np.stack(frames), duration=1000 / fps, loop=0)
+    else:
+        try:
+            iio.imwrite(path, np.stack(frames), fps=fps)
+        except (ImportError, OSError, ValueError) as err:
+            raise RuntimeError(
+                f"writing {path.suffix} video needs imageio-ffmpeg ({err}); use a .gif path"
+            ) from err
+    return path
