@@ -95,7 +95,8 @@ class CotAgent(BaseAgent):
         self.last_nfe: int | None = None
         self.discretizer = ConditionDiscretizer(n_clusters)
         self.image_pca: ImagePCA | None = None
-        self.conditions: np.ndarray | None = None
+        # Conditions of the windows of the first learn() call, consumed by its batch builder.
+        self._fitted_conditions: np.ndarray | None = None
         super().__init__(
             policy,
             env,
@@ -129,11 +130,12 @@ class CotAgent(BaseAgent):
     # ------------------------------------------------------------------ training
     def _prepare_training(self, windows: WindowDataset) -> None:
         if self.coupling_name == "cot":
-            self.conditions = self.discretizer.fit_predict(self.condition_features(windows))
+            conditions = self.discretizer.fit_predict(self.condition_features(windows))
+            self._fitted_conditions = conditions
             if self.verbose >= 1 and self.discretizer.fit_seconds is not None:
                 print(
-                    f"COT conditions: {len(np.unique(self.conditions, axis=0))} clusters of "
-                    f"{self.conditions.shape[1]}-D features, fitted in "
+                    f"COT conditions: {len(np.unique(conditions, axis=0))} clusters of "
+                    f"{conditions.shape[1]}-D features, fitted in "
                     f"{self.discretizer.fit_seconds:.2f} s"
                 )
 
@@ -160,10 +162,13 @@ class CotAgent(BaseAgent):
         return np.concatenate(parts, axis=1)
 
     def _batch_builder(self, windows: WindowDataset) -> FlowBatchBuilder:
-        conditions = self.conditions if self.coupling_name == "cot" else None
-        if conditions is not None and len(conditions) != len(windows):
-            # A later learn() on other data: assign its windows to the fitted clusters.
-            conditions = self._conditions_for(windows)
+        conditions = None
+        if self.coupling_name == "cot":
+            # Later learn() calls assign their windows to the clusters fitted on the first.
+            conditions = self._fitted_conditions
+            if conditions is None:
+                conditions = self._conditions_for(windows)
+            self._fitted_conditions = None
         return FlowBatchBuilder(windows, self.coupling, conditions, self.batch_size)
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:
@@ -196,8 +201,6 @@ class CotAgent(BaseAgent):
         state: dict[str, Any] = {}
         if self.discretizer.centroids_ is not None:
             state["centroids"] = torch.as_tensor(self.discretizer.centroids_)
-        if self.conditions is not None:
-            state["conditions"] = torch.as_tensor(self.conditions)
         if self.image_pca is not None:
             state["image_pca"] = {
                 k: torch.as_tensor(v) for k, v in self.image_pca.state_dict().items()
@@ -207,8 +210,6 @@ class CotAgent(BaseAgent):
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         if "centroids" in state:
             self.discretizer.centroids_ = state["centroids"].cpu().numpy()
-        if "conditions" in state:
-            self.conditions = state["conditions"].cpu().numpy()
         if "image_pca" in state:
             self.image_pca = ImagePCA(self.pca_components, seed=self.seed)
             self.image_pca.load_state_dict(
@@ -219,10 +220,9 @@ class CotAgent(BaseAgent):
 def _image_frames(windows: WindowDataset, rows: np.ndarray) -> np.ndarray:
     """Normalised frames ``(len(rows), sum_cameras C*H*W)``, cameras concatenated."""
     images = windows.demos.observations
-    return np.concatenate(
-        [normalize_image(images[k][rows]).reshape(len(rows), -1) for k in windows.image_keys],
-        axis=1,
-    )
+    parts = [normalize_image(images[k][rows]).reshape(len(rows), -1) for k in windows.image_keys]
+    # One camera: no concatenation copy (the PCA fit loads thousands of frames at once).
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
 
 def _chunks(n: int, size: int) -> list[tuple[int, int]]:

@@ -64,7 +64,7 @@ def test_load_gives_bit_identical_predictions(
     np.testing.assert_array_equal(rollout(loaded, obs, True), rollout(agent, obs, True))
     if agent_cls is CotAgent and policy == "CnnUnetPolicy":
         np.testing.assert_array_equal(loaded.image_pca.mean_, agent.image_pca.mean_)
-        np.testing.assert_array_equal(loaded.conditions, agent.conditions)
+        np.testing.assert_array_equal(loaded.discretizer.centroids_, agent.discretizer.centroids_)
 
 
 def test_loaded_agent_trains_on_like_the_original(tmp_path: Path) -> None:
