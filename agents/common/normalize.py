@@ -61,5 +61,9 @@ class MinMaxNormalizer:
 
 def normalize_image(images: np.ndarray) -> np.ndarray:
     """uint8 images ``(..., H, W, C)`` -> float32 ``(..., C, H, W)`` in [-1, 1]."""
-    x = np.moveaxis(np.asarray(images), -1, -3).astype(np.float32)
-    return x * (2.0 / 255.0) - 1.0
+    # order="C": a contiguous CHW copy (flattening it, or handing it to torch, copies nothing
+    # more); then in place: one float copy of the batch, not three (it may be many frames).
+    x = np.moveaxis(np.asarray(images), -1, -3).astype(np.float32, order="C")
+    x *= 2.0 / 255.0
+    x -= 1.0
+    return x
