@@ -41,13 +41,16 @@ class ImagePCA:
         self.fit_seconds: float | None = None
 
     def fit(self, n_frames: int, load: Callable[[np.ndarray], np.ndarray]) -> ImagePCA:
-        """Fit on a subsample of frames; ``load(rows) -> (len(rows), D)`` float32 frames."""
+        """Fit on a subsample of frames; ``load(rows) -> (len(rows), D)`` float32 frames
+        (a fresh array: the fit centres it in place)."""
         start = time.perf_counter()
         rng = np.random.default_rng(self.seed)
         rows = np.sort(rng.choice(n_frames, min(n_frames, self.max_fit_frames), replace=False))
         frames = load(rows)
         n_components = min(self.n_components, *frames.shape)
-        pca = PCA(n_components, svd_solver="randomized", random_state=self.seed).fit(frames)
+        # copy=False: centre the freshly loaded frames in place rather than a second copy.
+        pca = PCA(n_components, svd_solver="randomized", copy=False, random_state=self.seed)
+        pca.fit(frames)
         self.mean_ = pca.mean_.astype(np.float32)
         self.components_ = pca.components_.astype(np.float32)
         self.fit_seconds = time.perf_counter() - start
