@@ -2,9 +2,6 @@
 
 import functools
 import json
-import os
-
-os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 import imageio.v3 as iio
 import numpy as np

@@ -1,9 +1,5 @@
 """Scripted experts: they solve their tasks, and the maze expert takes both routes."""
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "osmesa")
-
 import pytest
 
 from cot_gym.tasks import get_task, list_tasks

@@ -1,9 +1,5 @@
 """The task registry: every task builds, steps and is solved by its expert; names fail clearly."""
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless rendering for the pixel modes
-
 import gymnasium as gym
 import numpy as np
 import pytest
