@@ -42,7 +42,7 @@ class Policy(Protocol):
 @dataclass(frozen=True)
 class EpisodeResult:
     """One episode. ``length`` counts env steps (not chunks); ``score`` is the max of
-    ``info[score_name]`` over the episode (push-T coverage), or None."""
+    ``info[score_name]`` over the episode (push-T coverage), or None where no step had it."""
 
     seed: int
     success: bool
@@ -170,6 +170,7 @@ def evaluate(
     tv_max_iter: int = 50,
     vectorization: str = "async",
     context: str | None = "forkserver",
+    name: str | None = None,
 ) -> EvalResult:
     """Run one episode per seed with ``policy`` and summarise them.
 
@@ -194,6 +195,7 @@ def evaluate(
     :param context: multiprocessing start method of the subprocesses. The default,
         ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
         (MuJoCo rendering) and OpenMP (torch) state and can hang on its first render.
+    :param name: the label of the result (default: the task name, or the factory's name).
     """
     seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
     if not seeds:
@@ -207,16 +209,13 @@ def evaluate(
         task = get_task(task)
     if isinstance(task, TaskSpec):
         factory = task.env_factory(obs_mode, render_mode="rgb_array" if record else None)
-        name, success_fn = task.name, success_fn or task.is_success
+        name, success_fn = name or task.name, success_fn or task.is_success
         score_name = score_name or task.score_key
     elif callable(task):
         if obs_mode is not None:
             raise ValueError("obs_mode applies to registry tasks; build it into the env factory")
-        factory, name, success_fn = (
-            task,
-            getattr(task, "__name__", "env"),
-            success_fn or default_success,
-        )
+        factory, success_fn = task, success_fn or default_success
+        name = name or getattr(task, "__name__", "env")
     else:
         raise TypeError(f"task must be a task name, a TaskSpec or an env factory, got {task!r}")
 
@@ -257,7 +256,7 @@ def evaluate(
         predict_batch_size=n_envs,
         wall_s=wall_s,
         score_name=score_name,
-        mean_score=None if score_name is None else float(np.mean([e.score for e in episodes])),
+        mean_score=_mean_or_none([e.score for e in episodes]),
         video_path=video_path if record else None,
         episodes=episodes,
     )
@@ -379,7 +378,7 @@ class _Rollouts:
             length=len(actions),
             total_reward=s["reward"],
             max_reward=s["max_reward"],
-            score=None if self.score_name is None else s["score"],
+            score=s["score"] if np.isfinite(s["score"]) else None,
         )
 
     def _record_frames(self, mask: np.ndarray) -> None:
@@ -392,6 +391,11 @@ class _Rollouts:
 
     def video_frames(self) -> list[np.ndarray]:
         return [f for episode in sorted(self.frames) for f in self.frames[episode]]
+
+
+def _mean_or_none(values: list[float | None]) -> float | None:
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present else None
 
 
 def _below(episode: int | None, limit: int) -> bool:

@@ -105,3 +105,20 @@ def test_bad_arguments_fail_clearly():
 
 def test_result_type():
     assert isinstance(evaluate(RampedReach(), "fetch-reach", seeds=[3], n_envs=2), EvalResult)
+
+
+class HoldPusher:
+    """push-T: keep the pusher where it is (state obs starts with the agent's xy)."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        return np.asarray(obs)[:, :2].astype(np.float32), state
+
+
+def test_pusht_reports_coverage_by_name():
+    result = evaluate(HoldPusher(), "pusht", seeds=[0, 1], n_envs=1)
+    assert result.score_name == "coverage"
+    assert all(0.0 <= e.score <= 1.0 for e in result.episodes)
+    # push-T's reward is clip(coverage / 0.95, 0, 1): the two are reported apart.
+    for e in result.episodes:
+        assert e.max_reward == pytest.approx(min(e.score / 0.95, 1.0))
+    assert "mean max coverage" in result.table()

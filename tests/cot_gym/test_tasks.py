@@ -78,7 +78,7 @@ def test_obs_modes_match_their_spaces(name, mode):
     env.close()
 
 
-def test_metaworld_frames_are_upright():
+def test_metaworld_pixels_are_its_render_flipped_upright():
     # The table fills the bottom of the corner camera's view once flipped; Meta-World
     # renders it at the top.
     image = make_env("mw-push", obs_mode="pixels").reset(seed=0)[0].astype(np.float64)
