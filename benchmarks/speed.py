@@ -1,0 +1,581 @@
+"""Speed of COT Policy vs Diffusion Policy on CPU: predict latency, training steps, data, PCA.
+
+Sections (DESIGN.md 5.4; issue 4), all on synthetic data of push-T's shapes (chunks of
+16 x 2-D actions, windows of 2 frames of a 5-D state, or of a 96x96 RGB camera + 2-D agent
+position):
+
+1. Predict latency per chunk: public ``agent.predict`` on one obs window (batch 1, warm,
+   a chunk env's spaces so it returns the whole chunk), median and p95 over ``--calls``
+   calls, for COT at NFE 1 (Euler), 2 and 4 (midpoint) and DP-DDIM at NFE 2 / 20 / 100, on
+   the MLP and the "cpu" and "dp" U-Net presets (and the image policy). The per env step
+   figure is the chunk latency amortised over ``n_action_steps = 8`` executed actions.
+2. Training step time: median wall time between consecutive `learn` steps after warm-up
+   (batch 256 low-dim; batch 64 images at 96x96 with the "cpu" U-Net preset, which is what
+   this CPU can train, not DP's image network).
+3. COT coupling overhead on the "cpu" U-Net step: ``cot`` vs ``independent``, with batches
+   built in one DataLoader worker (``num_workers=1``, the coupling overlaps the step) or in
+   the training process (0). Runs alternate between couplings to cancel load drift.
+4. Data pipeline: samples/s of ``FlowBatchBuilder`` with the COT coupling (batch 256), in
+   one process, vs the samples/s of a training step.
+5. Image PCA of the COT conditions on a synthetic 25k-frame 96x96x3 uint8 set: fit time and
+   peak memory (in a fresh subprocess: ``ru_maxrss`` and tracemalloc's peak).
+
+Every ratio is computed from numbers of the same run. Writes ``docs/results/speed.md`` and
+``speed.json``. ``--smoke`` runs every section with tiny counts (a check, not a result).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from _machine import describe_machine
+from stable_baselines3.common.callbacks import BaseCallback
+
+from agents import CotAgent, DiffusionAgent
+from agents.common.base_agent import BaseAgent
+from agents.data import Demonstrations, WindowDataset
+from agents.diffusion_agent import DiffusionBatchBuilder
+from agents.flow.batches import FlowBatchBuilder
+from agents.flow.conditions import ConditionDiscretizer
+from agents.flow.coupling import make_coupling
+
+HORIZON, N_OBS, N_ACT, OBS_DIM, ACT_DIM, IMAGE = 16, 2, 8, 5, 2, 96
+LOWDIM_NETS = {
+    "MLP": ("MlpPolicy", {}),
+    "U-Net cpu": ("UnetPolicy", {"preset": "cpu"}),
+    "U-Net dp": ("UnetPolicy", {"preset": "dp"}),
+}
+IMAGE_NET = ("CnnUnetPolicy", {"preset": "cpu", "obs_encoder_kwargs": {"crop_shape": (84, 84)}})
+#: (method, solver, nfe); DP's "solver" is DDIM.
+SAMPLERS = [
+    ("COT", "euler", 1),
+    ("COT", "midpoint", 2),
+    ("COT", "midpoint", 4),
+    ("DP", "ddim", 2),
+    ("DP", "ddim", 20),
+    ("DP", "ddim", 100),
+]
+PCA_FRAMES, PCA_LIMIT_BYTES = 25_000, 2 * 1024**3
+
+
+# ---------------------------------------------------------------------------- data
+def lowdim_episodes(n_episodes: int, length: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Smooth random-walk episodes: states ``(length + 1, 5)``, actions ``(length, 2)``."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for _ in range(n_episodes):
+        actions = np.cumsum(rng.normal(0, 0.1, (length, ACT_DIM)), axis=0)
+        states = np.cumsum(rng.normal(0, 0.1, (length + 1, OBS_DIM)), axis=0)
+        episodes.append(
+            {"observations": states.astype(np.float32), "actions": actions.astype(np.float32)}
+        )
+    return episodes
+
+
+def image_episodes(n_episodes: int, length: int, seed: int = 0) -> list[dict[str, Any]]:
+    """Episodes with a uint8 96x96 RGB camera and a 2-D agent position."""
+    rng = np.random.default_rng(seed)
+    episodes = lowdim_episodes(n_episodes, length, seed)
+    for episode in episodes:
+        pixels = rng.integers(0, 256, (length + 1, IMAGE, IMAGE, 3), dtype=np.uint8)
+        episode["observations"] = {"image": pixels, "agent_pos": episode["observations"][:, :2]}
+    return episodes
+
+
+def chunk_spaces(images: bool) -> tuple[gym.Space, gym.spaces.Box]:
+    """A chunk env's spaces: ``predict`` then maps an obs window to a whole chunk."""
+    state = gym.spaces.Box(-np.inf, np.inf, (N_OBS, 2 if images else OBS_DIM), np.float32)
+    obs: gym.Space = state
+    if images:
+        pixels = gym.spaces.Box(0, 255, (N_OBS, IMAGE, IMAGE, 3), np.uint8)
+        obs = gym.spaces.Dict({"image": pixels, "agent_pos": state})
+    return obs, gym.spaces.Box(-np.inf, np.inf, (HORIZON, ACT_DIM), np.float32)
+
+
+def make_agent(method: str, policy: str, policy_kwargs: dict, **kwargs: Any) -> BaseAgent:
+    """COT (``coupling`` in kwargs, default "cot") or DP agent of push-T's chunk shapes."""
+    common = dict(
+        horizon=HORIZON,
+        n_obs_steps=N_OBS,
+        n_action_steps=N_ACT,
+        policy_kwargs=policy_kwargs,
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    if method == "DP":
+        return DiffusionAgent(policy, **common, **kwargs)
+    return CotAgent(policy, **common, **kwargs)
+
+
+# ---------------------------------------------------------------------------- measures
+class StepTimer(BaseCallback):
+    """Records the wall-clock time at the end of every training step."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stamps: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.stamps.append(time.perf_counter())
+        return True
+
+
+def step_times(agent: BaseAgent, dataset: list, warmup: int, measure: int) -> list[float]:
+    """Wall seconds of ``measure`` consecutive `learn` steps after ``warmup`` steps."""
+    timer = StepTimer()
+    agent.learn(dataset, warmup + measure + 1, callback=timer, progress_bar=False)
+    return np.diff(timer.stamps[warmup:]).tolist()
+
+
+def predict_latency(agent: BaseAgent, window: Any, calls: int, warmup: int = 2) -> list[float]:
+    """Wall seconds of ``calls`` batch-1 ``predict`` calls on one obs window (after warm-up)."""
+    for _ in range(warmup):
+        agent.predict(window)
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        chunk, _ = agent.predict(window)
+        times.append(time.perf_counter() - start)
+    assert chunk.shape == (HORIZON, ACT_DIM)
+    return times
+
+
+def summary(times: list[float]) -> dict[str, float]:
+    return {
+        "median_ms": 1e3 * float(np.median(times)),
+        "p95_ms": 1e3 * float(np.percentile(times, 95)),
+        "n": len(times),
+    }
+
+
+def latency_section(name: str, policy: str, kwargs: dict, dataset: list, calls: dict) -> list:
+    images = policy == "CnnUnetPolicy"
+    obs_space, act_space = chunk_spaces(images)
+    window = obs_space.sample()
+    if images:
+        window["agent_pos"] = np.zeros_like(window["agent_pos"])
+    else:
+        window = np.zeros_like(window)
+    rows = []
+    for method in ("COT", "DP"):
+        agent = make_agent(
+            method,
+            policy,
+            kwargs,
+            observation_space=obs_space,
+            action_space=act_space,
+            batch_size=8,
+            **({"n_clusters": 8} if method == "COT" else {}),
+        )
+        agent.learn(dataset, 1, progress_bar=False)  # builds the network, fits normalisers
+        for m, solver, nfe in SAMPLERS:
+            if m != method:
+                continue
+            agent.nfe = nfe
+            if method == "COT":
+                agent.solver = solver
+            n_calls = calls.get((name, method, nfe), calls["default"])
+            stats = summary(predict_latency(agent, window, n_calls))
+            assert agent.last_nfe == nfe
+            rows.append({"network": name, "method": method, "solver": solver, "nfe": nfe, **stats})
+            print(f"  latency {name:10s} {method} {solver:8s} NFE {nfe:3d}: {stats}", flush=True)
+    return rows
+
+
+def training_section(
+    name: str,
+    policy: str,
+    kwargs: dict,
+    dataset: list,
+    batch: int,
+    warmup: int,
+    measure: int,
+    methods: tuple[str, ...] = ("COT", "DP"),
+) -> list:
+    rows = []
+    for method in methods:
+        agent = make_agent(method, policy, kwargs, batch_size=batch, num_workers=1)
+        stats = summary(step_times(agent, dataset, warmup, measure))
+        rows.append({"network": name, "method": method, "batch": batch, **stats})
+        print(f"  train {name:10s} {method} batch {batch}: {stats}", flush=True)
+    return rows
+
+
+def coupling_overhead_section(dataset: list, rounds: int, warmup: int, measure: int) -> dict:
+    """Median "cpu" U-Net step per (coupling, num_workers), runs alternating couplings."""
+    policy, kwargs = LOWDIM_NETS["U-Net cpu"]
+    times: dict[str, list[float]] = {}
+    for _ in range(rounds):
+        for workers in (1, 0):
+            for coupling in ("independent", "cot"):
+                agent = make_agent(
+                    "COT", policy, kwargs, coupling=coupling, batch_size=256, num_workers=workers
+                )
+                key = f"{coupling}, num_workers={workers}"
+                times.setdefault(key, []).extend(step_times(agent, dataset, warmup, measure))
+    out = {key: summary(t) for key, t in times.items()}
+    for key, stats in out.items():
+        print(f"  coupling {key}: {stats}", flush=True)
+    return out
+
+
+def data_section(dataset: list, images: list, builds: int) -> list:
+    """Samples/s of the batch builders, in the calling process."""
+    demos = Demonstrations.from_dataset(dataset)
+    windows = WindowDataset(demos, HORIZON, N_OBS, N_ACT)
+    conditions = ConditionDiscretizer(64).fit_predict(windows.lowdim_condition_features())
+    image_windows = WindowDataset(Demonstrations.from_dataset(images), HORIZON, N_OBS, N_ACT)
+    builders = {
+        "FlowBatchBuilder, cot coupling (batch 256)": (
+            FlowBatchBuilder(windows, make_coupling("cot"), conditions, 256),
+            256,
+        ),
+        "FlowBatchBuilder, independent (batch 256)": (
+            FlowBatchBuilder(windows, make_coupling("independent"), None, 256),
+            256,
+        ),
+        "DiffusionBatchBuilder (batch 256)": (DiffusionBatchBuilder(windows, 100, 256), 256),
+        "FlowBatchBuilder, images 96x96, independent (batch 64)": (
+            FlowBatchBuilder(image_windows, make_coupling("independent"), None, 64),
+            64,
+        ),
+    }
+    rows = []
+    for name, (build, batch) in builders.items():
+        build(np.random.default_rng(0))
+        start = time.perf_counter()
+        for b in range(builds):
+            build(np.random.default_rng([1, b]))
+        seconds = (time.perf_counter() - start) / builds
+        rows.append({"builder": name, "batch_ms": 1e3 * seconds, "samples_per_s": batch / seconds})
+        print(f"  data {name}: {rows[-1]}", flush=True)
+    return rows
+
+
+def peak_rss_bytes() -> int:
+    """This process's peak resident set size (``VmHWM``).
+
+    Not ``getrusage``'s ``ru_maxrss``: Linux keeps that across ``exec``, so a subprocess
+    would report its parent's peak.
+    """
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")
+
+
+def pca_child(n_frames: int) -> None:
+    """Encode ``n_frames`` synthetic 96x96x3 frames as `CotAgent` does; print JSON stats.
+
+    ``CotAgent.condition_features``: fit the image PCA on a frame subsample, then encode every
+    frame in blocks, as the first `learn` on an image dataset does (before K-means).
+    """
+    rng = np.random.default_rng(0)
+    images = np.empty((n_frames, IMAGE, IMAGE, 3), np.uint8)
+    for lo in range(0, n_frames, 1000):  # filled in blocks: no full-size int64 temporary
+        images[lo : lo + 1000] = rng.integers(0, 256, images[lo : lo + 1000].shape, np.uint8)
+    length = 100
+    demos = Demonstrations(  # built directly: from_dataset would concatenate a second copy
+        observations={"image": images},
+        actions=rng.normal(size=(n_frames, ACT_DIM)).astype(np.float32),
+        episode_ends=np.arange(length, n_frames + 1, length),
+    )
+    windows = WindowDataset(demos, HORIZON, N_OBS, N_ACT)
+    agent = make_agent("COT", *IMAGE_NET, pca_components=50)
+    rss_before = peak_rss_bytes()
+    tracemalloc.start()
+    start = time.perf_counter()
+    features = agent.condition_features(windows)
+    total = time.perf_counter() - start
+    _, traced_peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    stats = {
+        "frames": n_frames,
+        "dataset_bytes": images.nbytes,
+        "fit_frames": min(n_frames, agent.image_pca.max_fit_frames),
+        "components": agent.image_pca.n_components,
+        "feature_dim": features.shape[1],
+        "fit_s": agent.image_pca.fit_seconds,
+        "fit_and_encode_s": total,
+        "rss_before_fit_bytes": rss_before,
+        "peak_rss_bytes": peak_rss_bytes(),
+        "traced_peak_bytes": traced_peak,
+    }
+    print(json.dumps(stats))
+
+
+def pca_section(n_frames: int) -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(
+        [sys.executable, __file__, "--pca-child", str(n_frames)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    stats = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"  pca: {stats}", flush=True)
+    return stats
+
+
+# ---------------------------------------------------------------------------- report
+def machine() -> dict[str, Any]:
+    return {
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "description": describe_machine(),
+        "nproc": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "load_average_start": os.getloadavg()[0],
+    }
+
+
+def ratios(results: dict) -> dict[str, Any]:
+    lat = {(r["network"], r["method"], r["nfe"]): r["median_ms"] for r in results["latency"]}
+    train = {(r["network"], r["method"]): r["median_ms"] for r in results["training"]}
+    coupling = {k: v["median_ms"] for k, v in results["coupling_overhead"].items()}
+    cot_builder = results["data"][0]["samples_per_s"]
+    out: dict[str, Any] = {
+        "dp100_over_cot2": {
+            net: lat[(net, "DP", 100)] / lat[(net, "COT", 2)]
+            for net, _, _ in lat
+            if (net, "COT", 2) in lat
+        },
+        "coupling_overhead": {
+            f"num_workers={w}": coupling[f"cot, num_workers={w}"]
+            / coupling[f"independent, num_workers={w}"]
+            - 1
+            for w in (1, 0)
+        },
+        # Both at batch 256: samples/s of the builder over samples/s of the step.
+        "data_over_step": {
+            net: cot_builder * train[(net, "COT")] / 1e3 / 256 for net in LOWDIM_NETS
+        },
+    }
+    speedup = min(out["dp100_over_cot2"][net] for net in LOWDIM_NETS)
+    out["checks"] = {
+        "COT NFE 2 >= 10x faster per chunk than DP NFE 100 (MLP, U-Net cpu and dp)": speedup >= 10,
+        "COT coupling adds < 10% to the cpu U-Net step (num_workers=1)": (
+            out["coupling_overhead"]["num_workers=1"] < 0.10
+        ),
+        "data pipeline >= 10x the training step's samples/s (default dp U-Net)": (
+            out["data_over_step"]["U-Net dp"] >= 10
+        ),
+        "image PCA fit peak RSS < 2 GB": results["pca"]["peak_rss_bytes"] < PCA_LIMIT_BYTES,
+    }
+    return out
+
+
+def markdown(results: dict) -> str:
+    m, r, cfg = results["machine"], results["ratios"], results["config"]
+    shared = m["load_average_start"] > 0.5 or m["load_average_end"] > 0.5
+    lines = [
+        "# Speed: COT Policy vs Diffusion Policy on CPU",
+        "",
+        f"Machine: {m['description']}; {m['date_utc']}. "
+        f"1-min load average {m['load_average_start']:.1f} at the start, "
+        f"{m['load_average_end']:.1f} at the end"
+        + (
+            ": **the machine was shared with other jobs during the run**, so absolute times "
+            "are inflated and noisy; the ratios compare numbers of the same run."
+            if shared
+            else "."
+        ),
+        "",
+        "Synthetic data with push-T's shapes: chunks of 16 x 2-D actions, obs windows of 2 "
+        "frames (a 5-D state, or a 96x96 RGB camera + 2-D agent position); 8 actions "
+        "executed per chunk. Generated by `python benchmarks/speed.py`"
+        + (" **(--smoke: tiny counts, not a result)**" if cfg["smoke"] else "")
+        + f"; wall time {results['wall_s'] / 60:.1f} min. torch runs with "
+        f"{m['torch_threads']} thread(s) (set by `--threads`; with `num_workers=1` the "
+        "DataLoader worker has a core of its own).",
+        "",
+        "## Checks",
+        "",
+        *[f"- [{'x' if ok else ' '}] {name}" for name, ok in r["checks"].items()],
+        "",
+        "## Predict latency per chunk (batch 1, warm, CPU)",
+        "",
+        "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
+        "unnormalisation). Per env step = chunk / 8 executed actions.",
+        "",
+        "| network | method | sampler | NFE | median ms / chunk | p95 ms | per env step ms "
+        "| calls |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in results["latency"]:
+        lines.append(
+            f"| {row['network']} | {row['method']} | {row['solver']} | {row['nfe']} | "
+            f"{row['median_ms']:.2f} | {row['p95_ms']:.2f} | {row['median_ms'] / N_ACT:.3f} | "
+            f"{row['n']} |"
+        )
+    lines += [
+        "",
+        "DP NFE 100 / COT NFE 2 per chunk (median): "
+        + ", ".join(f"{net} **{x:.0f}x**" for net, x in r["dp100_over_cot2"].items())
+        + ". With images the ResNet-18 encoder runs once per chunk whatever the NFE, which "
+        "bounds the ratio.",
+        "",
+        "## Training step (median wall time between consecutive `learn` steps)",
+        "",
+        "Batches built in one DataLoader worker (`num_workers=1`); EMA on. Images: "
+        '`CnnUnetPolicy` with the **"cpu" U-Net preset** (down_dims 64/128/256) and one '
+        "ResNet-18 (GroupNorm) on 84x84 crops; DP's image network (`dp-image`) does not "
+        "train in useful time on this CPU.",
+        "",
+        "| network | method | batch | median ms / step | p95 ms | steps | samples/s |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in results["training"]:
+        lines.append(
+            f"| {row['network']} | {row['method']} | {row['batch']} | {row['median_ms']:.1f} | "
+            f"{row['p95_ms']:.1f} | {row['n']} | {row['batch'] / row['median_ms'] * 1e3:.0f} |"
+        )
+    lines += [
+        "",
+        '## COT coupling overhead on the "cpu" U-Net step (batch 256)',
+        "",
+        f"Runs alternate between couplings ({cfg['coupling_rounds']} rounds), so load drift "
+        "hits both alike.",
+        "",
+        "| coupling | median ms / step | p95 ms | steps |",
+        "|---|---:|---:|---:|",
+    ]
+    for key, stats in results["coupling_overhead"].items():
+        lines.append(f"| {key} | {stats['median_ms']:.1f} | {stats['p95_ms']:.1f} | {stats['n']} |")
+    lines += [
+        "",
+        "COT vs independent: "
+        + ", ".join(f"{k} **{v:+.1%}**" for k, v in r["coupling_overhead"].items())
+        + " (in a worker the assignment overlaps the optimiser step).",
+        "",
+        "## Data pipeline (one process)",
+        "",
+        "| builder | ms / batch | samples/s |",
+        "|---|---:|---:|",
+    ]
+    for row in results["data"]:
+        lines.append(f"| {row['builder']} | {row['batch_ms']:.2f} | {row['samples_per_s']:,.0f} |")
+    lines += [
+        "",
+        "COT builder samples/s over the COT training step's samples/s (batch 256): "
+        + ", ".join(f"{net} **{x:.1f}x**" for net, x in r["data_over_step"].items())
+        + ".",
+        "",
+        "## Image PCA of the COT conditions (synthetic 96x96x3 uint8 frames)",
+        "",
+    ]
+    pca = results["pca"]
+    gib = 1024**3
+    lines += [
+        "| frames | dataset (uint8) | frames in fit | components | fit s | fit + encode all s |"
+        " RSS before | peak RSS | traced peak |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| {pca['frames']:,} | {pca['dataset_bytes'] / gib:.2f} GiB | {pca['fit_frames']:,} | "
+        f"{pca['components']} | {pca['fit_s']:.1f} | {pca['fit_and_encode_s']:.1f} | "
+        f"{pca['rss_before_fit_bytes'] / gib:.2f} GiB | {pca['peak_rss_bytes'] / gib:.2f} GiB | "
+        f"{pca['traced_peak_bytes'] / gib:.2f} GiB |",
+        "",
+        "`CotAgent.condition_features` (randomised-SVD PCA on a frame subsample, then every "
+        "frame encoded in blocks of 1024), in a fresh subprocess with one BLAS thread. Peak "
+        "RSS (`VmHWM`) is the whole process: Python, torch, the uint8 dataset itself; the "
+        "traced peak is what the encoding allocated through numpy (tracemalloc).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("docs/results"))
+    parser.add_argument("--smoke", action="store_true", help="tiny counts: a check, not a result")
+    parser.add_argument("--calls", type=int, default=50, help="predict calls per latency row")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the trainer")
+    parser.add_argument("--pca-child", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.pca_child is not None:
+        pca_child(args.pca_child)
+        return
+    torch.set_num_threads(args.threads)
+    smoke = args.smoke
+    config = {
+        "smoke": smoke,
+        "calls": 5 if smoke else args.calls,
+        "train_warmup": 1 if smoke else 3,
+        "train_measure": 2 if smoke else 10,
+        "slow_train_measure": 1 if smoke else 3,
+        "coupling_rounds": 1 if smoke else 2,
+        "coupling_measure": 2 if smoke else 8,
+        "builds": 3 if smoke else 30,
+        "pca_frames": 2_000 if smoke else PCA_FRAMES,
+    }
+    start = time.perf_counter()
+    results: dict[str, Any] = {"machine": machine(), "config": config}
+    lowdim = lowdim_episodes(n_episodes=20 if smoke else 100, length=200)
+    images = image_episodes(n_episodes=4 if smoke else 8, length=60)
+
+    print("latency", flush=True)
+    # DP NFE 20 / 100 on the big networks take 0.3-6 s per chunk here: fewer calls.
+    calls = {
+        "default": config["calls"],
+        ("U-Net dp", "DP", 20): max(5, config["calls"] * 2 // 5),
+        ("U-Net dp", "DP", 100): max(5, config["calls"] // 5),
+        ("images, U-Net cpu", "DP", 20): max(5, config["calls"] * 2 // 5),
+        ("images, U-Net cpu", "DP", 100): max(5, config["calls"] * 2 // 5),
+    }
+    results["latency"] = [
+        row
+        for name, (policy, kwargs) in LOWDIM_NETS.items()
+        for row in latency_section(name, policy, kwargs, lowdim, calls)
+    ]
+    results["latency"] += latency_section("images, U-Net cpu", *IMAGE_NET, images, calls)
+
+    print("training", flush=True)
+    results["training"] = []
+    for name, (policy, kwargs) in LOWDIM_NETS.items():
+        if name == "U-Net dp":  # seconds per step here: fewer steps, and COT only (DP's
+            # step is the same network's forward and backward)
+            results["training"] += training_section(
+                name, policy, kwargs, lowdim, 256, 1, config["slow_train_measure"], ("COT",)
+            )
+        else:
+            results["training"] += training_section(
+                name, policy, kwargs, lowdim, 256, config["train_warmup"], config["train_measure"]
+            )
+    results["training"] += training_section(
+        "images, U-Net cpu", *IMAGE_NET, images, 64, 1, config["slow_train_measure"], ("COT",)
+    )
+
+    print("coupling overhead", flush=True)
+    results["coupling_overhead"] = coupling_overhead_section(
+        lowdim, config["coupling_rounds"], config["train_warmup"], config["coupling_measure"]
+    )
+    print("data", flush=True)
+    results["data"] = data_section(lowdim, images, config["builds"])
+    print("pca", flush=True)
+    results["pca"] = pca_section(config["pca_frames"])
+
+    results["machine"]["load_average_end"] = os.getloadavg()[0]
+    results["wall_s"] = time.perf_counter() - start
+    results["ratios"] = ratios(results)
+    args.out.mkdir(parents=True, exist_ok=True)
+    name = "speed_smoke" if smoke else "speed"
+    (args.out / f"{name}.json").write_text(json.dumps(results, indent=2) + "\n")
+    (args.out / f"{name}.md").write_text(markdown(results))
+    print(markdown(results))
+
+
+if __name__ == "__main__":
+    main()
