@@ -1,0 +1,260 @@
+"""From a task name to a trained, saved agent: the pipeline behind ``cot-gym train``.
+
+>>> from cot_gym.train import TrainSettings, ensure_dataset, train_agent
+>>> settings = TrainSettings(task="pusht", coupling="cot", steps=5000)
+>>> dataset = ensure_dataset("pusht", episodes=200)           # collects once, then reuses
+>>> agent = train_agent(settings, dataset, "runs/pusht-cot")  # runs/pusht-cot/model.zip
+
+The agents come from ``agents``' public face only (`CotAgent`, `DiffusionAgent`); the
+dataset is collected with the same code as ``cot-gym collect``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the CLI imports this module; torch loads only when an agent is built
+    from agents.common.base_agent import BaseAgent
+    from cot_gym.evaluate import EvalResult
+
+__all__ = [
+    "COUPLINGS",
+    "TrainSettings",
+    "default_dataset_id",
+    "ensure_dataset",
+    "evaluate_agent",
+    "load_agent",
+    "make_agent",
+    "train_agent",
+]
+
+#: ``--coupling`` choices: the three `CotAgent` couplings and Diffusion Policy (``"dp"``).
+COUPLINGS = ("cot", "ot", "independent", "dp")
+#: Sampler used when none is given: COT's official midpoint (NFE 2 = one midpoint step).
+DEFAULT_SOLVER = "midpoint"
+DEFAULT_FLOW_NFE = 2
+#: DDIM steps of the Diffusion Policy baseline when none is given.
+DEFAULT_DP_NFE = 10
+#: Reset seeds of evaluation episodes start here, far from the demo seeds (0, 1, ...).
+EVAL_SEED = 100_000
+_UNET_POLICIES = ("UnetPolicy", "CnnUnetPolicy")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """What defines a training run; saved as ``train.json`` beside the model.
+
+    ``policy=None`` takes the task's default (`TaskSpec.agent_settings`); ``preset`` is the
+    U-Net size preset (ignored by ``MlpPolicy``); ``nfe``/``solver`` ``None`` take
+    :data:`DEFAULT_FLOW_NFE`/:data:`DEFAULT_SOLVER` (flows) or :data:`DEFAULT_DP_NFE` (DP).
+    """
+
+    task: str = "pusht"
+    obs_mode: str | None = None
+    coupling: str = "cot"
+    steps: int = 5000
+    policy: str | None = None
+    preset: str | None = "cpu"
+    policy_kwargs: dict[str, Any] | None = None
+    nfe: int | None = None
+    solver: str | None = None
+    batch_size: int = 256
+    learning_rate: float = 1e-4
+    n_clusters: int = 64
+    seed: int = 0
+    device: str = "auto"
+    num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        if self.coupling not in COUPLINGS:
+            raise ValueError(f"coupling must be one of {list(COUPLINGS)}, got {self.coupling!r}")
+        if self.coupling == "dp" and self.solver is not None:
+            raise ValueError("Diffusion Policy samples with DDIM: solver applies to flows only")
+        for name in ("steps", "batch_size", "n_clusters"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def default_dataset_id(task: str, obs_mode: str | None = None) -> str:
+    """The Minari id ``cot-gym collect`` gives a task's demos: ``cot_gym/<task>-<obs>-v0``."""
+    from cot_gym.tasks import get_task
+
+    spec = get_task(task)
+    return f"cot_gym/{spec.name}-{obs_mode or spec.default_obs_mode}-v0"
+
+
+def ensure_dataset(
+    task: str,
+    obs_mode: str | None = None,
+    dataset_id: str | None = None,
+    episodes: int = 200,
+    root: str | Path | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> Path:
+    """The folder of ``dataset_id`` under ``root``, collected first if it is missing.
+
+    Collection runs the task's expert on seeds ``seed .. seed + episodes - 1`` and keeps the
+    successful episodes (as ``cot-gym collect``). An existing dataset is reused as it is,
+    whatever its size: delete it (or pick another id) to collect anew.
+    """
+    from minari.storage import get_dataset_path
+
+    from cot_gym.collect import collect_dataset
+    from cot_gym.tasks import get_task
+
+    spec = get_task(task)
+    obs_mode = obs_mode or spec.default_obs_mode
+    dataset_id = dataset_id or default_dataset_id(task, obs_mode)
+    folder = (Path(root) if root is not None else get_dataset_path()) / dataset_id
+    if folder.is_dir():
+        return folder
+    spec.make_env(obs_mode).close()  # fail now, with the task's message, on a bad obs mode
+    info_keys = [spec.score_key] if spec.score_key else []
+    result = collect_dataset(
+        spec.env_factory(obs_mode),
+        spec.make_expert,
+        episodes,
+        dataset_id,
+        seeds=range(seed, seed + episodes),
+        is_success=spec.is_success,
+        info_keys=info_keys,
+        root=root,
+        progress=progress,
+        description=f"{spec.description}; obs mode {obs_mode}",
+    )
+    if progress:
+        print(f"{dataset_id}: kept {len(result.kept_seeds)} of {episodes} episodes -> {folder}")
+    return result.path
+
+
+def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
+    """A fresh `CotAgent` (or `DiffusionAgent` for ``coupling="dp"``) for the task."""
+    from agents import CotAgent, DiffusionAgent
+    from cot_gym.tasks import get_task
+
+    task_kwargs = get_task(settings.task).agent_settings(settings.obs_mode)
+    policy = settings.policy or task_kwargs.pop("policy")
+    task_kwargs.pop("policy", None)
+    policy_kwargs = dict(settings.policy_kwargs or {})
+    if policy in _UNET_POLICIES and settings.preset is not None:
+        policy_kwargs.setdefault("preset", settings.preset)
+    common: dict[str, Any] = dict(
+        **task_kwargs,
+        batch_size=settings.batch_size,
+        learning_rate=settings.learning_rate,
+        policy_kwargs=policy_kwargs,
+        device=settings.device,
+        seed=settings.seed,
+        verbose=verbose,
+        num_workers=settings.num_workers,
+    )
+    if settings.coupling == "dp":
+        return DiffusionAgent(policy, nfe=settings.nfe or DEFAULT_DP_NFE, **common)
+    return CotAgent(
+        policy,
+        coupling=settings.coupling,
+        n_clusters=settings.n_clusters,
+        solver=settings.solver or DEFAULT_SOLVER,
+        nfe=settings.nfe or DEFAULT_FLOW_NFE,
+        **common,
+    )
+
+
+def train_agent(
+    settings: TrainSettings,
+    dataset: str | Path | Any,
+    out_dir: str | Path,
+    checkpoint_every: int = 0,
+    progress: bool = True,
+    callbacks: list[Any] | None = None,
+    verbose: int = 0,
+) -> BaseAgent:
+    """Train per ``settings`` on ``dataset`` and save ``out_dir/model.zip`` and ``train.json``.
+
+    :param dataset: a Minari dataset, its folder or its id (what ``agent.learn`` takes).
+    :param checkpoint_every: also save ``out_dir/checkpoints/model_<step>_steps.zip`` every
+        this many steps (SB3's ``CheckpointCallback``); 0 saves none.
+    :param callbacks: more SB3 callbacks for ``learn``.
+    """
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    callbacks = list(callbacks or [])
+    if checkpoint_every > 0:
+        callbacks.append(
+            CheckpointCallback(checkpoint_every, str(out_dir / "checkpoints"), name_prefix="model")
+        )
+    agent = make_agent(settings, verbose=verbose)
+    start = time.perf_counter()
+    agent.learn(_as_dataset(dataset), settings.steps, callback=callbacks, progress_bar=progress)
+    wall_s = time.perf_counter() - start
+    model_path = agent.save(out_dir / "model.zip")  # atomic: temp file renamed into place
+    record = {"settings": asdict(settings), "dataset": str(dataset), "train_wall_s": wall_s,
+              "model": str(model_path)}  # fmt: skip
+    _write_json(out_dir / "train.json", record)
+    return agent
+
+
+def load_agent(path: str | Path, device: str = "cpu", **overrides: Any) -> BaseAgent:
+    """Load a saved `CotAgent` or `DiffusionAgent`, whichever ``path`` holds.
+
+    ``overrides`` (e.g. ``nfe``, ``solver``) replace saved settings that leave the network
+    as it is.
+    """
+    from agents import CotAgent, DiffusionAgent
+
+    errors = []
+    for cls in (CotAgent, DiffusionAgent):
+        try:
+            return cls.load(path, device=device, **overrides)
+        except ValueError as err:  # the archive holds the other agent (or is unreadable)
+            errors.append(str(err))
+    raise ValueError("; ".join(dict.fromkeys(errors)))
+
+
+def evaluate_agent(
+    agent: Any,
+    task: str,
+    obs_mode: str | None = None,
+    episodes: int = 50,
+    n_envs: int = 2,
+    seed: int = EVAL_SEED,
+    gif: str | Path | None = None,
+    n_gif_episodes: int = 3,
+) -> EvalResult:
+    """``cot_gym.evaluate.evaluate`` on seeds ``seed .. seed + episodes - 1``, deterministic.
+
+    The one place the CLI calls the evaluation harness.
+    """
+    from cot_gym.evaluate import evaluate
+
+    return evaluate(
+        agent,
+        task,
+        seeds=range(seed, seed + episodes),
+        n_envs=n_envs,
+        obs_mode=obs_mode,
+        deterministic=True,
+        video_path=gif,
+        n_video_episodes=n_gif_episodes if gif is not None else 0,
+    )
+
+
+def _as_dataset(dataset: str | Path | Any) -> Any:
+    """A dataset folder as a ``MinariDataset`` (ids and dataset objects pass through)."""
+    if isinstance(dataset, (str, Path)) and Path(dataset).is_dir():
+        import minari
+
+        data = Path(dataset) / "data"
+        return minari.MinariDataset(data if data.is_dir() else dataset)
+    return dataset
+
+
+def _write_json(path: Path, record: dict[str, Any]) -> None:
+    path.write_text(json.dumps(record, indent=2) + "\n")

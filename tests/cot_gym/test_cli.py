@@ -1,0 +1,154 @@
+"""`cot-gym` train / eval / bench / quickstart: complete help, a tiny end-to-end run, errors."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from agents import CotAgent
+from cot_gym import cli
+from cot_gym.cli import HelpFormatter, build_parser, main
+from cot_gym.train import load_agent
+
+SUBCOMMAND_NAMES = ["collect", "train", "eval", "bench", "quickstart"]
+
+
+def _subparsers() -> dict[str, argparse.ArgumentParser]:
+    parser = build_parser()
+    (action,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(action.choices)
+
+
+def test_every_subcommand_is_registered():
+    assert list(_subparsers()) == SUBCOMMAND_NAMES
+
+
+@pytest.mark.parametrize("name", SUBCOMMAND_NAMES)
+def test_help_documents_every_option_with_its_default(name, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([name, "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    parser = _subparsers()[name]
+    formatter = HelpFormatter(prog=parser.prog)
+    for action in parser._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        assert action.help, f"{name}: {action.dest} has no help text"
+        help_string = formatter._get_help_string(action)
+        assert "default" in help_string or "(required)" in help_string, (name, action.dest)
+        for flag in action.option_strings:
+            assert flag in text, f"{name} --help does not show {flag}"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A 4-step tiny U-Net COT agent on 2 collected push-T demos, checkpointed every 2 steps."""
+    root = tmp_path_factory.mktemp("cli")
+    argv = ["train", "--task", "pusht", "--coupling", "cot", "--steps", "4", "--episodes", "2",
+            "--preset", "tiny", "--batch-size", "16", "--datasets-dir", str(root / "data"),
+            "--out", str(root / "run"), "--checkpoint-every", "2", "--eval-episodes", "1",
+            "--eval-envs", "1", "--device", "cpu", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    return root
+
+
+def test_train_collects_trains_checkpoints_and_evaluates(trained):
+    run = trained / "run"
+    assert (trained / "data" / "cot_gym" / "pusht-state-v0").is_dir()
+    agent = CotAgent.load(run / "model.zip", device="cpu")
+    assert agent.num_timesteps == 4 and agent.coupling_name == "cot"
+    assert agent.policy_kwargs == {"preset": "tiny"}
+    for step in (2, 4):
+        assert CotAgent.load(run / "checkpoints" / f"model_{step}_steps.zip").num_timesteps == step
+    settings = json.loads((run / "train.json").read_text())["settings"]
+    assert settings["steps"] == 4 and settings["batch_size"] == 16
+    assert json.loads((run / "eval.json").read_text())["n_episodes"] == 1
+
+
+def test_eval_prints_the_table_and_writes_json(trained, capsys):
+    model, out = trained / "run" / "model.zip", trained / "eval_nfe1.json"
+    argv = ["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1",
+            "--nfe", "1", "--solver", "euler", "--json", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "cot euler NFE 1" in text
+    for row in ("success rate", "mean max reward", "mean max coverage", "predict ms/call median"):
+        assert row in text
+    result = json.loads(out.read_text())
+    assert result["task"] == "pusht" and result["n_episodes"] == 1
+    assert [e["seed"] for e in result["episodes"]] == [100_000]
+    # The saved agent keeps its own sampler; the override applied only to this evaluation.
+    assert load_agent(model).nfe == 2
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "collect"])
+def test_unknown_task_is_a_clear_error(command, tmp_path):
+    argv = {
+        "train": ["train", "--task", "no-such-task", "--out", str(tmp_path)],
+        "eval": ["eval", "--task", "no-such-task", "--model", str(tmp_path / "m.zip")],
+        "collect": ["collect", "--task", "no-such-task", "--episodes", "1"],
+    }[command]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    message = str(exit_info.value)
+    assert "unknown task 'no-such-task'" in message and "pusht" in message
+    assert not any(tmp_path.iterdir())
+
+
+def test_eval_of_a_missing_model_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="no agent archive at"):
+        main(["eval", "--model", str(tmp_path / "missing.zip")])
+
+
+def test_train_rejects_a_solver_for_diffusion_policy(tmp_path):
+    with pytest.raises(SystemExit, match="DDIM: solver applies to flows only"):
+        main(["train", "--coupling", "dp", "--solver", "euler", "--out", str(tmp_path)])
+
+
+def test_bench_runs_a_script_by_name_with_its_arguments(tmp_path, monkeypatch):
+    (tmp_path / "benchmarks").mkdir()
+    script = tmp_path / "benchmarks" / "echo.py"
+    script.write_text(
+        "import json, os, sys\n"
+        "json.dump({'argv': sys.argv[1:], 'cwd': os.getcwd()}, open(sys.argv[-1], 'w'))\n"
+    )
+    monkeypatch.setattr(cli, "benchmarks_dir", lambda: tmp_path / "benchmarks")
+    out = tmp_path / "out.json"
+    assert main(["bench", "echo", "--quick", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record == {"argv": ["--quick", str(out)], "cwd": str(tmp_path)}
+    with pytest.raises(SystemExit, match="unknown benchmark 'nope'; available: echo"):
+        main(["bench", "nope"])
+
+
+def test_bench_lists_the_repository_benchmarks():
+    names = cli._benchmark_names()
+    assert {"toy", "coupling_overhead", "speed", "pusht_expert", "experts"} <= set(names)
+
+
+def test_console_script_entry_point():
+    import importlib.metadata
+
+    (entry,) = [e for e in importlib.metadata.entry_points(group="console_scripts")
+                if e.name == "cot-gym"]  # fmt: skip
+    assert entry.value == "cot_gym.cli:main"
+
+
+@pytest.mark.slow
+def test_quickstart_tiny_budget(tmp_path, capsys):
+    argv = ["quickstart", "--out", str(tmp_path), "--episodes", "2", "--steps", "6",
+            "--batch-size", "16", "--eval-episodes", "2", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "COT midpoint NFE 2" in text and "CFM midpoint NFE 2" in text
+    assert "success rate: share of episodes" in text
+    record = json.loads((tmp_path / "quickstart.json").read_text())
+    assert set(record["results"]) == {"COT", "CFM"}
+    for label, coupling in (("COT", "cot"), ("CFM", "independent")):
+        agent = CotAgent.load(tmp_path / label.lower() / "model.zip")
+        assert agent.coupling_name == coupling and agent.num_timesteps == 6
+    assert (tmp_path / "cot_rollouts.gif").stat().st_size > 0
