@@ -15,7 +15,7 @@ from contextlib import contextmanager
 import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.callbacks import EvalCallback as SB3EvalCallback
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import VecEnv
 
 
 class EvalCallback(SB3EvalCallback):
@@ -68,8 +68,6 @@ class EvalCallback(SB3EvalCallback):
             raise ValueError(f"eval_freq must be an integer >= 1, got {eval_freq!r}")
         if not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
             raise ValueError(f"n_eval_episodes must be an integer >= 1, got {n_eval_episodes!r}")
-        if not isinstance(eval_env, VecEnv):
-            eval_env = DummyVecEnv([lambda: eval_env])
         super().__init__(
             eval_env,
             callback_on_new_best=callback_on_new_best,
