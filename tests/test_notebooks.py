@@ -1,0 +1,44 @@
+"""The notebooks run top to bottom, headless, at the CI budget (``COT_GYM_NOTEBOOK_BUDGET=ci``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+pytest.importorskip("matplotlib")
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+
+def test_notebooks_are_found():
+    assert [p.name for p in NOTEBOOKS] == ["quickstart.ipynb"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_is_committed_without_outputs(path):
+    notebook = nbformat.read(path, as_version=4)
+    for cell in notebook.cells:
+        if cell.cell_type == "code":
+            assert cell.outputs == [] and cell.execution_count is None, cell.source[:60]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs_at_ci_budget(path, tmp_path, monkeypatch):
+    monkeypatch.setenv("COT_GYM_NOTEBOOK_BUDGET", "ci")
+    monkeypatch.setenv("COT_GYM_NOTEBOOK_OUT", str(tmp_path / "run"))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    notebook = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(
+        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": tmp_path}}
+    )
+    client.execute()
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    images = [o for o in outputs if o.output_type == "display_data"]
+    assert any("image/png" in o.data for o in images), "no flow-path figure"
+    assert any("image/gif" in o.data for o in images), "no rollout animation"
+    assert (tmp_path / "run" / "cot.zip").is_file() and (tmp_path / "run" / "cfm.zip").is_file()
