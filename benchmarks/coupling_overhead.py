@@ -19,9 +19,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _machine import describe_machine
+from _common import describe_machine, step_times
 from scipy.spatial.distance import cdist
-from stable_baselines3.common.callbacks import BaseCallback
 
 from agents import CotAgent
 from agents.flow.coupling import solve_assignment
@@ -36,21 +35,6 @@ SHAPES = {
 }
 
 
-class StepTimer(BaseCallback):
-    """Records the wall-clock time of every training step."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.stamps: list[float] = []
-
-    def _on_step(self) -> bool:
-        self.stamps.append(time.perf_counter())
-        return True
-
-    def median_step(self, warmup: int) -> float:
-        return float(np.median(np.diff(self.stamps[warmup:])))
-
-
 def synthetic_episodes(obs_dim: int, act_dim: int, n_episodes: int = 50, length: int = 200):
     rng = np.random.default_rng(0)
     return [
@@ -62,7 +46,7 @@ def synthetic_episodes(obs_dim: int, act_dim: int, n_episodes: int = 50, length:
     ]
 
 
-def step_times(steps: int, warmup: int) -> list[dict]:
+def coupling_step_times(steps: int, warmup: int) -> list[dict]:
     rows = []
     for shape_name, shape in SHAPES.items():
         data = synthetic_episodes(shape["obs_dim"], shape["act_dim"])
@@ -80,14 +64,13 @@ def step_times(steps: int, warmup: int) -> list[dict]:
                     device="cpu",
                     num_workers=workers,
                 )
-                timer = StepTimer()
-                agent.learn(data, n_steps=steps, callback=timer, progress_bar=False)
+                times = step_times(agent, data, warmup, steps - warmup)
                 rows.append(
                     {
                         "shape": shape_name,
                         "num_workers": workers,
                         "coupling": coupling,
-                        "step_ms": 1e3 * timer.median_step(warmup),
+                        "step_ms": 1e3 * float(np.median(times)),
                     }
                 )
                 print(rows[-1], flush=True)
@@ -138,7 +121,7 @@ def main() -> None:
     parser.add_argument("--note", default="", help="e.g. whether the machine was shared")
     args = parser.parse_args()
     start = time.perf_counter()
-    steps = step_times(args.steps, args.warmup)
+    steps = coupling_step_times(args.steps, args.warmup)
     solvers = assignment_times(args.repeats)
     wall = time.perf_counter() - start
     lines = [

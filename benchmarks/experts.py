@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _machine import describe_machine
+from _common import describe_machine
 
 from cot_gym.tasks import get_task, list_tasks
 

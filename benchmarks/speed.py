@@ -40,8 +40,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from _machine import describe_machine
-from stable_baselines3.common.callbacks import BaseCallback
+from _common import describe_machine, step_times
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
@@ -121,25 +120,6 @@ def make_agent(method: str, policy: str, policy_kwargs: dict, **kwargs: Any) -> 
 
 
 # ---------------------------------------------------------------------------- measures
-class StepTimer(BaseCallback):
-    """Records the wall-clock time at the end of every training step."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.stamps: list[float] = []
-
-    def _on_step(self) -> bool:
-        self.stamps.append(time.perf_counter())
-        return True
-
-
-def step_times(agent: BaseAgent, dataset: list, warmup: int, measure: int) -> list[float]:
-    """Wall seconds of ``measure`` consecutive `learn` steps after ``warmup`` steps."""
-    timer = StepTimer()
-    agent.learn(dataset, warmup + measure + 1, callback=timer, progress_bar=False)
-    return np.diff(timer.stamps[warmup:]).tolist()
-
-
 def predict_latency(agent: BaseAgent, window: Any, calls: int, warmup: int = 2) -> list[float]:
     """Wall seconds of ``calls`` batch-1 ``predict`` calls on one obs window (after warm-up)."""
     for _ in range(warmup):

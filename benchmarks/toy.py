@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import ot
 import torch
-from _machine import describe_machine
+from _common import describe_machine
 from sklearn.datasets import make_moons
 
 from agents import CotAgent

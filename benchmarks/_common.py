@@ -1,0 +1,47 @@
+"""What the benchmarks share: the machine line every table states, and step timing."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+def describe_machine() -> str:
+    """Cores, CPU model, torch version and threads, Python version."""
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as info:
+            cpu = next(
+                line.split(":", 1)[1].strip() for line in info if line.startswith("model name")
+            )
+    except OSError:
+        pass
+    threads = torch.get_num_threads()
+    return (
+        f"{os.cpu_count()} cores ({cpu}), torch {torch.__version__} with {threads} "
+        f"thread{'s' if threads != 1 else ''}, Python {platform.python_version()}"
+    )
+
+
+class StepTimer(BaseCallback):
+    """Records the wall-clock time at the end of every training step."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stamps: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.stamps.append(time.perf_counter())
+        return True
+
+
+def step_times(agent, dataset, warmup: int, measure: int) -> list[float]:
+    """Wall seconds of ``measure`` consecutive `learn` steps after ``warmup`` steps."""
+    timer = StepTimer()
+    agent.learn(dataset, warmup + measure + 1, callback=timer, progress_bar=False)
+    return np.diff(timer.stamps[warmup:]).tolist()
