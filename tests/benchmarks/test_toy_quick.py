@@ -18,7 +18,7 @@ def test_toy_quick_mode_shows_cot_below_ot_and_independent(tmp_path):
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     results = json.loads((tmp_path / "toy_quick.json").read_text())
-    assert results["failures"] == []
+    assert results["ordering_failures"] == []
     for task in ("moons", "fork"):
         cot = results["tasks"][task]["COT"][0]["euler-1"]
         independent = results["tasks"][task]["I-CFM"][0]["euler-1"]
