@@ -487,6 +487,12 @@ def _add_quickstart(subparsers: argparse._SubParsersAction) -> None:
         default=d.preset,
         help="U-Net size preset (with --policy UnetPolicy)",
     )
+    parser.add_argument(
+        "--policy-kwargs",
+        type=_json_object,
+        default=None,
+        help="network keyword arguments as JSON (default: the network's own)",
+    )
     parser.add_argument("--batch-size", type=_positive, default=d.batch_size, help="minibatch")
     parser.add_argument("--lr", type=float, default=d.learning_rate, help="peak learning rate")
     parser.add_argument(
@@ -504,6 +510,9 @@ def _add_quickstart(subparsers: argparse._SubParsersAction) -> None:
         "--jobs", type=_positive, default=d.jobs, help="methods trained at the same time"
     )
     parser.add_argument("--device", default=d.device, help="torch device")
+    parser.add_argument(
+        "--no-nfe1", action="store_true", help="skip the extra columns of both at Euler NFE 1"
+    )
     parser.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=_quickstart)
@@ -519,6 +528,7 @@ def _quickstart(args: argparse.Namespace) -> int:
             steps=args.steps,
             policy=args.policy,
             preset=args.preset,
+            policy_kwargs=args.policy_kwargs,
             batch_size=args.batch_size,
             learning_rate=args.lr,
             eval_episodes=args.eval_episodes,
@@ -527,6 +537,7 @@ def _quickstart(args: argparse.Namespace) -> int:
             seed=args.seed,
             jobs=args.jobs,
             device=args.device,
+            nfe1_columns=not args.no_nfe1,
             gif=not args.no_gif,
             progress=not args.no_progress,
         )

@@ -21,9 +21,19 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from cot_gym.train import EVAL_SEED, TrainSettings, ensure_dataset, evaluate_agent, train_agent
+from cot_gym.train import (
+    EVAL_SEED,
+    TrainSettings,
+    ensure_dataset,
+    evaluate_agent,
+    load_agent,
+    train_agent,
+)
+
+if TYPE_CHECKING:
+    from cot_gym.evaluate import EvalResult
 
 __all__ = ["METHODS", "QuickstartConfig", "run_quickstart"]
 
@@ -41,9 +51,10 @@ class QuickstartConfig:
 
     out: Path = Path("quickstart")
     episodes: int = 200
-    steps: int = 6000
+    steps: int = 20000
     policy: str = "MlpPolicy"
     preset: str | None = "cpu"
+    policy_kwargs: dict[str, Any] | None = None
     batch_size: int = 256
     learning_rate: float = 1e-3
     eval_episodes: int = 50
@@ -52,6 +63,7 @@ class QuickstartConfig:
     seed: int = 0
     jobs: int = 2
     device: str = "cpu"
+    nfe1_columns: bool = True
     gif: bool = True
     progress: bool = True
 
@@ -73,6 +85,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         steps=config.steps,
         policy=config.policy,
         preset=config.preset,
+        policy_kwargs=config.policy_kwargs,
         nfe=config.nfe,
         solver=config.solver,
         batch_size=config.batch_size,
@@ -85,20 +98,24 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     model_paths = _train_all(runs, dataset, out, config.jobs, config.progress)
     train_s = time.perf_counter() - train_start
 
-    from cot_gym.train import load_agent
-
-    results = {}
+    # Headline sampler first, then (unless off) both methods at one Euler step, NFE 1.
+    samplers = [(config.solver, config.nfe)]
+    if config.nfe1_columns and (config.solver, config.nfe) != ("euler", 1):
+        samplers.append(("euler", 1))
+    results: dict[str, EvalResult] = {}
     eval_start = time.perf_counter()
-    for label, path in model_paths.items():
-        gif = out / f"{label.lower()}_rollouts.gif" if config.gif and label == "COT" else None
-        results[label] = evaluate_agent(
-            load_agent(path, device=config.device), "pusht", "state", config.eval_episodes,
-            n_envs=2, seed=EVAL_SEED, gif=gif,
-        )  # fmt: skip
+    for solver, nfe in samplers:
+        for method, path in model_paths.items():
+            agent = load_agent(path, device=config.device, solver=solver, nfe=nfe)
+            headline = (solver, nfe) == samplers[0]
+            gif = out / "cot_rollouts.gif" if config.gif and headline and method == "COT" else None
+            results[f"{method} {solver} NFE {nfe}"] = evaluate_agent(
+                agent, "pusht", "state", config.eval_episodes, n_envs=2, seed=EVAL_SEED,
+                gif=gif, n_gif_episodes=1,
+            )  # fmt: skip
     eval_s = time.perf_counter() - eval_start
 
-    labels = [f"{label} {config.solver} NFE {config.nfe}" for label in results]
-    table = results_table(list(results.values()), labels)
+    table = results_table(list(results.values()), list(results))
     wall_s = time.perf_counter() - start
     print(
         f"\npush-T (state), {config.episodes} expert demos, {config.policy}, "
@@ -108,13 +125,13 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     print(table)
     print(
         "\nmean max coverage: mean over episodes of each episode's best coverage of the goal "
-        "(Diffusion Policy's push-T score; mean max reward is the same clipped at 0.95).\n"
+        "(Diffusion Policy's push-T score; the reward is coverage / 0.95 clipped to 1).\n"
         "success rate: share of episodes that reach coverage > 0.95."
     )
     print(
         f"\nwall time {wall_s:.0f} s (collect {collect_s:.0f} s, train {train_s:.0f} s, "
         f"evaluate {eval_s:.0f} s); agents: {', '.join(str(p) for p in model_paths.values())}"
-        + (f"; GIF: {results['COT'].video_path}" if results["COT"].video_path else "")
+        + (f"; GIF: {out / 'cot_rollouts.gif'}" if config.gif else "")
     )
     record = {
         "config": {**asdict(config), "out": str(config.out)},

@@ -147,7 +147,9 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
     assert "COT midpoint NFE 2" in text and "CFM midpoint NFE 2" in text
     assert "success rate: share of episodes" in text
     record = json.loads((tmp_path / "quickstart.json").read_text())
-    assert set(record["results"]) == {"COT", "CFM"}
+    assert list(record["results"]) == [
+        "COT midpoint NFE 2", "CFM midpoint NFE 2", "COT euler NFE 1", "CFM euler NFE 1"
+    ]  # fmt: skip
     for label, coupling in (("COT", "cot"), ("CFM", "independent")):
         agent = CotAgent.load(tmp_path / label.lower() / "model.zip")
         assert agent.coupling_name == coupling and agent.num_timesteps == 6
