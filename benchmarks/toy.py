@@ -210,7 +210,7 @@ def to_markdown(results: dict) -> str:
         "# Toy benchmark: paper Table 5 (W2^2, lower is better)",
         "",
         f"Machine: {describe_machine()}. Date: {time.strftime('%Y-%m-%d')}. "
-        f"Wall time: {results['wall_seconds'] / 60:.1f} min.",
+        f"Wall time: {results['wall_seconds'] / 60:.1f} min. {cfg.get('note') or ''}".rstrip(),
         f"Budget per method and seed: {cfg['steps']} AdamW steps, batch 256, lr 1e-3, "
         f"MlpPolicy (width 256, 3 residual blocks), EMA; {cfg['n_train']} training rows; "
         f"{cfg['seeds']} seed(s), mean ± std; W2^2 on {cfg['n_eval']} vs {cfg['n_eval']} samples "
@@ -285,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         "--threads", type=int, default=1, help="torch threads (a small MLP gains nothing from more)"
     )
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
+    parser.add_argument("--note", default="", help="a remark for the table, e.g. a shared machine")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     args.seeds = args.seeds or (1 if args.quick else 3)
