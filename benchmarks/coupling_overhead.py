@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from _common import describe_machine, step_times
 from scipy.spatial.distance import cdist
 
@@ -119,7 +120,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     parser.add_argument("--note", default="", help="e.g. whether the machine was shared")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     start = time.perf_counter()
     steps = coupling_step_times(args.steps, args.warmup)
     solvers = assignment_times(args.repeats)
