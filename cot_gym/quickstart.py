@@ -43,7 +43,7 @@ METHODS = {"COT": "cot", "CFM": "independent"}
 
 @dataclass(frozen=True)
 class QuickstartConfig:
-    """The quickstart's budget; the defaults are the README's run (about 10 min on 2 cores).
+    """The quickstart's budget; the defaults are the README's run (about 12 min on 2 cores).
 
     ``policy="MlpPolicy"`` because a CPU core trains it ~20x more steps per minute than the
     U-Net ``cpu`` preset, which is what decides the score in a few minutes of training.
@@ -51,7 +51,7 @@ class QuickstartConfig:
 
     out: Path = Path("quickstart")
     episodes: int = 200
-    steps: int = 20000
+    steps: int = 36000
     policy: str = "MlpPolicy"
     preset: str | None = "cpu"
     policy_kwargs: dict[str, Any] | None = None
