@@ -398,7 +398,7 @@ def _eval(args: argparse.Namespace) -> int:
         spec = get_task(args.task)
         spec.make_env(args.obs).close()
         agent = load_agent(args.model, device=args.device, **overrides)
-    except (KeyError, ValueError, FileNotFoundError, TypeError) as err:
+    except (KeyError, ValueError, FileNotFoundError) as err:
         raise SystemExit(f"cot-gym eval: error: {err}") from None
     result = evaluate_agent(
         agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif

@@ -205,17 +205,25 @@ def load_agent(path: str | Path, device: str = "cpu", **overrides: Any) -> BaseA
     """Load a saved `CotAgent` or `DiffusionAgent`, whichever ``path`` holds.
 
     ``overrides`` (e.g. ``nfe``, ``solver``) replace saved settings that leave the network
-    as it is.
+    as it is; ``solver`` is refused for a `DiffusionAgent` (it samples with DDIM).
     """
     from agents import CotAgent, DiffusionAgent
 
-    errors = []
-    for cls in (CotAgent, DiffusionAgent):
-        try:
-            return cls.load(path, device=device, **overrides)
-        except ValueError as err:  # the archive holds the other agent (or is unreadable)
-            errors.append(str(err))
-    raise ValueError("; ".join(dict.fromkeys(errors)))
+    try:
+        return CotAgent.load(path, device=device, **overrides)
+    except ValueError as err:  # a DiffusionAgent archive, or a bad archive / override
+        cot_error = str(err)
+    dp_overrides = {k: v for k, v in overrides.items() if k != "solver"}
+    try:
+        agent = DiffusionAgent.load(path, device=device, **dp_overrides)
+    except ValueError as err:
+        raise ValueError(f"{cot_error}; {err}") from None
+    if "solver" in overrides:
+        raise ValueError(
+            f"{str(path)!r} holds a DiffusionAgent, which samples with DDIM: "
+            "solver applies to flow agents only"
+        )
+    return agent
 
 
 def evaluate_agent(

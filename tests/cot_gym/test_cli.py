@@ -85,6 +85,21 @@ def test_eval_prints_the_table_and_writes_json(trained, capsys):
     assert load_agent(model).nfe == 2
 
 
+def test_train_and_eval_diffusion_policy(trained, capsys):
+    run = trained / "dp"
+    argv = ["train", "--coupling", "dp", "--steps", "2", "--preset", "tiny", "--batch-size", "16",
+            "--datasets-dir", str(trained / "data"), "--out", str(run), "--checkpoint-every", "0",
+            "--eval-episodes", "0", "--device", "cpu", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0  # reuses the collected dataset
+    assert not (run / "checkpoints").exists() and not (run / "eval.json").exists()
+    model = run / "model.zip"
+    assert main(["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1"]) == 0
+    assert "dp DDIM NFE 10" in capsys.readouterr().out
+    assert (run / "model.eval.json").is_file()
+    with pytest.raises(SystemExit, match="DDIM: solver applies to flow agents only"):
+        main(["eval", "--model", str(model), "--solver", "euler"])
+
+
 @pytest.mark.parametrize("command", ["train", "eval", "collect"])
 def test_unknown_task_is_a_clear_error(command, tmp_path):
     argv = {
