@@ -205,6 +205,12 @@ def _add_eval_options(parser: argparse.ArgumentParser, episodes_flag: str) -> No
         default=2,
         help="environments stepped in parallel subprocesses during evaluation",
     )
+    parser.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="reuse one fixed initial noise for every chunk (default: fresh seeded noise per "
+        "chunk, as Diffusion Policy evaluates)",
+    )
 
 
 def _add_train(subparsers: argparse._SubParsersAction) -> None:
@@ -334,7 +340,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.eval_episodes > 0:
         result = evaluate_agent(
             agent, spec.name, args.obs, args.eval_episodes, args.eval_envs, args.eval_seed,
-            gif=args.gif,
+            gif=args.gif, deterministic=args.deterministic,
         )  # fmt: skip
         _print_eval(result, _label(agent), out / "eval.json")
     return 0
@@ -367,7 +373,7 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
         help="evaluate a saved agent on seeded episodes: success, score, TV, latency",
         description=(
             "Load an agent saved by `cot-gym train` (or agent.save) and run it for "
-            "--episodes seeded episodes (seeds --eval-seed ..), deterministic initial noise, "
+            "--episodes seeded episodes (seeds --eval-seed ..), seeded initial noise, "
             "in --eval-envs parallel environments. Prints a table (success rate, mean max "
             "reward, mean max coverage for push-T, episode length, trajectory variance, "
             "predict latency) and writes it as JSON."
@@ -401,8 +407,9 @@ def _eval(args: argparse.Namespace) -> int:
     except (KeyError, ValueError, FileNotFoundError) as err:
         raise SystemExit(f"cot-gym eval: error: {err}") from None
     result = evaluate_agent(
-        agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif
-    )
+        agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif,
+        deterministic=args.deterministic,
+    )  # fmt: skip
     model = Path(args.model)
     _print_eval(result, _label(agent), Path(args.json or model.with_suffix(".eval.json")))
     return 0

@@ -235,10 +235,15 @@ def evaluate_agent(
     seed: int = EVAL_SEED,
     gif: str | Path | None = None,
     n_gif_episodes: int = 3,
+    deterministic: bool = False,
 ) -> EvalResult:
-    """``cot_gym.evaluate.evaluate`` on seeds ``seed .. seed + episodes - 1``, deterministic.
+    """``cot_gym.evaluate.evaluate`` on seeds ``seed .. seed + episodes - 1``.
 
-    The one place the CLI calls the evaluation harness.
+    The one place the CLI calls the evaluation harness. The initial noise is drawn afresh for
+    every chunk (seeded by the agent, so a run repeats), as Diffusion Policy evaluates:
+    ``deterministic=True`` reuses one fixed noise for every chunk, which biases a flow
+    policy towards one fixed quantile of its chunk distribution (on push-T it cost COT a
+    third of its coverage).
     """
     from cot_gym.evaluate import evaluate
 
@@ -248,7 +253,7 @@ def evaluate_agent(
         seeds=range(seed, seed + episodes),
         n_envs=n_envs,
         obs_mode=obs_mode,
-        deterministic=True,
+        deterministic=deterministic,
         video_path=gif,
         n_video_episodes=n_gif_episodes if gif is not None else 0,
     )
