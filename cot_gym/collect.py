@@ -122,7 +122,8 @@ def collect_dataset(
         raise ValueError(f"need one seed per episode: {n_episodes} episodes, {len(seeds)} seeds")
     if len(set(seeds)) != len(seeds):
         raise ValueError("seeds must be distinct (a repeated seed repeats its episode)")
-    root = Path(root) if root is not None else get_dataset_path()
+    # Absolute: Minari joins a relative datasets path onto itself when sizing the files.
+    root = (Path(root) if root is not None else Path(get_dataset_path())).resolve()
     final = root / dataset_id
     if final.exists() and not overwrite:
         raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}")

@@ -196,3 +196,15 @@ def test_cli_reports_bad_obs_mode(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match=r"observation modes .* got 'rgb'"):
         main(["collect", "--task", "pusht", "--episodes", "1", "--obs", "rgb",
               "--out", str(tmp_path)])  # fmt: skip
+
+
+def test_a_relative_datasets_folder_works(tmp_path, monkeypatch):
+    """`cot-gym quickstart` passes `quickstart/datasets`: Minari must get an absolute path."""
+    monkeypatch.chdir(tmp_path)
+    result = collect_dataset(
+        lambda: gym.make("cot_gym/PushT-v0"), PushTExpert, 1, "cot_gym/rel-test-v0",
+        seeds=[0], root="relative/datasets", progress=False,
+    )  # fmt: skip
+    assert result.path.is_absolute()
+    assert (tmp_path / "relative" / "datasets" / "cot_gym" / "rel-test-v0").is_dir()
+    assert result.dataset.total_episodes == 1
