@@ -73,6 +73,10 @@ def save_archive(path: str | os.PathLike, metadata: dict[str, Any], states: dict
                 buffer = io.BytesIO()
                 torch.save(state, buffer)
                 archive.writestr(f"{name}.pth", buffer.getvalue())
+        # mkstemp creates the file 0600; give it the permissions a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -135,3 +135,21 @@ def test_unknown_format_version_is_refused_clearly(tmp_path: Path) -> None:
 def test_save_before_training_is_refused(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="nothing to save"):
         make_agent(CotAgent).save(tmp_path / "a.zip")
+
+
+def test_save_is_atomic_and_keeps_normal_permissions(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    from agents.common.save_util import save_archive
+
+    path = save_archive(tmp_path / "a.zip", {"k": 1}, {"w": torch.zeros(2)})
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+    # A save that fails half way leaves the earlier archive untouched and no temp file.
+    before = path.read_bytes()
+    with pytest.raises(TypeError):
+        save_archive(path, {"k": object()}, {})
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["a.zip"]
