@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import zipfile
 from pathlib import Path
 
@@ -13,6 +15,7 @@ from agent_test_utils import IMAGE_SIZE, make_agent, random_episodes
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
+from agents.common.save_util import save_archive
 
 AGENTS = [CotAgent, DiffusionAgent]
 POLICIES = ["MlpPolicy", "UnetPolicy", "CnnUnetPolicy"]
@@ -138,11 +141,6 @@ def test_save_before_training_is_refused(tmp_path: Path) -> None:
 
 
 def test_save_is_atomic_and_keeps_normal_permissions(tmp_path: Path) -> None:
-    import os
-    import stat
-
-    from agents.common.save_util import save_archive
-
     path = save_archive(tmp_path / "a.zip", {"k": 1}, {"w": torch.zeros(2)})
     umask = os.umask(0)
     os.umask(umask)
