@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
-from stable_baselines3.common.vec_env import VecEnv
 
 from agents.common.base_agent import BaseAgent
 from agents.common.normalize import normalize_image
+from agents.config import CotConfig, check_solver
 from agents.data import WindowDataset
 from agents.flow.batches import FlowBatchBuilder
 from agents.flow.conditions import ConditionDiscretizer, ImagePCA
-from agents.flow.coupling import AssignmentBackend, make_coupling
-from agents.flow.sampling import check_solver, integrate
+from agents.flow.coupling import make_coupling
+from agents.flow.sampling import integrate
 from agents.policies import ChunkPolicy
 
 #: Images are PCA-encoded this many frames at a time (bounded memory).
@@ -34,120 +33,77 @@ class CotAgent(BaseAgent):
     using exactly ``nfe`` network evaluations; both are plain attributes read at every
     `predict`, so one trained agent can be swept over samplers.
 
+    The settings are the fields of `agents.config.CotConfig` (where they are documented and
+    their defaults set), given as ``config=`` or as keyword arguments, e.g.
+    ``CotAgent("MlpPolicy", coupling="cot", n_clusters=64, nfe=1, solver="euler")``.
+
     Args:
-        policy: ``"MlpPolicy"``, ``"UnetPolicy"`` (ConditionalUnet1D) or ``"CnnUnetPolicy"``
-            (ResNet-18 per camera + U-Net).
-        env: optional env giving the spaces (an `ActionChunk` env makes `predict` chunked).
-        observation_space, action_space: spaces, if not from ``env``; else from the dataset.
-        coupling: ``"cot"``, ``"ot"`` or ``"independent"``.
-        n_clusters: K of the K-means condition discretiser (``None``: raw conditions);
-            K=1 makes COT equal OT, K = #samples makes it independent.
-        gamma: condition weight, ``"adaptive"`` (per batch, as the official code), a number,
-            or ``float("inf")`` (pair equal conditions only).
-        solver: ``"euler"``, ``"midpoint"``, ``"rk4"`` or ``"dopri5"`` (adaptive reference).
-        nfe: network evaluations per chunk (a multiple of the solver's evaluations per step).
-        horizon, n_obs_steps, n_action_steps: chunk length, obs window, actions executed.
-        batch_size, learning_rate: AdamW on batches of windows (cosine schedule, warm-up).
-        ema: predict with an exponential moving average of the weights.
-        policy_kwargs: network sizes (see `agents.policies.build_policy`).
+        policy: ``"MlpPolicy"``, ``"UnetPolicy"`` or ``"CnnUnetPolicy"``.
+        env: Optional env giving the spaces (an `ActionChunk` env makes `predict` chunked).
+        observation_space: The observation space, if not from ``env`` (else from the data).
+        action_space: The action space, likewise.
+        config: A `CotConfig` (default: its defaults).
         device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``...
-        seed: seeds weights, batches and predict noise (a seeded CPU run is reproducible).
-        verbose: 0 silent, 1 info.
-        pca_components: PCA features per image frame for the COT conditions.
-        assignment: assignment solver, ``"scipy"`` (default) or ``"pot"``.
-        num_workers: DataLoader workers building batches (and solving couplings) in parallel
-            with training; 0 builds them in the training process.
-        lr_warmup_steps, weight_decay, max_grad_norm, tensorboard_log: training details.
+        **settings: `CotConfig` fields, replacing those of ``config``.
     """
 
+    config_class = CotConfig
+    config: CotConfig
     time_scale = 100.0
 
-    def __init__(
-        self,
-        policy: str = "UnetPolicy",
-        env: gym.Env | VecEnv | None = None,
-        observation_space: gym.Space | None = None,
-        action_space: gym.spaces.Box | None = None,
-        coupling: Literal["cot", "ot", "independent"] = "cot",
-        n_clusters: int | None = 64,
-        gamma: float | Literal["adaptive"] = "adaptive",
-        solver: str = "midpoint",
-        nfe: int | None = 2,
-        horizon: int = 16,
-        n_obs_steps: int = 2,
-        n_action_steps: int = 8,
-        batch_size: int = 256,
-        learning_rate: float = 1e-4,
-        ema: bool = True,
-        policy_kwargs: dict[str, Any] | None = None,
-        device: str | torch.device = "auto",
-        seed: int | None = None,
-        verbose: int = 1,
-        pca_components: int = 50,
-        assignment: AssignmentBackend = "scipy",
-        **training_kwargs: Any,
-    ) -> None:
-        self.coupling = make_coupling(coupling, gamma, assignment)
-        check_solver(solver, nfe)
-        self.coupling_name, self.gamma, self.assignment = coupling, gamma, assignment
-        self.n_clusters, self.pca_components = n_clusters, pca_components
-        self.solver, self.nfe = solver, nfe
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        config = self.config
+        self.coupling = make_coupling(config.coupling, config.gamma, config.assignment)
         self.last_nfe: int | None = None
-        self.discretizer = ConditionDiscretizer(n_clusters)
-        self.image_pca: ImagePCA | None = None
-        # Conditions of the windows of the first learn() call, consumed by its batch builder.
-        self._fitted_conditions: np.ndarray | None = None
-        super().__init__(
-            policy,
-            env,
-            observation_space,
-            action_space,
-            horizon=horizon,
-            n_obs_steps=n_obs_steps,
-            n_action_steps=n_action_steps,
-            batch_size=batch_size,
-            learning_rate=learning_rate,
-            ema=ema,
-            policy_kwargs=policy_kwargs,
-            device=device,
-            seed=seed,
-            verbose=verbose,
-            **training_kwargs,
-        )
+        self.discretizer = ConditionDiscretizer(config.n_clusters)
         self.discretizer.seed = self.seed
+        self.image_pca: ImagePCA | None = None
 
-    def _extra_config(self) -> dict[str, Any]:
-        return {
-            "coupling": self.coupling_name,
-            "n_clusters": self.n_clusters,
-            "gamma": self.gamma,
-            "solver": self.solver,
-            "nfe": self.nfe,
-            "pca_components": self.pca_components,
-            "assignment": self.assignment,
-        }
+    # The sampler is read at every predict: plain attributes that write through the config.
+    @property
+    def solver(self) -> str:
+        return self.config.solver
+
+    @solver.setter
+    def solver(self, value: str) -> None:
+        self.config.solver = value
+
+    @property
+    def nfe(self) -> int | None:
+        return self.config.nfe
+
+    @nfe.setter
+    def nfe(self, value: int | None) -> None:
+        self.config.nfe = value
+
+    @property
+    def coupling_name(self) -> str:
+        return self.config.coupling
 
     # ------------------------------------------------------------------ training
-    def _prepare_training(self, windows: WindowDataset) -> None:
-        if self.coupling_name == "cot":
-            conditions = self.discretizer.fit_predict(self.condition_features(windows))
-            self._fitted_conditions = conditions
-            if self.verbose >= 1 and self.discretizer.fit_seconds is not None:
-                print(
-                    f"COT conditions: {len(np.unique(conditions, axis=0))} clusters of "
-                    f"{conditions.shape[1]}-D features, fitted in "
-                    f"{self.discretizer.fit_seconds:.2f} s"
-                )
+    def _prepare_training(self, windows: WindowDataset) -> np.ndarray | None:
+        """Fit the condition discretiser (COT only); returns the windows' conditions."""
+        if self.coupling_name != "cot":
+            return None
+        conditions = self.discretizer.fit_predict(self.condition_features(windows))
+        if self.config.verbose >= 1 and self.discretizer.fit_seconds is not None:
+            print(
+                f"COT conditions: {len(np.unique(conditions, axis=0))} clusters of "
+                f"{conditions.shape[1]}-D features, fitted in "
+                f"{self.discretizer.fit_seconds:.2f} s"
+            )
+        return conditions
 
     def condition_features(self, windows: WindowDataset) -> np.ndarray:
         """``E(o)`` of every window: image PCA features per frame, then low-dim obs."""
         parts = []
         if windows.image_keys:
             if self.image_pca is None:
-                self.image_pca = ImagePCA(self.pca_components, seed=self.seed).fit(
+                self.image_pca = ImagePCA(self.config.pca_components, seed=self.seed).fit(
                     len(windows.demos.actions), lambda rows: _image_frames(windows, rows)
                 )
-                if self.verbose >= 1:
+                if self.config.verbose >= 1:
                     print(f"image PCA fitted in {self.image_pca.fit_seconds:.2f} s")
             n_frames = len(windows.demos.actions)
             frame_features = np.concatenate(
@@ -161,15 +117,14 @@ class CotAgent(BaseAgent):
         parts.append(windows.lowdim_condition_features())
         return np.concatenate(parts, axis=1)
 
-    def _batch_builder(self, windows: WindowDataset) -> FlowBatchBuilder:
+    def _batch_builder(
+        self, windows: WindowDataset, fitted: np.ndarray | None = None
+    ) -> FlowBatchBuilder:
         conditions = None
         if self.coupling_name == "cot":
             # Later learn() calls assign their windows to the clusters fitted on the first.
-            conditions = self._fitted_conditions
-            if conditions is None:
-                conditions = self._conditions_for(windows)
-            self._fitted_conditions = None
-        return FlowBatchBuilder(windows, self.coupling, conditions, self.batch_size)
+            conditions = fitted if fitted is not None else self._conditions_for(windows)
+        return FlowBatchBuilder(windows, self.coupling, conditions, self.config.batch_size)
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:
         features = self.condition_features(windows)
@@ -211,7 +166,7 @@ class CotAgent(BaseAgent):
         if "centroids" in state:
             self.discretizer.centroids_ = state["centroids"].cpu().numpy()
         if "image_pca" in state:
-            self.image_pca = ImagePCA(self.pca_components, seed=self.seed)
+            self.image_pca = ImagePCA(self.config.pca_components, seed=self.seed)
             self.image_pca.load_state_dict(
                 {k: v.cpu().numpy() for k, v in state["image_pca"].items()}
             )

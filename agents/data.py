@@ -6,8 +6,8 @@ into them, so a batch gathers only what it uses and images stay ``uint8`` until 
 
 Windows follow Diffusion Policy's sequence sampler: a sample anchored at step ``t`` of an
 episode of length ``L`` covers steps ``t - n_obs_steps + 1 .. t - n_obs_steps + horizon``;
-indices before the episode repeat its first step and after it its last step. Row
-``n_obs_steps - 1`` of the chunk is the action taken at ``t``. Anchors run from 0 to
+indices before the episode repeat its first step and after it its last step (row
+`agents.chunking.current_row` of the chunk is the action taken at ``t``). Anchors run from 0 to
 ``L - horizon + n_action_steps + n_obs_steps - 2`` (so every sample executes at least
 one real action), clipped to ``L - 1``.
 """
@@ -22,28 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from agents.chunking import current_row
 from agents.common.normalize import MinMaxNormalizer, normalize_image
-
-#: The key a plain (non-dict) observation is stored under.
-DEFAULT_OBS_KEY = "obs"
+from agents.common.observations import flatten_obs, is_image
 
 #: What `learn` accepts: a MinariDataset, a Minari id or folder, or a list of episode dicts.
 DatasetLike = Any
-
-
-def is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
-    """An observation is an image when it is uint8 and shaped (H, W, C) with C in {1, 3, 4}."""
-    return np.dtype(dtype) == np.uint8 and len(shape) == 3 and shape[-1] in (1, 3, 4)
-
-
-def flatten_obs(obs: Any, prefix: str = "") -> dict[str, np.ndarray]:
-    """Nested dicts of per-step arrays -> one flat dict, keys joined with '/'."""
-    if isinstance(obs, Mapping):
-        flat: dict[str, np.ndarray] = {}
-        for key, value in obs.items():
-            flat.update(flatten_obs(value, f"{prefix}{key}/"))
-        return flat
-    return {prefix.rstrip("/") or DEFAULT_OBS_KEY: np.asarray(obs)}
 
 
 def _episodes_from_minari(dataset: Any) -> list[dict[str, Any]]:
@@ -181,7 +165,7 @@ def sequence_indices(
     """Row indices ``(n_samples, horizon)`` of every training window, padded at the edges."""
     starts = np.concatenate([[0], episode_ends[:-1]])
     rows = []
-    offsets = np.arange(horizon) - (n_obs_steps - 1)
+    offsets = np.arange(horizon) - current_row(n_obs_steps)
     for start, end in zip(starts, episode_ends, strict=True):
         length = end - start
         last_anchor = min(length - 1, length - horizon + n_action_steps + n_obs_steps - 2)

@@ -3,16 +3,16 @@ data pipeline, networks and SB3-style API as `CotAgent`."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
-from stable_baselines3.common.vec_env import VecEnv
 
 from agents.common.base_agent import BaseAgent
+from agents.config import DiffusionConfig, check_ddim_nfe
 from agents.data import WindowDataset
 from agents.diffusion_scheduler import DiffusionScheduler
 from agents.policies import ChunkPolicy
@@ -53,84 +53,46 @@ class DiffusionAgent(BaseAgent):
     Sampling is deterministic DDIM (eta = 0) with exactly ``nfe`` network evaluations; ``nfe``
     is a plain attribute read at every `predict`, so one trained agent can be swept over it.
 
+    The settings are the fields of `agents.config.DiffusionConfig` (documented there), given
+    as ``config=`` or as keyword arguments.
+
     Args:
-        policy: ``"MlpPolicy"``, ``"UnetPolicy"`` (ConditionalUnet1D) or ``"CnnUnetPolicy"``
-            (ResNet-18 per camera + U-Net).
-        env: optional env giving the spaces (an `ActionChunk` env makes `predict` chunked).
-        observation_space, action_space: spaces, if not from ``env``; else from the dataset.
-        horizon, n_obs_steps, n_action_steps: chunk length, obs window, actions executed.
-        batch_size, learning_rate: AdamW on batches of windows (cosine schedule, warm-up).
-        ema: predict with an exponential moving average of the weights.
-        policy_kwargs: network sizes (see `agents.policies.build_policy`).
+        policy: ``"MlpPolicy"``, ``"UnetPolicy"`` or ``"CnnUnetPolicy"``.
+        env: Optional env giving the spaces (an `ActionChunk` env makes `predict` chunked).
+        observation_space: The observation space, if not from ``env`` (else from the data).
+        action_space: The action space, likewise.
+        config: A `DiffusionConfig` (default: its defaults).
         device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``...
-        seed: seeds weights, batches and predict noise (a seeded CPU run is reproducible).
-        verbose: 0 silent, 1 info.
-        nfe: DDIM steps (= network evaluations) per chunk, ``1 <= nfe <= num_train_timesteps``.
-        num_train_timesteps: ``T`` of the DDPM schedule (DP: 100).
-        training_kwargs: ``num_workers``, ``lr_warmup_steps``, ``weight_decay``,
-            ``max_grad_norm``, ``tensorboard_log`` (see `agents.CotAgent`).
+        **settings: `DiffusionConfig` fields, replacing those of ``config``.
     """
 
-    def __init__(
-        self,
-        policy: str = "UnetPolicy",
-        env: gym.Env | VecEnv | None = None,
-        observation_space: gym.Space | None = None,
-        action_space: gym.spaces.Box | None = None,
-        horizon: int = 16,
-        n_obs_steps: int = 2,
-        n_action_steps: int = 8,
-        batch_size: int = 256,
-        learning_rate: float = 1e-4,
-        ema: bool = True,
-        policy_kwargs: dict[str, Any] | None = None,
-        device: str | torch.device = "auto",
-        seed: int | None = None,
-        verbose: int = 1,
-        nfe: int = 100,
-        num_train_timesteps: int = 100,
-        **training_kwargs: Any,
-    ) -> None:
-        self.noise_scheduler = DiffusionScheduler(num_train_timesteps)
-        self.num_train_timesteps = num_train_timesteps
-        self.nfe = nfe
-        self._check_nfe()
+    config_class = DiffusionConfig
+    config: DiffusionConfig
+    setting_hints: ClassVar[Mapping[str, str]] = {
+        "solver": "DiffusionAgent samples with DDIM: solver applies to flow agents only"
+    }
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.noise_scheduler = DiffusionScheduler(self.config.num_train_timesteps)
         self.last_nfe: int | None = None
-        super().__init__(
-            policy,
-            env,
-            observation_space,
-            action_space,
-            horizon=horizon,
-            n_obs_steps=n_obs_steps,
-            n_action_steps=n_action_steps,
-            batch_size=batch_size,
-            learning_rate=learning_rate,
-            ema=ema,
-            policy_kwargs=policy_kwargs,
-            device=device,
-            seed=seed,
-            verbose=verbose,
-            **training_kwargs,
-        )
 
-    def _check_nfe(self) -> None:
-        nfe, steps = self.nfe, self.num_train_timesteps
-        if not isinstance(nfe, (int, np.integer)) or isinstance(nfe, bool) or not 1 <= nfe <= steps:
-            raise ValueError(
-                f"nfe must be an integer in [1, num_train_timesteps={steps}] (one network "
-                f"evaluation per DDIM step), got {nfe!r}"
-            )
+    @property
+    def nfe(self) -> int:
+        """DDIM steps per chunk, read at every `predict` (writes through the config)."""
+        return self.config.nfe
 
-    def _extra_config(self) -> dict[str, Any]:
-        return {"nfe": int(self.nfe), "num_train_timesteps": self.num_train_timesteps}
+    @nfe.setter
+    def nfe(self, value: int) -> None:
+        self.config.nfe = value
 
     # ------------------------------------------------------------------ training
     def _prepare_training(self, windows: WindowDataset) -> None:
         """Nothing to fit beyond the normalisers (DDPM needs no pairing or conditions)."""
 
-    def _batch_builder(self, windows: WindowDataset) -> DiffusionBatchBuilder:
-        return DiffusionBatchBuilder(windows, self.num_train_timesteps, self.batch_size)
+    def _batch_builder(self, windows: WindowDataset, fitted: None = None) -> DiffusionBatchBuilder:
+        config = self.config
+        return DiffusionBatchBuilder(windows, config.num_train_timesteps, config.batch_size)
 
     def _loss(self, model: ChunkPolicy, batch: dict[str, Any]) -> torch.Tensor:
         timesteps, noise = batch["timesteps"], batch["noise"]
@@ -142,7 +104,7 @@ class DiffusionAgent(BaseAgent):
     def _sample(
         self, model: ChunkPolicy, global_cond: torch.Tensor, noise: torch.Tensor
     ) -> torch.Tensor:
-        self._check_nfe()
+        check_ddim_nfe(self.nfe, self.config.num_train_timesteps)
         calls = 0
 
         def eps_model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

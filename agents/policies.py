@@ -8,10 +8,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from agents.config import POLICY_NAMES
 from agents.nets.lowdim import LowDimObsEncoder
 from agents.nets.mlp import MlpNet
-
-POLICY_NAMES = ("MlpPolicy", "UnetPolicy", "CnnUnetPolicy")
 
 
 class ChunkPolicy(nn.Module):

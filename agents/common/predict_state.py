@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.common.observations import stack_frames
+
 
 @dataclass
 class PredictState:
@@ -45,5 +47,4 @@ class PredictState:
 
     def window(self, env_index: int) -> dict[str, np.ndarray]:
         """The env's observation window: key -> ``(n_obs_steps, *shape)``."""
-        frames = self.obs_history[env_index]
-        return {key: np.stack([frame[key] for frame in frames]) for key in frames[0]}
+        return stack_frames(list(self.obs_history[env_index]))

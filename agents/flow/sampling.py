@@ -12,25 +12,12 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from agents.config import EVALS_PER_STEP, SOLVERS, check_solver
+
 VelocityField = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``v(x, t)`` with ``x`` of shape ``(B, ...)`` and ``t`` of shape ``(B,)`` in [0, 1]."""
 
-EVALS_PER_STEP = {"euler": 1, "midpoint": 2, "rk4": 4}
-SOLVERS = (*EVALS_PER_STEP, "dopri5")
-
-
-def check_solver(solver: str, nfe: int | None) -> None:
-    """Raise a clear error unless ``solver`` can spend exactly ``nfe`` evaluations."""
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
-    if solver == "dopri5":
-        return
-    per_step = EVALS_PER_STEP[solver]
-    if not isinstance(nfe, (int, np.integer)) or nfe < per_step or nfe % per_step:
-        raise ValueError(
-            f"solver {solver!r} uses {per_step} network evaluations per step, so nfe must be a "
-            f"positive multiple of {per_step}; got nfe={nfe!r}"
-        )
+__all__ = ["EVALS_PER_STEP", "SOLVERS", "CountingField", "check_solver", "integrate"]
 
 
 class CountingField:

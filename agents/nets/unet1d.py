@@ -15,16 +15,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from agents.config import UNET_PRESETS
 from agents.nets.embeddings import SinusoidalPosEmb
 
-#: Size presets. ``"dp"`` and ``"dp-image"`` are Diffusion Policy's low-dim and image
-#: networks; ``"cpu"`` trains in minutes on a laptop; ``"tiny"`` is for tests.
-UNET_PRESETS: dict[str, dict[str, Any]] = {
-    "dp": dict(down_dims=(256, 512, 1024), kernel_size=5, diffusion_step_embed_dim=256),
-    "dp-image": dict(down_dims=(512, 1024, 2048), kernel_size=5, diffusion_step_embed_dim=128),
-    "cpu": dict(down_dims=(64, 128, 256), kernel_size=5, diffusion_step_embed_dim=64),
-    "tiny": dict(down_dims=(16, 32, 64), kernel_size=3, diffusion_step_embed_dim=16),
-}
+__all__ = ["UNET_PRESETS", "ConditionalResidualBlock1D", "ConditionalUnet1D", "Conv1dBlock"]
 
 
 class Conv1dBlock(nn.Sequential):

@@ -1,0 +1,153 @@
+"""Saving and loading agents: one zip of the config, spaces, normalisers and state dicts.
+
+The archive's ``config`` is the agent's config dataclass as JSON (`agents.config`), so an
+archive names its agent class and every setting it was built with; `load` picks the class
+from there. Archives of another format version are refused by `load_archive`, naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import gymnasium as gym
+import torch
+from stable_baselines3.common.vec_env import VecEnv
+
+from agents.common.normalize import MinMaxNormalizer
+from agents.common.save_util import load_archive, save_archive, space_from_json, space_to_json
+
+if TYPE_CHECKING:
+    from agents.common.base_agent import BaseAgent
+
+SelfAgent = TypeVar("SelfAgent", bound="BaseAgent")
+
+#: Agent class names, as archives record them, -> where the class lives.
+AGENT_CLASSES = {
+    "CotAgent": "agents.cot_agent:CotAgent",
+    "DiffusionAgent": "agents.diffusion_agent:DiffusionAgent",
+}
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``"auto"`` is CUDA when present, else the CPU; anything else as torch reads it."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def agent_class(name: str) -> type[BaseAgent]:
+    """The agent class an archive calls ``name``."""
+    if name not in AGENT_CLASSES:
+        raise ValueError(f"unknown agent class {name!r} in archive; known: {list(AGENT_CLASSES)}")
+    module, _, attr = AGENT_CLASSES[name].partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def load(
+    path: str | Path,
+    env: gym.Env | VecEnv | None = None,
+    device: str | torch.device = "auto",
+    **overrides: Any,
+) -> BaseAgent:
+    """Load whichever agent ``path`` holds (`CotAgent`, `DiffusionAgent`); see `BaseAgent.load`."""
+    target = resolve_device(device)
+    metadata, states = load_archive(path, device=target)
+    return _restore(agent_class(metadata["agent"]), metadata, states, env, target, overrides)
+
+
+class PersistenceMixin:
+    """`save` and `load`; mixed into `agents.common.base_agent.BaseAgent`."""
+
+    def _config(self: BaseAgent) -> dict[str, Any]:
+        """The settings saved with the agent: its config as a dict."""
+        return dataclasses.asdict(self.config)
+
+    def save(self: BaseAgent, path: str | Path) -> Path:
+        """Write the agent to one zip (config JSON + weights, EMA, normalisers, encoder)."""
+        if self.policy is None:
+            raise RuntimeError("nothing to save: the agent has not been trained or loaded")
+        metadata = {
+            "agent": type(self).__name__,
+            "config": self._config(),
+            "observation_space": space_to_json(self.observation_space),
+            "action_space": space_to_json(self.action_space),
+            "obs_shapes": {k: list(v) for k, v in self.obs_shapes.items()},
+            "image_keys": self.image_keys,
+            "action_dim": self.action_dim,
+            "num_timesteps": self.num_timesteps,
+            "n_learn_calls": self._n_learn_calls,
+            "obs_normalizers": {k: n.state_dict() for k, n in self.obs_normalizers.items()},
+            "action_normalizer": self.action_normalizer.state_dict(),
+        }
+        states = {
+            "policy": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "predict_rng": self._predict_rng.get_state(),
+            "extra": self._extra_state(),
+        }
+        if self.ema is not None:
+            states["ema"] = self.ema.state_dict()
+        return save_archive(path, metadata, states)
+
+    @classmethod
+    def load(
+        cls: type[SelfAgent],
+        path: str | Path,
+        env: gym.Env | VecEnv | None = None,
+        device: str | torch.device = "auto",
+        **overrides: Any,
+    ) -> SelfAgent:
+        """Restore an agent saved by `save` (its predictions are bit-identical).
+
+        Args:
+            path: The archive (``.zip`` may be left off).
+            env: An env to take the spaces of (see `set_env`).
+            device: Where to put the networks.
+            **overrides: Saved settings to replace that leave the network as it is (e.g.
+                ``nfe``, ``solver``, ``verbose``).
+        """
+        target = resolve_device(device)
+        metadata, states = load_archive(path, device=target)
+        if metadata["agent"] != cls.__name__:
+            raise ValueError(f"{str(path)!r} holds a {metadata['agent']}, not a {cls.__name__}")
+        return _restore(cls, metadata, states, env, target, overrides)
+
+
+def _restore(
+    cls: type[SelfAgent],
+    metadata: dict[str, Any],
+    states: dict[str, Any],
+    env: gym.Env | VecEnv | None,
+    device: torch.device,
+    overrides: dict[str, Any],
+) -> SelfAgent:
+    saved = cls.make_config(None, metadata["config"])
+    agent = cls(
+        config=saved,
+        device=device,
+        observation_space=space_from_json(metadata["observation_space"]),
+        action_space=space_from_json(metadata["action_space"]),
+        **overrides,
+    )
+    if env is not None:
+        agent.set_env(env)
+    agent.obs_shapes = {k: tuple(v) for k, v in metadata["obs_shapes"].items()}
+    agent.image_keys = list(metadata["image_keys"])
+    agent.action_dim = int(metadata["action_dim"])
+    agent.num_timesteps = int(metadata["num_timesteps"])
+    agent._n_learn_calls = int(metadata["n_learn_calls"])
+    agent.obs_normalizers = {
+        k: MinMaxNormalizer.from_state_dict(v) for k, v in metadata["obs_normalizers"].items()
+    }
+    agent.action_normalizer = MinMaxNormalizer.from_state_dict(metadata["action_normalizer"])
+    agent._build()
+    agent.policy.load_state_dict(states["policy"])
+    agent.optimizer.load_state_dict(states["optimizer"])
+    if agent.ema is not None:
+        agent.ema.load_state_dict(states["ema"])
+    agent._predict_rng.set_state(states["predict_rng"].cpu())
+    agent._load_extra_state(states["extra"])
+    return agent

@@ -1,0 +1,176 @@
+"""The agents' settings, written once: every default and every valid choice lives here.
+
+Following LeRobot's configuration/modelling split, an agent is built from a dataclass
+config validated in ``__post_init__`` and saved with the agent's archive:
+
+- `TrainConfig`: what every chunk-policy agent shares (network, chunk layout, optimiser).
+- `CotConfig`: `TrainConfig` plus the flow agent's coupling and sampler (`agents.CotAgent`).
+- `DiffusionConfig`: `TrainConfig` plus the DDPM/DDIM baseline's steps
+  (`agents.DiffusionAgent`).
+
+The agents also take every field as a keyword argument (``CotAgent("MlpPolicy", nfe=1)``),
+and ``cot_gym``'s training settings, quickstart and command line read their defaults and
+choices from these classes. This module imports neither torch nor the networks, so a command
+line can use it without loading them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from agents.chunking import check_chunk_layout
+
+#: Network names, SB3-style (see `agents.policies.build_policy`).
+POLICY_NAMES = ("MlpPolicy", "UnetPolicy", "CnnUnetPolicy")
+#: Minibatch couplings of `CotAgent`: conditional OT (COT Policy), OT-CFM, I-CFM.
+COUPLINGS = ("cot", "ot", "independent")
+#: Network evaluations per step of each fixed-grid ODE solver.
+EVALS_PER_STEP = {"euler": 1, "midpoint": 2, "rk4": 4}
+#: ODE solvers of flow agents; ``"dopri5"`` is the adaptive Dormand-Prince reference.
+SOLVERS = (*EVALS_PER_STEP, "dopri5")
+#: ConditionalUnet1D sizes by name (``policy_kwargs={"preset": name}``): ``"dp"`` and
+#: ``"dp-image"`` are Diffusion Policy's low-dim and image networks, ``"cpu"`` a small one
+#: for CPU training, ``"tiny"`` one for tests.
+UNET_PRESETS: dict[str, dict[str, Any]] = {
+    "dp": dict(down_dims=(256, 512, 1024), kernel_size=5, diffusion_step_embed_dim=256),
+    "dp-image": dict(down_dims=(512, 1024, 2048), kernel_size=5, diffusion_step_embed_dim=128),
+    "cpu": dict(down_dims=(64, 128, 256), kernel_size=5, diffusion_step_embed_dim=64),
+    "tiny": dict(down_dims=(16, 32, 64), kernel_size=3, diffusion_step_embed_dim=16),
+}
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def check_solver(solver: str, nfe: int | None) -> None:
+    """Raise a clear error unless ``solver`` can spend exactly ``nfe`` evaluations."""
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
+    if solver == "dopri5":
+        return
+    per_step = EVALS_PER_STEP[solver]
+    if not isinstance(nfe, (int, np.integer)) or nfe < per_step or nfe % per_step:
+        raise ValueError(
+            f"solver {solver!r} uses {per_step} network evaluations per step, so nfe must be a "
+            f"positive multiple of {per_step}; got nfe={nfe!r}"
+        )
+
+
+def check_ddim_nfe(nfe: Any, num_train_timesteps: int) -> None:
+    """Raise unless ``nfe`` DDIM steps fit a schedule of ``num_train_timesteps``."""
+    if not _is_int(nfe) or not 1 <= nfe <= num_train_timesteps:
+        raise ValueError(
+            f"nfe must be an integer in [1, num_train_timesteps={num_train_timesteps}] (one "
+            f"network evaluation per DDIM step), got {nfe!r}"
+        )
+
+
+@dataclass
+class TrainConfig:
+    """Settings every chunk-policy agent shares.
+
+    Args:
+        policy: ``"MlpPolicy"``, ``"UnetPolicy"`` (ConditionalUnet1D) or ``"CnnUnetPolicy"``
+            (ResNet-18 per camera + U-Net).
+        horizon: Rows of a predicted action chunk.
+        n_obs_steps: Observations in the window a chunk is predicted from.
+        n_action_steps: Actions executed per chunk, at most ``horizon - n_obs_steps + 1``.
+        batch_size: Training windows per AdamW step.
+        learning_rate: Peak learning rate (linear warm-up, then cosine decay to 0).
+        lr_warmup_steps: Warm-up steps (capped at a tenth of each `learn` call).
+        weight_decay: AdamW weight decay.
+        max_grad_norm: Gradient-norm clip, or None for none.
+        ema: Predict with an exponential moving average of the weights.
+        num_workers: DataLoader workers building batches (and solving couplings) beside
+            training; 0 builds them in the training process.
+        policy_kwargs: Network sizes (see `agents.policies.build_policy`).
+        tensorboard_log: Folder for CSV and TensorBoard logs, or None.
+        seed: Seeds weights, batches and predict noise; None draws one (and saves it).
+        verbose: 0 silent, 1 info.
+    """
+
+    policy: str = "UnetPolicy"
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+    batch_size: int = 256
+    learning_rate: float = 1e-4
+    lr_warmup_steps: int = 500
+    weight_decay: float = 1e-6
+    max_grad_norm: float | None = None
+    ema: bool = True
+    num_workers: int = 0
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    tensorboard_log: str | None = None
+    seed: int | None = None
+    verbose: int = 1
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICY_NAMES:
+            raise ValueError(
+                f"unknown policy {self.policy!r}; expected one of {list(POLICY_NAMES)}"
+            )
+        for name in ("horizon", "n_obs_steps", "n_action_steps", "batch_size"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        check_chunk_layout(self.horizon, self.n_obs_steps, self.n_action_steps)
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        self.policy_kwargs = dict(self.policy_kwargs or {})
+
+
+@dataclass
+class CotConfig(TrainConfig):
+    """`TrainConfig` plus the flow agent's coupling and sampler (see `agents.CotAgent`).
+
+    Args:
+        coupling: ``"cot"``, ``"ot"`` or ``"independent"`` (see :data:`COUPLINGS`).
+        n_clusters: K of the K-means condition discretiser (None: raw conditions); K=1 makes
+            COT equal OT, K = #samples makes it independent.
+        gamma: Condition weight: ``"adaptive"`` (per batch, as the official code), a number,
+            or ``float("inf")`` (pair equal conditions only).
+        solver: ODE solver, one of :data:`SOLVERS`.
+        nfe: Network evaluations per chunk, a multiple of the solver's per step.
+        pca_components: PCA features per image frame for the COT conditions.
+        assignment: Assignment solver, ``"scipy"`` or ``"pot"``.
+    """
+
+    coupling: str = "cot"
+    n_clusters: int | None = 64
+    gamma: float | Literal["adaptive"] = "adaptive"
+    solver: str = "midpoint"
+    nfe: int | None = 2
+    pca_components: int = 50
+    assignment: str = "scipy"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.coupling not in COUPLINGS:
+            raise ValueError(
+                f"unknown coupling {self.coupling!r}; expected one of {list(COUPLINGS)}"
+            )
+        if self.n_clusters is not None and (not _is_int(self.n_clusters) or self.n_clusters < 1):
+            raise ValueError(f"n_clusters must be an integer >= 1 or None, got {self.n_clusters!r}")
+        check_solver(self.solver, self.nfe)
+
+
+@dataclass
+class DiffusionConfig(TrainConfig):
+    """`TrainConfig` plus Diffusion Policy's schedule (see `agents.DiffusionAgent`).
+
+    Args:
+        nfe: DDIM steps (= network evaluations) per chunk, ``1 <= nfe <= num_train_timesteps``.
+        num_train_timesteps: ``T`` of the DDPM schedule.
+    """
+
+    nfe: int = 100
+    num_train_timesteps: int = 100
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_ddim_nfe(self.nfe, self.num_train_timesteps)
