@@ -29,18 +29,13 @@ from minari.storage import get_dataset_path
 from tqdm.auto import tqdm
 
 from cot_gym.experts.base import ExpertFactory
+from cot_gym.tasks import default_is_success
 
 __all__ = ["CollectionResult", "collect_dataset", "default_is_success"]
 
 logger = logging.getLogger(__name__)
 
 _NAMESPACE_METADATA = "namespace_metadata.json"
-
-
-def default_is_success(info: Mapping[str, Any]) -> bool:
-    """Success as Gymnasium-style envs report it: ``is_success`` (push-T, Fetch) or
-    ``success`` (Meta-World, PointMaze)."""
-    return bool(info.get("is_success", info.get("success", False)))
 
 
 @dataclass

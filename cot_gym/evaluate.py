@@ -7,15 +7,15 @@
 Each episode i runs from ``reset(seed=seeds[i])`` and its result depends only on that seed
 and the policy, not on which sub-env ran it or on ``n_envs``: a vectorised run gives the
 same per-seed results as a sequential one (for a policy whose action for one env does not
-depend on the other rows of the batch, as with ``deterministic=True``).
+depend on the other rows of the batch, as with ``deterministic=True``). The trajectories
+whose variance is reported are the actions the envs received: a chunk env (``ActionChunk``)
+reports them in ``info["executed_actions"]``.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -23,8 +23,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
-from cot_gym.tasks import TaskSpec, get_task
+from cot_gym.eval_results import EpisodeResult, EvalResult, results_table
+from cot_gym.tasks import TaskSpec, default_is_success, get_task
 from cot_gym.trajectory_variance import normalize_actions, trajectory_variance
+
+__all__ = ["EpisodeResult", "EvalResult", "Policy", "evaluate", "results_table"]
 
 
 class Policy(Protocol):
@@ -39,120 +42,6 @@ class Policy(Protocol):
     ) -> tuple[np.ndarray, Any]: ...
 
 
-@dataclass(frozen=True)
-class EpisodeResult:
-    """One episode. ``length`` counts env steps (not chunks); ``score`` is the max of
-    ``info[score_name]`` over the episode (push-T coverage), or None where no step had it."""
-
-    seed: int
-    success: bool
-    length: int
-    total_reward: float
-    max_reward: float
-    score: float | None
-
-
-@dataclass(frozen=True)
-class EvalResult:
-    """Summary of an evaluation; ``episodes`` are in seed order.
-
-    ``success_rate`` is the share of episodes with a successful step; ``mean_max_reward`` the
-    mean over episodes of the per-step reward's maximum (Diffusion Policy's push-T score);
-    ``mean_score`` the same for ``info[score_name]`` (push-T: ``"coverage"``).
-    ``trajectory_variance`` is DESIGN.md 5.3's TV of the executed actions, normalised to
-    [-1, 1] by the action space's bounds. Latencies are wall-clock milliseconds per
-    ``predict`` call on a batch of ``predict_batch_size`` observations, and that call's time
-    divided by the env steps it drove (amortised over the batch and the chunk).
-    """
-
-    task: str
-    n_episodes: int
-    success_rate: float
-    mean_max_reward: float
-    mean_length: float
-    trajectory_variance: float | None
-    predict_ms_median: float
-    predict_ms_p95: float
-    predict_ms_per_env_step_median: float
-    predict_ms_per_env_step_p95: float
-    predict_batch_size: int
-    wall_s: float
-    score_name: str | None = None
-    mean_score: float | None = None
-    video_path: str | None = None
-    episodes: tuple[EpisodeResult, ...] = field(default_factory=tuple)
-
-    def summary(self) -> dict[str, Any]:
-        """The headline numbers as ``{label: value}``, in table order."""
-        rows: dict[str, Any] = {
-            "episodes": self.n_episodes,
-            "success rate": self.success_rate,
-            "mean max reward": self.mean_max_reward,
-        }
-        if self.score_name is not None:
-            rows[f"mean max {self.score_name}"] = self.mean_score
-        rows.update(
-            {
-                "mean episode length [steps]": self.mean_length,
-                "trajectory variance": self.trajectory_variance,
-                "predict ms/call median": self.predict_ms_median,
-                "predict ms/call p95": self.predict_ms_p95,
-                "predict ms/env step median": self.predict_ms_per_env_step_median,
-                "predict ms/env step p95": self.predict_ms_per_env_step_p95,
-                "predict batch size": self.predict_batch_size,
-                "wall time [s]": self.wall_s,
-            }
-        )
-        return rows
-
-    def table(self) -> str:
-        """A plain-text two-column table of :meth:`summary`."""
-        return results_table([self], [self.task])
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def save_json(self, path: str | Path) -> Path:
-        """Write :meth:`to_dict` as JSON (parents created); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        return path
-
-
-def results_table(results: Sequence[EvalResult], labels: Sequence[str]) -> str:
-    """Several results side by side (one column each, headed by ``labels``) as plain text."""
-    if len(results) != len(labels):
-        raise ValueError(f"got {len(results)} results but {len(labels)} labels")
-    summaries = [r.summary() for r in results]
-    keys = list(dict.fromkeys(k for s in summaries for k in s))
-
-    def fmt(value: Any) -> str:
-        if value is None:
-            return "-"
-        if isinstance(value, float):
-            return f"{value:.3f}" if abs(value) < 1e4 else f"{value:.3g}"
-        return str(value)
-
-    cells = [[fmt(s.get(k)) for s in summaries] for k in keys]
-    width0 = max(len(k) for k in keys)
-    widths = [max(len(lab), *(len(row[j]) for row in cells)) for j, lab in enumerate(labels)]
-    lines = [
-        " | ".join([" " * width0, *(lab.rjust(w) for lab, w in zip(labels, widths, strict=True))]),
-        "-+-".join(["-" * width0, *("-" * w for w in widths)]),
-    ]
-    lines += [
-        " | ".join([k.ljust(width0), *(c.rjust(w) for c, w in zip(row, widths, strict=True))])
-        for k, row in zip(keys, cells, strict=True)
-    ]
-    return "\n".join(lines)
-
-
-def default_success(info: dict[str, Any]) -> bool:
-    """``info["is_success"]`` or ``info["success"]``: the two names Gymnasium envs use."""
-    return bool(info.get("is_success", info.get("success", False)))
-
-
 def evaluate(
     policy: Policy,
     task: str | TaskSpec | Callable[[], gym.Env],
@@ -161,7 +50,7 @@ def evaluate(
     n_envs: int = 2,
     *,
     obs_mode: str | None = None,
-    deterministic: bool = True,
+    deterministic: bool = False,
     success_fn: Callable[[dict[str, Any]], bool] | None = None,
     score_name: str | None = None,
     video_path: str | Path | None = None,
@@ -174,28 +63,33 @@ def evaluate(
 ) -> EvalResult:
     """Run one episode per seed with ``policy`` and summarise them.
 
-    :param policy: has SB3's ``predict(obs, state, episode_start, deterministic)``; it gets the
-        batched observations of all ``n_envs`` sub-envs and ``episode_start`` true for those
-        just reset (so it can clear per-env history kept in ``state``).
-    :param task: a registry name, a :class:`TaskSpec`, or a zero-argument env factory (e.g.
-        one returning an ``ActionChunk``-wrapped env; it must pickle for subprocesses).
-    :param n_episodes: episodes to run; ignored when ``seeds`` is given.
-    :param seeds: one reset seed per episode (default ``0 .. n_episodes - 1``).
-    :param n_envs: sub-envs stepped in parallel (1: sequential, in this process).
-    :param obs_mode: the task's observation mode (registry tasks only).
-    :param success_fn: ``info -> bool`` for a successful step; default: the task's rule, or
-        :func:`default_success` for a factory.
-    :param score_name: an ``info`` entry whose per-episode max is reported (default: the
-        task's ``score_key``, e.g. push-T's ``"coverage"``).
-    :param video_path: if given, the first ``n_video_episodes`` episodes are rendered
-        (``env.render()`` frames after every step) and written there; ``.gif`` needs only
-        Pillow, ``.mp4`` needs ``imageio-ffmpeg``.
-    :param tv_max_iter: DBA iterations for the trajectory variance.
-    :param vectorization: ``"async"`` (subprocesses, one per sub-env) or ``"sync"``.
-    :param context: multiprocessing start method of the subprocesses. The default,
-        ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
-        (MuJoCo rendering) and OpenMP (torch) state and can hang on its first render.
-    :param name: the label of the result (default: the task name, or the factory's name).
+    Args:
+        policy: Has SB3's ``predict(obs, state, episode_start, deterministic)``; it gets the
+            batched observations of all ``n_envs`` sub-envs and ``episode_start`` true for
+            those just reset (so it can clear per-env history kept in ``state``).
+        task: A registry name, a `TaskSpec`, or a zero-argument env factory (e.g. one
+            returning an ``ActionChunk``-wrapped env; it must pickle for subprocesses).
+        n_episodes: Episodes to run; ignored when ``seeds`` is given.
+        seeds: One reset seed per episode (default ``0 .. n_episodes - 1``).
+        n_envs: Sub-envs stepped in parallel (1: sequential, in this process).
+        obs_mode: The task's observation mode (registry tasks only).
+        deterministic: Passed to ``predict``; the default, False, draws fresh (seeded) noise
+            for every chunk, as Diffusion Policy evaluates.
+        success_fn: ``info -> bool`` for a successful step; default: the task's rule, or
+            `cot_gym.tasks.default_is_success` for a factory.
+        score_name: An ``info`` entry whose per-episode max is reported (default: the task's
+            ``score_key``, e.g. push-T's ``"coverage"``).
+        video_path: If given, the first ``n_video_episodes`` episodes are rendered
+            (``env.render()`` frames after every step) and written there; ``.gif`` needs
+            only Pillow, ``.mp4`` needs ``imageio-ffmpeg``.
+        n_video_episodes: Episodes in the video.
+        video_fps: Frames per second of the video.
+        tv_max_iter: DBA iterations for the trajectory variance.
+        vectorization: ``"async"`` (subprocesses, one per sub-env) or ``"sync"``.
+        context: Multiprocessing start method of the subprocesses. The default,
+            ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
+            (MuJoCo rendering) and OpenMP (torch) state and can hang on its first render.
+        name: The label of the result (default: the task name, or the factory's name).
     """
     seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
     if not seeds:
@@ -205,27 +99,10 @@ def evaluate(
     if vectorization not in ("async", "sync"):
         raise ValueError(f"vectorization must be 'async' or 'sync', got {vectorization!r}")
     record = video_path is not None and n_video_episodes > 0
-    if isinstance(task, str):
-        task = get_task(task)
-    if isinstance(task, TaskSpec):
-        factory = task.env_factory(obs_mode, render_mode="rgb_array" if record else None)
-        name, success_fn = name or task.name, success_fn or task.is_success
-        score_name = score_name or task.score_key
-    elif callable(task):
-        if obs_mode is not None:
-            raise ValueError("obs_mode applies to registry tasks; build it into the env factory")
-        factory, success_fn = task, success_fn or default_success
-        name = name or getattr(task, "__name__", "env")
-    else:
-        raise TypeError(f"task must be a task name, a TaskSpec or an env factory, got {task!r}")
-
-    n_envs = min(n_envs, len(seeds))
-    if vectorization == "async" and n_envs > 1:
-        envs: gym.vector.VectorEnv = AsyncVectorEnv(
-            [factory] * n_envs, autoreset_mode=AutoresetMode.DISABLED, context=context
-        )
-    else:
-        envs = SyncVectorEnv([factory] * n_envs, autoreset_mode=AutoresetMode.DISABLED)
+    factory, success_fn, score_name, name = _resolve_task(
+        task, obs_mode, record, success_fn, score_name, name
+    )
+    envs = _vector_env(factory, min(n_envs, len(seeds)), vectorization, context)
     try:
         run = _Rollouts(envs, policy, seeds, success_fn, score_name, deterministic, record,
                         n_video_episodes)  # fmt: skip
@@ -234,13 +111,67 @@ def evaluate(
         wall_s = time.perf_counter() - start
     finally:
         envs.close()
+    if record:
+        video_path = str(_write_video(video_path, run.video_frames(), video_fps))
+    return _summarise(
+        run, envs, name, score_name, wall_s, tv_max_iter, video_path if record else None
+    )
 
-    episodes = tuple(run.results[i] for i in range(len(seeds)))
+
+def _resolve_task(
+    task: str | TaskSpec | Callable[[], gym.Env],
+    obs_mode: str | None,
+    record: bool,
+    success_fn: Callable[[dict[str, Any]], bool] | None,
+    score_name: str | None,
+    name: str | None,
+) -> tuple[Callable[[], gym.Env], Callable[[dict[str, Any]], bool], str | None, str]:
+    """The env factory, success rule, score name and label of ``task``."""
+    if isinstance(task, str):
+        task = get_task(task)
+    if isinstance(task, TaskSpec):
+        factory = task.env_factory(obs_mode, render_mode="rgb_array" if record else None)
+        return (
+            factory,
+            success_fn or task.is_success,
+            score_name or task.score_key,
+            name or task.name,
+        )
+    if callable(task):
+        if obs_mode is not None:
+            raise ValueError("obs_mode applies to registry tasks; build it into the env factory")
+        return (
+            task,
+            success_fn or default_is_success,
+            score_name,
+            name or getattr(task, "__name__", "env"),
+        )
+    raise TypeError(f"task must be a task name, a TaskSpec or an env factory, got {task!r}")
+
+
+def _vector_env(
+    factory: Callable[[], gym.Env], n_envs: int, vectorization: str, context: str | None
+) -> gym.vector.VectorEnv:
+    if vectorization == "async" and n_envs > 1:
+        return AsyncVectorEnv(
+            [factory] * n_envs, autoreset_mode=AutoresetMode.DISABLED, context=context
+        )
+    return SyncVectorEnv([factory] * n_envs, autoreset_mode=AutoresetMode.DISABLED)
+
+
+def _summarise(
+    run: _Rollouts,
+    envs: gym.vector.VectorEnv,
+    name: str,
+    score_name: str | None,
+    wall_s: float,
+    tv_max_iter: int,
+    video_path: str | None,
+) -> EvalResult:
+    episodes = tuple(run.results[i] for i in range(len(run.seeds)))
     low, high = _action_bounds(envs.single_action_space)
     trajectories = [normalize_actions(a, low, high) for a in run.actions]
     tv = trajectory_variance(trajectories, tv_max_iter) if len(trajectories) > 1 else None
-    if record:
-        video_path = str(_write_video(video_path, run.video_frames(), video_fps))
     call_ms, step_ms = np.array(run.call_ms), np.array(run.step_ms)
     return EvalResult(
         task=name,
@@ -253,11 +184,11 @@ def evaluate(
         predict_ms_p95=float(np.percentile(call_ms, 95)),
         predict_ms_per_env_step_median=float(np.median(step_ms)),
         predict_ms_per_env_step_p95=float(np.percentile(step_ms, 95)),
-        predict_batch_size=n_envs,
+        predict_batch_size=envs.num_envs,
         wall_s=wall_s,
         score_name=score_name,
         mean_score=_mean_or_none([e.score for e in episodes]),
-        video_path=video_path if record else None,
+        video_path=video_path,
         episodes=episodes,
     )
 
@@ -292,17 +223,6 @@ class _Rollouts:
         self._next = 0
         self._episode: list[int | None] = [None] * envs.num_envs
         self._stats: list[dict[str, Any]] = [{} for _ in range(envs.num_envs)]
-        self._first_row = self._chunk_first_row()
-
-    def _chunk_first_row(self) -> int:
-        """Row of a chunk that is executed first (``n_obs_steps - 1`` under ``ActionChunk``)."""
-        if len(self.envs.single_action_space.shape) < 2:
-            return 0
-        try:
-            n_obs_steps = self.envs.call("get_wrapper_attr", "n_obs_steps")[0]
-        except AttributeError:
-            return 0
-        return int(n_obs_steps) - 1
 
     def _assign(self, slot: int) -> int:
         """Give ``slot`` the next episode (or padding) and return the seed to reset it with."""
@@ -348,16 +268,18 @@ class _Rollouts:
                 obs, _ = self.envs.reset(seed=reset_seeds, options={"reset_mask": done.copy()})
                 self._record_frames(done)
 
-    def _executed(self, action: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    @staticmethod
+    def _executed(action: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         """The ``(k, act_dim)`` env actions one vector step executed in a sub-env."""
         if "executed_actions" in info:
-            return np.asarray(info["executed_actions"], dtype=np.float64).reshape(
-                -1, action.shape[-1]
-            )
+            executed = np.asarray(info["executed_actions"], dtype=np.float64)
+            return executed.reshape(-1, action.shape[-1])
         if action.ndim == 1:
             return action[None].astype(np.float64)
-        k = int(info.get("n_env_steps", 1))
-        return action[self._first_row : self._first_row + k].astype(np.float64)
+        raise ValueError(
+            "a chunk env must report the actions it ran in info['executed_actions'] "
+            "(cot_gym.wrappers.ActionChunk does)"
+        )
 
     def _update(self, slot: int, executed: np.ndarray, reward: float, info: dict[str, Any]) -> None:
         s = self._stats[slot]

@@ -44,6 +44,12 @@ class UnknownTaskError(KeyError):
         return str(self.args[0])
 
 
+def default_is_success(info: Mapping[str, Any]) -> bool:
+    """Success as Gymnasium-style envs report it: ``info["is_success"]`` (push-T, Fetch) or
+    ``info["success"]`` (Meta-World, PointMaze)."""
+    return bool(info.get("is_success", info.get("success", False)))
+
+
 def _frozen(mapping: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
     return MappingProxyType(dict(mapping or {}))
 
@@ -88,6 +94,10 @@ class TaskSpec:
     @property
     def default_obs_mode(self) -> str:
         return self.obs_modes[0]
+
+    def dataset_id(self, obs_mode: str | None = None) -> str:
+        """The Minari id of this task's demos in ``obs_mode``: ``cot_gym/<task>-<obs>-v0``."""
+        return f"cot_gym/{self.name}-{obs_mode or self.default_obs_mode}-v0"
 
     def is_success(self, info: Mapping[str, Any]) -> bool:
         """Whether a step's ``info`` marks the task as solved."""

@@ -1,4 +1,4 @@
-"""Trajectory variance (DESIGN.md 5.3): how spread out a set of executed action trajectories is.
+"""Trajectory variance: how spread out a set of executed action trajectories is.
 
 TV = mean_i DTW(a_i, b)^2, where b is the DTW barycenter (DBA) of the trajectories a_i and
 DTW the dynamic-time-warping distance (square root of the summed squared Euclidean costs

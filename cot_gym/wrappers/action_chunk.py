@@ -8,29 +8,17 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
+
+from agents.chunking import current_row, executed_rows, max_action_steps
 
 __all__ = ["ActionChunk"]
 
 
-def _stack_space(space: spaces.Space, n: int) -> spaces.Space:
-    """The space of ``n`` stacked observations of ``space`` (a Box or a Dict of them)."""
-    if isinstance(space, spaces.Box):
-        low = np.repeat(space.low[None], n, axis=0)
-        high = np.repeat(space.high[None], n, axis=0)
-        return spaces.Box(low, high, dtype=space.dtype)
+def _is_box_or_dict_of_boxes(space: spaces.Space) -> bool:
     if isinstance(space, spaces.Dict):
-        return spaces.Dict({key: _stack_space(sub, n) for key, sub in space.spaces.items()})
-    raise TypeError(
-        f"ActionChunk stacks Box observations or Dicts of them, got {type(space).__name__}"
-    )
-
-
-def _stack(window: deque) -> Any:
-    """Stack a window of observations (arrays or dicts of them) along a new first axis."""
-    first = window[0]
-    if isinstance(first, dict):
-        return {key: _stack(deque(obs[key] for obs in window)) for key in first}
-    return np.stack(window)
+        return all(_is_box_or_dict_of_boxes(sub) for sub in space.spaces.values())
+    return isinstance(space, spaces.Box)
 
 
 def _copy(obs: Any) -> Any:
@@ -48,12 +36,13 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
     the first observation fills the whole window. The action is a chunk
     ``(horizon, act_dim)`` whose bounds are the inner Box's, repeated per row.
 
-    Chunks are aligned as in Diffusion Policy: row ``n_obs_steps - 1`` of a chunk predicted
-    from the window ending at step t is the action for step t. One ``step`` executes rows
-    ``n_obs_steps - 1 .. n_obs_steps - 2 + n_action_steps`` and stops early when the inner
-    env terminates or truncates. The reward is the sum of the executed steps' rewards;
-    ``info`` is the last inner step's, plus ``reward_max`` (their max) and ``n_env_steps``
-    (how many ran).
+    Chunks are aligned as in Diffusion Policy (`agents.chunking`): row ``n_obs_steps - 1`` of
+    a chunk predicted from the window ending at step t is the action for step t. One ``step``
+    executes rows ``n_obs_steps - 1 .. n_obs_steps - 2 + n_action_steps`` and stops early when
+    the inner env terminates or truncates. The reward is the sum of the executed steps'
+    rewards; ``info`` is the last inner step's, plus ``reward_max`` (their max),
+    ``n_env_steps`` (how many ran) and ``executed_actions``, the ``(n_env_steps, act_dim)``
+    actions the inner env received (chunk rows, or the ensembled actions).
 
     With ``temporal_ensemble=k`` (ACT's temporal ensembling) the policy is queried every
     step and the executed action is the weighted mean, over every chunk predicted at a step
@@ -109,7 +98,7 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"n_obs_steps ({n_obs_steps}) must be <= horizon ({horizon}): row "
                 "n_obs_steps - 1 of a chunk is the action for the current step"
             )
-        max_action_steps = horizon - n_obs_steps + 1
+        limit = max_action_steps(horizon, n_obs_steps)
         if temporal_ensemble is not None:
             if n_action_steps not in (None, 1):
                 raise ValueError(
@@ -120,13 +109,11 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 raise ValueError(f"temporal_ensemble must be finite, got {temporal_ensemble!r}")
             n_action_steps = 1
         elif n_action_steps is None:
-            n_action_steps = min(8, max_action_steps)
-        if not isinstance(n_action_steps, (int, np.integer)) or not (
-            1 <= n_action_steps <= max_action_steps
-        ):
+            n_action_steps = min(8, limit)
+        if not isinstance(n_action_steps, (int, np.integer)) or not (1 <= n_action_steps <= limit):
             raise ValueError(
                 f"n_action_steps must be an int in [1, horizon - n_obs_steps + 1] = "
-                f"[1, {max_action_steps}] (horizon={horizon}, n_obs_steps={n_obs_steps}), "
+                f"[1, {limit}] (horizon={horizon}, n_obs_steps={n_obs_steps}), "
                 f"got {n_action_steps!r}"
             )
         inner_action = env.action_space
@@ -138,15 +125,17 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.n_action_steps = int(n_action_steps)
         self.temporal_ensemble = None if temporal_ensemble is None else float(temporal_ensemble)
 
-        self.observation_space = _stack_space(env.observation_space, self.n_obs_steps)
-        self.action_space = spaces.Box(
-            np.repeat(inner_action.low[None], self.horizon, axis=0),
-            np.repeat(inner_action.high[None], self.horizon, axis=0),
-            dtype=inner_action.dtype,
-        )
+        inner_obs = env.observation_space
+        if not _is_box_or_dict_of_boxes(inner_obs):
+            raise TypeError(
+                "ActionChunk stacks Box observations or Dicts of them, got "
+                f"{type(inner_obs).__name__}"
+            )
+        self.observation_space = batch_space(inner_obs, self.n_obs_steps)
+        self.action_space = batch_space(inner_action, self.horizon)
         self._window: deque = deque(maxlen=self.n_obs_steps)
         # Chunks still covering the current step, oldest first (temporal ensembling only).
-        self._chunks: deque = deque(maxlen=max_action_steps)
+        self._chunks: deque = deque(maxlen=limit)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -155,7 +144,7 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._chunks.clear()
         self._window.clear()
         self._window.extend(_copy(obs) for _ in range(self.n_obs_steps))
-        return _stack(self._window), info
+        return self._stacked_window(), info
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if not self._window:
@@ -167,31 +156,37 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"{self.action_space.shape}, got {chunk.shape}"
             )
         if self.temporal_ensemble is None:
-            first = self.n_obs_steps - 1
-            rows = chunk[first : first + self.n_action_steps]
+            rows = executed_rows(chunk, self.n_obs_steps, self.n_action_steps)
         else:
             rows = self._ensemble(chunk)[None]
 
         rewards: list[float] = []
         terminated = truncated = False
         info: dict[str, Any] = {}
+        rows = rows.astype(self.env.action_space.dtype, copy=False)
         for row in rows:
-            obs, reward, terminated, truncated, info = self.env.step(
-                row.astype(self.env.action_space.dtype, copy=False)
-            )
+            obs, reward, terminated, truncated, info = self.env.step(row)
             self._window.append(_copy(obs))
             rewards.append(float(reward))
             if terminated or truncated:
                 break
-        info = {**info, "reward_max": max(rewards), "n_env_steps": len(rewards)}
-        return _stack(self._window), float(sum(rewards)), terminated, truncated, info
+        n = len(rewards)
+        info = {**info, "reward_max": max(rewards), "n_env_steps": n,
+                "executed_actions": np.array(rows[:n])}  # fmt: skip
+        return self._stacked_window(), float(sum(rewards)), terminated, truncated, info
+
+    def _stacked_window(self) -> Any:
+        """The window as one observation of :attr:`observation_space`, oldest frame first."""
+        out = create_empty_array(self.env.observation_space, self.n_obs_steps)
+        return concatenate(self.env.observation_space, self._window, out)
 
     def _ensemble(self, chunk: np.ndarray) -> np.ndarray:
         """The ``(act_dim,)`` action for this step from ``chunk`` and the earlier ones."""
         self._chunks.append(np.array(chunk, dtype=np.float64))
         n = len(self._chunks)
         # The chunk i (oldest first) was predicted n - 1 - i steps ago.
-        rows = np.stack([c[self.n_obs_steps - 1 + n - 1 - i] for i, c in enumerate(self._chunks)])
+        now = current_row(self.n_obs_steps)
+        rows = np.stack([c[now + n - 1 - i] for i, c in enumerate(self._chunks)])
         logits = -self.temporal_ensemble * np.arange(n)
         weights = np.exp(logits - logits.max())  # shifted: no overflow for any k
         return weights @ rows / weights.sum()
