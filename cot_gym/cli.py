@@ -8,49 +8,30 @@ and sets ``func`` to the function that runs it, ``(args) -> exit status``; listi
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
-from cot_gym.train import COUPLINGS, DEFAULT_DP_NFE, DEFAULT_FLOW_NFE, DEFAULT_SOLVER, EVAL_SEED
+from agents.config import POLICY_NAMES, UNET_PRESETS
+from cot_gym.cli_options import (
+    HelpFormatter,
+    _add_eval_options,
+    _add_sampler_options,
+    _json_object,
+    _label,
+    _non_negative,
+    _positive,
+    _print_eval,
+    _task_help,
+    _task_pieces,
+    fields_from_args,
+)
+from cot_gym.quickstart import add_quickstart_command
+from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
 
 __all__ = ["SUBCOMMANDS", "build_parser", "main"]
-
-
-class HelpFormatter(argparse.HelpFormatter):
-    """States every option's default: as the help text words it, else appended."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        required_positional = not action.option_strings and action.nargs is None
-        if "default:" in text or action.default is argparse.SUPPRESS:
-            return text
-        if action.required or required_positional:
-            return f"{text} (required)"
-        if action.nargs == 0:  # a flag
-            return f"{text} (default: off)"
-        if action.default is None:
-            return f"{text} (default: none)"
-        return f"{text} (default: %(default)s)"
-
-
-def _task_help() -> str:
-    from cot_gym.tasks import list_tasks
-
-    return f"task name: {', '.join(list_tasks())}, or mw-<name> for any Meta-World V3 env"
-
-
-def _task_pieces(task: str, obs_mode: str | None) -> tuple[Any, Callable[[], Any], Any]:
-    """The task's spec, a factory of its env in ``obs_mode`` and its expert factory."""
-    from cot_gym.tasks import get_task
-
-    spec = get_task(task)
-    spec.make_env(obs_mode).close()  # fail now, with the task's message, on a bad obs mode
-    return spec, spec.env_factory(obs_mode), spec.make_expert
 
 
 def _add_collect(subparsers: argparse._SubParsersAction) -> None:
@@ -108,7 +89,7 @@ def _collect(args: argparse.Namespace) -> int:
     except (KeyError, ValueError) as err:  # unknown task or obs mode: the message says which
         raise SystemExit(f"cot-gym collect: error: {err}") from None
     obs_mode = args.obs or spec.default_obs_mode
-    dataset_id = args.dataset_id or f"cot_gym/{spec.name}-{obs_mode}-v0"
+    dataset_id = args.dataset_id or spec.dataset_id(obs_mode)
     try:
         result = collect_dataset(
             env_factory,
@@ -138,81 +119,6 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive(value: str) -> int:
-    """An ``int >= 1`` argument (argparse reports the option's name on failure)."""
-    number = int(value)
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return number
-
-
-def _non_negative(value: str) -> int:
-    number = int(value)
-    if number < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return number
-
-
-def _json_object(value: str) -> dict[str, Any]:
-    try:
-        parsed = json.loads(value)
-    except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(f"not valid JSON ({err}): {value}") from None
-    if not isinstance(parsed, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON object, got {value}")
-    return parsed
-
-
-def _add_sampler_options(parser: argparse.ArgumentParser, saved: bool) -> None:
-    default = "the saved agent's" if saved else None
-    parser.add_argument(
-        "--nfe",
-        type=_positive,
-        default=None,
-        help="network evaluations per action chunk (default: "
-        + (default or f"{DEFAULT_FLOW_NFE} for flows, {DEFAULT_DP_NFE} DDIM steps for dp")
-        + ")",
-    )
-    parser.add_argument(
-        "--solver",
-        choices=("euler", "midpoint", "rk4", "dopri5"),
-        default=None,
-        help="ODE solver of flow agents; midpoint uses 2 NFE per step (default: "
-        + (default or DEFAULT_SOLVER)
-        + "; not for dp)",
-    )
-
-
-def _add_eval_options(parser: argparse.ArgumentParser, episodes_flag: str) -> None:
-    """``episodes_flag`` (``--episodes`` of eval; ``--eval-episodes`` of train, where 0 skips)."""
-    skippable = episodes_flag == "--eval-episodes"
-    parser.add_argument(
-        episodes_flag,
-        type=_non_negative if skippable else _positive,
-        default=50,
-        help="evaluation episodes, seeds --eval-seed .. --eval-seed + N - 1"
-        + ("; 0 skips the evaluation" if skippable else ""),
-    )
-    parser.add_argument(
-        "--eval-seed",
-        type=int,
-        default=EVAL_SEED,
-        help="reset seed of the first evaluation episode, away from the demo seeds 0, 1, ...",
-    )
-    parser.add_argument(
-        "--eval-envs",
-        type=_positive,
-        default=2,
-        help="environments stepped in parallel subprocesses during evaluation",
-    )
-    parser.add_argument(
-        "--deterministic",
-        action="store_true",
-        help="reuse one fixed initial noise for every chunk (default: fresh seeded noise per "
-        "chunk, as Diffusion Policy evaluates)",
-    )
-
-
 def _add_train(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train",
@@ -231,24 +137,32 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--obs", default=None, help="observation mode (default: the task's first, e.g. state)"
     )
+    d = TrainSettings()
+    parser.add_argument(
+        "--method",
+        choices=list(METHODS),
+        default=d.method,
+        help="cot: conditional OT (COT Policy); ot: OT-CFM; cfm: plain conditional flow "
+        "matching (independent coupling); dp: Diffusion Policy (DDPM, DDIM sampling)",
+    )
     parser.add_argument(
         "--coupling",
-        choices=COUPLINGS,
-        default="cot",
-        help="cot: conditional OT (COT Policy); ot: OT-CFM; independent: plain CFM; "
-        "dp: Diffusion Policy (DDPM, DDIM sampling)",
+        dest="method",
+        choices=[*METHODS, *METHOD_ALIASES],
+        help="deprecated alias of --method (independent is cfm; default: --method's)",
+        default=argparse.SUPPRESS,
     )
-    parser.add_argument("--steps", type=_positive, default=5000, help="gradient steps")
+    parser.add_argument("--steps", type=_positive, default=d.steps, help="gradient steps")
     parser.add_argument(
         "--policy",
-        choices=("MlpPolicy", "UnetPolicy", "CnnUnetPolicy"),
+        choices=POLICY_NAMES,
         default=None,
         help="network (default: the task's, UnetPolicy for state and CnnUnetPolicy for pixels)",
     )
     parser.add_argument(
         "--preset",
-        choices=("dp", "dp-image", "cpu", "tiny"),
-        default="cpu",
+        choices=list(UNET_PRESETS),
+        default=d.preset,
         help="U-Net size preset (UnetPolicy / CnnUnetPolicy only)",
     )
     parser.add_argument(
@@ -258,17 +172,24 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         help="network keyword arguments as JSON, e.g. '{\"hidden_dim\": 512}' for MlpPolicy",
     )
     _add_sampler_options(parser, saved=False)
-    parser.add_argument("--batch-size", type=_positive, default=256, help="minibatch size")
-    parser.add_argument("--lr", type=float, default=1e-4, help="AdamW peak learning rate")
+    parser.add_argument("--batch-size", type=_positive, default=d.batch_size, help="minibatch")
     parser.add_argument(
-        "--n-clusters", type=_positive, default=64, help="K-means clusters of the COT conditions"
+        "--lr",
+        dest="learning_rate",
+        metavar="LR",
+        type=float,
+        default=d.learning_rate,
+        help="peak AdamW lr",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of weights, batches and noise")
-    parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda, ...")
+    parser.add_argument(
+        "--n-clusters", type=_positive, default=d.n_clusters, help="K-means K of COT conditions"
+    )
+    parser.add_argument("--seed", type=int, default=d.seed, help="seed of weights, batches, noise")
+    parser.add_argument("--device", default=d.device, help="torch device: auto, cpu, cuda, ...")
     parser.add_argument(
         "--num-workers",
         type=_non_negative,
-        default=0,
+        default=d.num_workers,
         help="DataLoader workers building batches (and couplings) beside training",
     )
     parser.add_argument(
@@ -302,32 +223,16 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from cot_gym.tasks import get_task
-    from cot_gym.train import TrainSettings, ensure_dataset, evaluate_agent, train_agent
+    from cot_gym.train import ensure_dataset, evaluate_agent, train_agent
 
     try:
         spec = get_task(args.task)
         spec.make_env(args.obs).close()
-        settings = TrainSettings(
-            task=spec.name,
-            obs_mode=args.obs,
-            coupling=args.coupling,
-            steps=args.steps,
-            policy=args.policy,
-            preset=args.preset,
-            policy_kwargs=args.policy_kwargs,
-            nfe=args.nfe,
-            solver=args.solver,
-            batch_size=args.batch_size,
-            learning_rate=args.lr,
-            n_clusters=args.n_clusters,
-            seed=args.seed,
-            device=args.device,
-            num_workers=args.num_workers,
-        )
+        settings = fields_from_args(TrainSettings, args, task=spec.name, obs_mode=args.obs)
     except (KeyError, ValueError) as err:  # unknown task / obs mode, bad combination
         raise SystemExit(f"cot-gym train: error: {err}") from None
     obs_mode = args.obs or spec.default_obs_mode
-    out = Path(args.out or f"runs/{spec.name}-{obs_mode}-{args.coupling}")
+    out = Path(args.out or f"runs/{spec.name}-{obs_mode}-{settings.method}")
     progress = not args.no_progress
     dataset = ensure_dataset(
         spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=progress
@@ -344,27 +249,6 @@ def _train(args: argparse.Namespace) -> int:
         )  # fmt: skip
         _print_eval(result, _label(agent), out / "eval.json")
     return 0
-
-
-def _label(agent: Any) -> str:
-    """A column header such as ``cot midpoint NFE 2`` or ``dp DDIM NFE 10``."""
-    name = getattr(agent, "coupling_name", "dp")
-    sampler = getattr(agent, "solver", "DDIM")
-    return f"{name} {sampler} NFE {agent.nfe}"
-
-
-def _print_eval(result: Any, label: str, json_path: Path) -> None:
-    from cot_gym.evaluate import results_table
-
-    print(results_table([result], [label]))
-    if result.score_name is not None:
-        print(
-            f"mean max {result.score_name}: the mean over episodes of each episode's best "
-            f"{result.score_name} (Diffusion Policy's score); success rate: the share of "
-            "episodes that reach the task's success rule."
-        )
-    result.save_json(json_path)
-    print(f"wrote {json_path}" + (f" and {result.video_path}" if result.video_path else ""))
 
 
 def _add_eval(subparsers: argparse._SubParsersAction) -> None:
@@ -459,106 +343,13 @@ def _bench(args: argparse.Namespace) -> int:
     return subprocess.call([sys.executable, str(script), *args.script_args], cwd=script.parents[1])
 
 
-def _add_quickstart(subparsers: argparse._SubParsersAction) -> None:
-    from cot_gym.quickstart import QuickstartConfig
-
-    d = QuickstartConfig()
-    parser = subparsers.add_parser(
-        "quickstart",
-        help="the README's main job: push-T demos, COT vs CFM trained and evaluated on CPU",
-        description=(
-            "Collect push-T (state) expert demos, train COT and plain CFM (coupling "
-            "'independent') with the same network, data, seed and steps (in parallel, one "
-            "core each), evaluate both on the same held-out seeds at the same NFE, print the "
-            "table and save both agents, a GIF of COT rollouts and OUT/quickstart.json. All "
-            "seeds are fixed. The defaults take about 10-15 minutes on 2 CPU cores."
-        ),
-        formatter_class=HelpFormatter,
-    )
-    parser.add_argument("--out", default=str(d.out), help="output folder")
-    parser.add_argument(
-        "--episodes", type=_positive, default=d.episodes, help="expert demos to collect"
-    )
-    parser.add_argument(
-        "--steps", type=_positive, default=d.steps, help="training steps of each method"
-    )
-    parser.add_argument(
-        "--policy",
-        choices=("MlpPolicy", "UnetPolicy"),
-        default=d.policy,
-        help="network of both methods",
-    )
-    parser.add_argument(
-        "--preset",
-        choices=("dp", "cpu", "tiny"),
-        default=d.preset,
-        help="U-Net size preset (with --policy UnetPolicy)",
-    )
-    parser.add_argument(
-        "--policy-kwargs",
-        type=_json_object,
-        default=None,
-        help="network keyword arguments as JSON (default: the network's own)",
-    )
-    parser.add_argument("--batch-size", type=_positive, default=d.batch_size, help="minibatch")
-    parser.add_argument("--lr", type=float, default=d.learning_rate, help="peak learning rate")
-    parser.add_argument(
-        "--eval-episodes", type=_positive, default=d.eval_episodes, help="evaluation episodes"
-    )
-    parser.add_argument("--nfe", type=_positive, default=d.nfe, help="NFE of both methods")
-    parser.add_argument(
-        "--solver",
-        choices=("euler", "midpoint", "rk4"),
-        default=d.solver,
-        help="ODE solver of both methods (midpoint: 2 NFE per step)",
-    )
-    parser.add_argument("--seed", type=int, default=d.seed, help="training seed of both")
-    parser.add_argument(
-        "--jobs", type=_positive, default=d.jobs, help="methods trained at the same time"
-    )
-    parser.add_argument("--device", default=d.device, help="torch device")
-    parser.add_argument(
-        "--no-nfe1", action="store_true", help="skip the extra columns of both at Euler NFE 1"
-    )
-    parser.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.set_defaults(func=_quickstart)
-
-
-def _quickstart(args: argparse.Namespace) -> int:
-    from cot_gym.quickstart import QuickstartConfig, run_quickstart
-
-    run_quickstart(
-        QuickstartConfig(
-            out=Path(args.out),
-            episodes=args.episodes,
-            steps=args.steps,
-            policy=args.policy,
-            preset=args.preset,
-            policy_kwargs=args.policy_kwargs,
-            batch_size=args.batch_size,
-            learning_rate=args.lr,
-            eval_episodes=args.eval_episodes,
-            nfe=args.nfe,
-            solver=args.solver,
-            seed=args.seed,
-            jobs=args.jobs,
-            device=args.device,
-            nfe1_columns=not args.no_nfe1,
-            gif=not args.no_gif,
-            progress=not args.no_progress,
-        )
-    )
-    return 0
-
-
 #: The subcommands, each ``(subparsers) -> None``; the CLI adds them in this order.
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_collect,
     _add_train,
     _add_eval,
     _add_bench,
-    _add_quickstart,
+    add_quickstart_command,
 ]
 
 

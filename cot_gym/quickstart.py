@@ -13,6 +13,7 @@ on the same machine reproduces the numbers.
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing
 import os
@@ -23,6 +24,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from agents.config import EVALS_PER_STEP, CotConfig, TrainConfig
+from cot_gym.cli_options import HelpFormatter, _json_object, _positive, fields_from_args
 from cot_gym.train import (
     EVAL_SEED,
     TrainSettings,
@@ -35,18 +38,21 @@ from cot_gym.train import (
 if TYPE_CHECKING:
     from cot_gym.evaluate import EvalResult
 
-__all__ = ["METHODS", "QuickstartConfig", "run_quickstart"]
+__all__ = ["METHODS", "QuickstartConfig", "add_quickstart_command", "run_quickstart"]
 
-#: Method label -> coupling, in table order.
-METHODS = {"COT": "cot", "CFM": "independent"}
+#: Method label -> training method (`cot_gym.train.METHODS`), in table order.
+METHODS = {"COT": "cot", "CFM": "cfm"}
 
 
 @dataclass(frozen=True)
 class QuickstartConfig:
-    """The quickstart's budget; the defaults are the README's run (about 12 min on 2 cores).
+    """The quickstart's budget; the defaults are the README's run (its time and table:
+    ``docs/results/quickstart.md``).
 
-    ``policy="MlpPolicy"`` because a CPU core trains it ~20x more steps per minute than the
-    U-Net ``cpu`` preset, which is what decides the score in a few minutes of training.
+    ``policy="MlpPolicy"`` because a CPU core trains it many times more steps per minute than
+    the U-Net ``cpu`` preset, which is what decides the score in a few minutes of training;
+    for the same reason the learning rate is above the agents' default. Every other
+    training default is the agents' own (`agents.config`).
     """
 
     out: Path = Path("quickstart")
@@ -55,11 +61,11 @@ class QuickstartConfig:
     policy: str = "MlpPolicy"
     preset: str | None = "cpu"
     policy_kwargs: dict[str, Any] | None = None
-    batch_size: int = 256
+    batch_size: int = TrainConfig.batch_size
     learning_rate: float = 1e-3
     eval_episodes: int = 50
-    nfe: int = 2
-    solver: str = "midpoint"
+    nfe: int = CotConfig.nfe
+    solver: str = CotConfig.solver
     seed: int = 0
     jobs: int = 2
     device: str = "cpu"
@@ -93,7 +99,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         seed=config.seed,
         device=config.device,
     )
-    runs = {label: replace(base, coupling=coupling) for label, coupling in METHODS.items()}
+    runs = {label: replace(base, method=method) for label, method in METHODS.items()}
     train_start = time.perf_counter()
     model_paths = _train_all(runs, dataset, out, config.jobs, config.progress)
     train_s = time.perf_counter() - train_start
@@ -223,3 +229,86 @@ def _cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
+    d = QuickstartConfig()
+    parser = subparsers.add_parser(
+        "quickstart",
+        help="the README's main job: push-T demos, COT vs CFM trained and evaluated on CPU",
+        description=(
+            "Collect push-T (state) expert demos, train COT and plain CFM (coupling "
+            "'independent') with the same network, data, seed and steps (in parallel, one "
+            "core each), evaluate both on the same held-out seeds at the same NFE, print the "
+            "table and save both agents, a GIF of COT rollouts and OUT/quickstart.json. All "
+            "seeds are fixed."
+        ),
+        formatter_class=HelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, default=d.out, help="output folder")
+    parser.add_argument(
+        "--episodes", type=_positive, default=d.episodes, help="expert demos to collect"
+    )
+    parser.add_argument(
+        "--steps", type=_positive, default=d.steps, help="training steps of each method"
+    )
+    parser.add_argument(
+        "--policy",
+        choices=("MlpPolicy", "UnetPolicy"),
+        default=d.policy,
+        help="network of both methods",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("dp", "cpu", "tiny"),
+        default=d.preset,
+        help="U-Net size preset (with --policy UnetPolicy)",
+    )
+    parser.add_argument(
+        "--policy-kwargs",
+        type=_json_object,
+        default=None,
+        help="network keyword arguments as JSON (default: the network's own)",
+    )
+    parser.add_argument("--batch-size", type=_positive, default=d.batch_size, help="minibatch")
+    parser.add_argument(
+        "--lr",
+        dest="learning_rate",
+        metavar="LR",
+        type=float,
+        default=d.learning_rate,
+        help="peak lr",
+    )
+    parser.add_argument(
+        "--eval-episodes", type=_positive, default=d.eval_episodes, help="evaluation episodes"
+    )
+    parser.add_argument("--nfe", type=_positive, default=d.nfe, help="NFE of both methods")
+    parser.add_argument(
+        "--solver",
+        choices=list(EVALS_PER_STEP),
+        default=d.solver,
+        help="ODE solver of both methods (midpoint: 2 NFE per step)",
+    )
+    parser.add_argument("--seed", type=int, default=d.seed, help="training seed of both")
+    parser.add_argument(
+        "--jobs", type=_positive, default=d.jobs, help="methods trained at the same time"
+    )
+    parser.add_argument("--device", default=d.device, help="torch device")
+    parser.add_argument(
+        "--no-nfe1", action="store_true", help="skip the extra columns of both at Euler NFE 1"
+    )
+    parser.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(func=_quickstart)
+
+
+def _quickstart(args: argparse.Namespace) -> int:
+    config = fields_from_args(
+        QuickstartConfig,
+        args,
+        nfe1_columns=not args.no_nfe1,
+        gif=not args.no_gif,
+        progress=not args.no_progress,
+    )
+    run_quickstart(config)
+    return 0

@@ -1,7 +1,7 @@
 """From a task name to a trained, saved agent: the pipeline behind ``cot-gym train``.
 
 >>> from cot_gym.train import TrainSettings, ensure_dataset, train_agent
->>> settings = TrainSettings(task="pusht", coupling="cot", steps=5000)
+>>> settings = TrainSettings(task="pusht", method="cot", steps=5000)
 >>> dataset = ensure_dataset("pusht", episodes=200)           # collects once, then reuses
 >>> agent = train_agent(settings, dataset, "runs/pusht-cot")  # runs/pusht-cot/model.zip
 
@@ -21,10 +21,11 @@ if TYPE_CHECKING:  # the CLI imports this module; torch loads only when an agent
     from agents.common.base_agent import BaseAgent
     from cot_gym.evaluate import EvalResult
 
+from agents.config import CotConfig, TrainConfig
+
 __all__ = [
-    "COUPLINGS",
+    "METHODS",
     "TrainSettings",
-    "default_dataset_id",
     "ensure_dataset",
     "evaluate_agent",
     "load_agent",
@@ -32,12 +33,12 @@ __all__ = [
     "train_agent",
 ]
 
-#: ``--coupling`` choices: the three `CotAgent` couplings and Diffusion Policy (``"dp"``).
-COUPLINGS = ("cot", "ot", "independent", "dp")
-#: Sampler used when none is given: COT's official midpoint (NFE 2 = one midpoint step).
-DEFAULT_SOLVER = "midpoint"
-DEFAULT_FLOW_NFE = 2
-#: DDIM steps of the Diffusion Policy baseline when none is given.
+#: ``--method`` choices -> the `CotAgent` coupling they train with (None: Diffusion Policy).
+METHODS = {"cot": "cot", "ot": "ot", "cfm": "independent", "dp": None}
+#: The old ``--coupling`` names of the methods that differ.
+METHOD_ALIASES = {"independent": "cfm"}
+#: DDIM steps of a Diffusion Policy training run when none is given (the agent's own default,
+#: `agents.config.DiffusionConfig.nfe`, is Diffusion Policy's full schedule).
 DEFAULT_DP_NFE = 10
 #: Reset seeds of evaluation episodes start here, far from the demo seeds (0, 1, ...).
 EVAL_SEED = 100_000
@@ -48,43 +49,52 @@ _UNET_POLICIES = ("UnetPolicy", "CnnUnetPolicy")
 class TrainSettings:
     """What defines a training run; saved as ``train.json`` beside the model.
 
-    ``policy=None`` takes the task's default (`TaskSpec.agent_settings`); ``preset`` is the
-    U-Net size preset (ignored by ``MlpPolicy``); ``nfe``/``solver`` ``None`` take
-    :data:`DEFAULT_FLOW_NFE`/:data:`DEFAULT_SOLVER` (flows) or :data:`DEFAULT_DP_NFE` (DP).
+    The agent settings' defaults are those of `agents.config` (`TrainConfig`, `CotConfig`).
+
+    Args:
+        task: A task name (`cot_gym.tasks`).
+        obs_mode: The task's observation mode (None: its first).
+        method: One of :data:`METHODS` (``"coupling"`` names like ``"independent"`` work too).
+        steps: Gradient steps.
+        policy: The network (None: the task's, `TaskSpec.agent_settings`).
+        preset: The U-Net size preset (ignored by ``MlpPolicy``).
+        policy_kwargs: More network keyword arguments.
+        nfe: Network evaluations per chunk (None: `CotConfig.nfe` for flows,
+            :data:`DEFAULT_DP_NFE` for Diffusion Policy).
+        solver: The flows' ODE solver (None: `CotConfig.solver`); not for ``"dp"``.
+        batch_size: Minibatch size.
+        learning_rate: Peak learning rate.
+        n_clusters: K-means clusters of the COT conditions.
+        seed: Seed of weights, batches and noise.
+        device: Torch device.
+        num_workers: DataLoader workers building batches beside training.
     """
 
     task: str = "pusht"
     obs_mode: str | None = None
-    coupling: str = "cot"
+    method: str = "cot"
     steps: int = 5000
     policy: str | None = None
     preset: str | None = "cpu"
     policy_kwargs: dict[str, Any] | None = None
     nfe: int | None = None
     solver: str | None = None
-    batch_size: int = 256
-    learning_rate: float = 1e-4
-    n_clusters: int = 64
+    batch_size: int = TrainConfig.batch_size
+    learning_rate: float = TrainConfig.learning_rate
+    n_clusters: int = CotConfig.n_clusters
     seed: int = 0
     device: str = "auto"
-    num_workers: int = 0
+    num_workers: int = TrainConfig.num_workers
 
     def __post_init__(self) -> None:
-        if self.coupling not in COUPLINGS:
-            raise ValueError(f"coupling must be one of {list(COUPLINGS)}, got {self.coupling!r}")
-        if self.coupling == "dp" and self.solver is not None:
+        object.__setattr__(self, "method", METHOD_ALIASES.get(self.method, self.method))
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {list(METHODS)}, got {self.method!r}")
+        if self.method == "dp" and self.solver is not None:
             raise ValueError("Diffusion Policy samples with DDIM: solver applies to flows only")
         for name in ("steps", "batch_size", "n_clusters"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-
-def default_dataset_id(task: str, obs_mode: str | None = None) -> str:
-    """The Minari id ``cot-gym collect`` gives a task's demos: ``cot_gym/<task>-<obs>-v0``."""
-    from cot_gym.tasks import get_task
-
-    spec = get_task(task)
-    return f"cot_gym/{spec.name}-{obs_mode or spec.default_obs_mode}-v0"
 
 
 def ensure_dataset(
@@ -109,7 +119,7 @@ def ensure_dataset(
 
     spec = get_task(task)
     obs_mode = obs_mode or spec.default_obs_mode
-    dataset_id = dataset_id or default_dataset_id(task, obs_mode)
+    dataset_id = dataset_id or spec.dataset_id(obs_mode)
     folder = (Path(root) if root is not None else get_dataset_path()) / dataset_id
     if folder.is_dir():
         return folder
@@ -133,7 +143,7 @@ def ensure_dataset(
 
 
 def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
-    """A fresh `CotAgent` (or `DiffusionAgent` for ``coupling="dp"``) for the task."""
+    """A fresh `CotAgent` (or `DiffusionAgent` for ``method="dp"``) for the task."""
     from agents import CotAgent, DiffusionAgent
     from cot_gym.tasks import get_task
 
@@ -153,14 +163,14 @@ def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
         verbose=verbose,
         num_workers=settings.num_workers,
     )
-    if settings.coupling == "dp":
+    if settings.method == "dp":
         return DiffusionAgent(policy, nfe=settings.nfe or DEFAULT_DP_NFE, **common)
     return CotAgent(
         policy,
-        coupling=settings.coupling,
+        coupling=METHODS[settings.method],
         n_clusters=settings.n_clusters,
-        solver=settings.solver or DEFAULT_SOLVER,
-        nfe=settings.nfe or DEFAULT_FLOW_NFE,
+        solver=settings.solver or CotConfig.solver,
+        nfe=settings.nfe or CotConfig.nfe,
         **common,
     )
 
@@ -176,10 +186,15 @@ def train_agent(
 ) -> BaseAgent:
     """Train per ``settings`` on ``dataset`` and save ``out_dir/model.zip`` and ``train.json``.
 
-    :param dataset: a Minari dataset, its folder or its id (what ``agent.learn`` takes).
-    :param checkpoint_every: also save ``out_dir/checkpoints/model_<step>_steps.zip`` every
-        this many steps (SB3's ``CheckpointCallback``); 0 saves none.
-    :param callbacks: more SB3 callbacks for ``learn``.
+    Args:
+        settings: The run.
+        dataset: A Minari dataset, its folder or its id (what ``agent.learn`` takes).
+        out_dir: Where the model, ``train.json`` and checkpoints go.
+        checkpoint_every: Also save ``out_dir/checkpoints/model_<step>_steps.zip`` every
+            this many steps (SB3's ``CheckpointCallback``); 0 saves none.
+        progress: Show a progress bar.
+        callbacks: More SB3 callbacks for ``learn``.
+        verbose: The agent's verbosity.
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
 
@@ -202,28 +217,17 @@ def train_agent(
 
 
 def load_agent(path: str | Path, device: str = "cpu", **overrides: Any) -> BaseAgent:
-    """Load a saved `CotAgent` or `DiffusionAgent`, whichever ``path`` holds.
+    """`agents.load` on ``device``, with a bad override reported as a ``ValueError``.
 
     ``overrides`` (e.g. ``nfe``, ``solver``) replace saved settings that leave the network
     as it is; ``solver`` is refused for a `DiffusionAgent` (it samples with DDIM).
     """
-    from agents import CotAgent, DiffusionAgent
+    import agents
 
     try:
-        return CotAgent.load(path, device=device, **overrides)
-    except ValueError as err:  # a DiffusionAgent archive, or a bad archive / override
-        cot_error = str(err)
-    dp_overrides = {k: v for k, v in overrides.items() if k != "solver"}
-    try:
-        agent = DiffusionAgent.load(path, device=device, **dp_overrides)
-    except ValueError as err:
-        raise ValueError(f"{cot_error}; {err}") from None
-    if "solver" in overrides:
-        raise ValueError(
-            f"{str(path)!r} holds a DiffusionAgent, which samples with DDIM: "
-            "solver applies to flow agents only"
-        )
-    return agent
+        return agents.load(path, device=device, **overrides)
+    except TypeError as err:  # a setting the saved agent's kind does not have
+        raise ValueError(f"{str(path)!r}: {err}") from None
 
 
 def evaluate_agent(
@@ -242,8 +246,8 @@ def evaluate_agent(
     The one place the CLI calls the evaluation harness. The initial noise is drawn afresh for
     every chunk (seeded by the agent, so a run repeats), as Diffusion Policy evaluates:
     ``deterministic=True`` reuses one fixed noise for every chunk, which biases a flow
-    policy towards one fixed quantile of its chunk distribution (on push-T it cost COT a
-    third of its coverage).
+    policy towards one fixed quantile of its chunk distribution (see
+    ``docs/results/quickstart.md``).
     """
     from cot_gym.evaluate import evaluate
 

@@ -108,22 +108,13 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
             )
         return dataclasses.replace(base, **settings)
 
-    # The chunk layout is read everywhere (and by callbacks and wrappers): plain properties.
-    @property
-    def horizon(self) -> int:
-        return self.config.horizon
-
-    @property
-    def n_obs_steps(self) -> int:
-        return self.config.n_obs_steps
-
-    @property
-    def n_action_steps(self) -> int:
-        return self.config.n_action_steps
-
-    @property
-    def seed(self) -> int:
-        return self.config.seed
+    def __getattr__(self, name: str) -> Any:
+        # Settings read as attributes (``agent.horizon``, ``agent.batch_size``) come from the
+        # config, their one home; the network and EMA (``policy``, ``ema``) are attributes.
+        config = self.__dict__.get("config")
+        if config is not None and name in {f.name for f in dataclasses.fields(config)}:
+            return getattr(config, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # ------------------------------------------------------------------ subclass hooks
     @abstractmethod
