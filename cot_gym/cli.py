@@ -19,13 +19,13 @@ from cot_gym.cli_options import (
     HelpFormatter,
     _add_eval_options,
     _add_sampler_options,
-    _json_object,
     _label,
     _non_negative,
     _positive,
     _print_eval,
     _task_help,
     _task_pieces,
+    add_optimiser_options,
     fields_from_args,
 )
 from cot_gym.quickstart import add_quickstart_command
@@ -165,22 +165,8 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         default=d.preset,
         help="U-Net size preset (UnetPolicy / CnnUnetPolicy only)",
     )
-    parser.add_argument(
-        "--policy-kwargs",
-        type=_json_object,
-        default=None,
-        help="network keyword arguments as JSON, e.g. '{\"hidden_dim\": 512}' for MlpPolicy",
-    )
     _add_sampler_options(parser, saved=False)
-    parser.add_argument("--batch-size", type=_positive, default=d.batch_size, help="minibatch")
-    parser.add_argument(
-        "--lr",
-        dest="learning_rate",
-        metavar="LR",
-        type=float,
-        default=d.learning_rate,
-        help="peak AdamW lr",
-    )
+    add_optimiser_options(parser, d)
     parser.add_argument(
         "--n-clusters", type=_positive, default=d.n_clusters, help="K-means K of COT conditions"
     )

@@ -141,6 +141,27 @@ def _print_eval(result: Any, label: str, json_path: Path) -> None:
     print(f"wrote {json_path}" + (f" and {result.video_path}" if result.video_path else ""))
 
 
+def add_optimiser_options(parser: argparse.ArgumentParser, defaults: Any) -> None:
+    """``--policy-kwargs``, ``--batch-size`` and ``--lr``, defaults from ``defaults``' fields."""
+    parser.add_argument(
+        "--policy-kwargs",
+        type=_json_object,
+        default=None,
+        help="network keyword arguments as JSON, e.g. '{\"hidden_dim\": 512}' for MlpPolicy",
+    )
+    parser.add_argument(
+        "--batch-size", type=_positive, default=defaults.batch_size, help="minibatch size"
+    )
+    parser.add_argument(
+        "--lr",
+        dest="learning_rate",
+        metavar="LR",
+        type=float,
+        default=defaults.learning_rate,
+        help="peak AdamW learning rate",
+    )
+
+
 def fields_from_args(cls: type, args: argparse.Namespace, **given: Any) -> Any:
     """``cls(**given)`` with every other field of the dataclass ``cls`` that ``args`` holds."""
     names = {f.name for f in dataclasses.fields(cls)} - set(given)

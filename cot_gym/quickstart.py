@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from agents.config import EVALS_PER_STEP, CotConfig, TrainConfig
-from cot_gym.cli_options import HelpFormatter, _json_object, _positive, fields_from_args
+from cot_gym.cli_options import HelpFormatter, _positive, add_optimiser_options, fields_from_args
 from cot_gym.train import (
     EVAL_SEED,
     TrainSettings,
@@ -264,21 +264,7 @@ def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
         default=d.preset,
         help="U-Net size preset (with --policy UnetPolicy)",
     )
-    parser.add_argument(
-        "--policy-kwargs",
-        type=_json_object,
-        default=None,
-        help="network keyword arguments as JSON (default: the network's own)",
-    )
-    parser.add_argument("--batch-size", type=_positive, default=d.batch_size, help="minibatch")
-    parser.add_argument(
-        "--lr",
-        dest="learning_rate",
-        metavar="LR",
-        type=float,
-        default=d.learning_rate,
-        help="peak lr",
-    )
+    add_optimiser_options(parser, d)
     parser.add_argument(
         "--eval-episodes", type=_positive, default=d.eval_episodes, help="evaluation episodes"
     )

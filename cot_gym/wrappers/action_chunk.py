@@ -41,7 +41,7 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
     executes rows ``n_obs_steps - 1 .. n_obs_steps - 2 + n_action_steps`` and stops early when
     the inner env terminates or truncates. The reward is the sum of the executed steps'
     rewards; ``info`` is the last inner step's, plus ``reward_max`` (their max),
-    ``n_env_steps`` (how many ran) and ``executed_actions``, the ``(n_env_steps, act_dim)``
+    ``n_env_steps`` (how many ran) and ``executed_actions``, a tuple of the ``n_env_steps``
     actions the inner env received (chunk rows, or the ensembled actions).
 
     With ``temporal_ensemble=k`` (ACT's temporal ensembling) the policy is queried every
@@ -171,8 +171,10 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if terminated or truncated:
                 break
         n = len(rewards)
-        info = {**info, "reward_max": max(rewards), "n_env_steps": n,
-                "executed_actions": np.array(rows[:n])}  # fmt: skip
+        # A tuple of rows, not an array: Gymnasium's vector envs batch an array info only when
+        # every sub-env's has the same shape, and an episode's end cuts a chunk short.
+        executed = tuple(rows[:n])
+        info = {**info, "reward_max": max(rewards), "n_env_steps": n, "executed_actions": executed}
         return self._stacked_window(), float(sum(rewards)), terminated, truncated, info
 
     def _stacked_window(self) -> Any:

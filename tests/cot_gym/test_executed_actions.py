@@ -55,8 +55,8 @@ def test_executed_actions_are_what_the_inner_env_received(ensemble) -> None:
     for _ in range(6):
         chunk, _ = policy.predict(np.zeros((1, 2)))
         *_, truncated, info = env.step(chunk[0])
-        assert info["executed_actions"].shape == (info["n_env_steps"], 2)
-        executed.append(info["executed_actions"])
+        assert np.shape(info["executed_actions"]) == (info["n_env_steps"], 2)
+        executed.append(np.asarray(info["executed_actions"]))
         if truncated:
             break
     np.testing.assert_array_equal(np.concatenate(executed), np.stack(inner.log[-1]))
