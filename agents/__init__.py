@@ -7,9 +7,16 @@ settings and their defaults) is cheap to import on its own.
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from typing import TYPE_CHECKING, Any
 
 from agents.config import CotConfig, DiffusionConfig, TrainConfig
+
+# Idle OpenMP threads sleep instead of spinning, so threads on shared cores do not starve the
+# ones they wait for (`agents.common.threads`). OpenMP reads this once, when torch loads.
+if "torch" not in sys.modules:
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 if TYPE_CHECKING:
     from agents.common.persistence import load

@@ -151,6 +151,13 @@ class CotAgent(BaseAgent):
         chunks, self.last_nfe = integrate(field, noise, self.solver, self.nfe)
         return chunks
 
+    def _sampler_settings(self) -> tuple[str, int] | None:
+        """Fixed-grid solvers trace to one graph per (solver, NFE); dopri5 adapts per call."""
+        if self.solver == "dopri5":
+            return None
+        check_solver(self.solver, self.nfe)
+        return self.solver, int(self.nfe)
+
     # ------------------------------------------------------------------ persistence
     def _extra_state(self) -> dict[str, Any]:
         state: dict[str, Any] = {}

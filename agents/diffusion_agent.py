@@ -115,3 +115,8 @@ class DiffusionAgent(BaseAgent):
         chunks = self.noise_scheduler.ddim_sample(eps_model, noise, int(self.nfe))
         self.last_nfe = calls
         return chunks
+
+    def _sampler_settings(self) -> tuple[str, int]:
+        """Deterministic DDIM traces to one graph per NFE."""
+        check_ddim_nfe(self.nfe, self.config.num_train_timesteps)
+        return "ddim", int(self.nfe)

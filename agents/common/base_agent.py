@@ -32,6 +32,15 @@ from agents.data import WindowDataset
 from agents.policies import ChunkPolicy, build_policy
 
 
+def _fused_adamw(device: torch.device) -> bool | None:
+    """Whether AdamW has a fused kernel for ``device`` (CPU since torch 2.4); None: default."""
+    if device.type == "cuda" or (
+        device.type == "cpu" and torch.torch_version.TorchVersion(torch.__version__) >= "2.4"
+    ):
+        return True
+    return None
+
+
 class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
     """An offline chunk-policy learner with Stable-Baselines3's learn/predict/save/load.
 
@@ -89,6 +98,7 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         self._n_learn_calls = 0
         self._logger: Logger | None = None
         self._predict_rng = torch.Generator().manual_seed(self.seed)
+        self._traced_samplers: dict[tuple[Any, ...], Any] = {}
 
     @classmethod
     def make_config(cls, config: TrainConfig | None, settings: Mapping[str, Any]) -> TrainConfig:
@@ -198,5 +208,8 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
             lr=config.learning_rate,
             betas=(0.95, 0.999),
             weight_decay=config.weight_decay,
+            # The fused kernel updates every tensor in one pass; on CPU the default is a
+            # Python loop over parameters (docs/results/speed.md, optimiser table).
+            fused=_fused_adamw(self.device),
         )
         self.ema = EMA(self.policy) if config.ema else None

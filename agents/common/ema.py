@@ -35,8 +35,11 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         decay = self.decay()
-        for avg, new in zip(self.averaged.parameters(), model.parameters(), strict=True):
-            avg.lerp_(new.detach(), 1.0 - decay)
+        averaged, new = list(self.averaged.parameters()), list(model.parameters())
+        if len(averaged) != len(new):
+            raise ValueError(f"EMA holds {len(averaged)} parameters, the model {len(new)}")
+        # One multi-tensor kernel, not a Python loop of per-tensor lerps (the same values).
+        torch._foreach_lerp_(averaged, new, 1.0 - decay)
         for avg, new in zip(self.averaged.buffers(), model.buffers(), strict=True):
             avg.copy_(new)
         self.step += 1

@@ -16,6 +16,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from agents.common.batches import batch_loader
+from agents.common.threads import warn_if_oversubscribed
 from agents.data import DatasetLike, Demonstrations, WindowDataset
 
 if TYPE_CHECKING:
@@ -63,6 +64,9 @@ class TrainingMixin:
         if not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
         first_call = self.policy is None
+        warn_if_oversubscribed()
+        # Traced samplers share the weights, but not a network or normaliser rebuilt here.
+        self._traced_samplers.clear()
         windows = self._setup(Demonstrations.from_dataset(dataset))
         fitted = self._prepare_training(windows) if first_call else None
         callback = self._init_callback(callback)
@@ -82,8 +86,10 @@ class TrainingMixin:
             window_loss.append(self._train_step(batch, scheduler))
             bar.update()
             if step % log_interval == 0 or step == n_steps:
-                bar.set_postfix(loss=f"{np.mean(window_loss):.4f}")
-                self._log(window_loss, scheduler, step / (time.perf_counter() - start))
+                # One device sync per log interval, not per step.
+                mean_loss = torch.stack(window_loss).mean().item()
+                bar.set_postfix(loss=f"{mean_loss:.4f}")
+                self._log(mean_loss, scheduler, step / (time.perf_counter() - start))
                 window_loss = []
             if not callback.on_step():
                 break
@@ -91,8 +97,8 @@ class TrainingMixin:
         callback.on_training_end()
         return self
 
-    def _train_step(self: BaseAgent, batch: dict[str, Any], scheduler: Any) -> float:
-        """One optimiser step on ``batch``; returns its loss."""
+    def _train_step(self: BaseAgent, batch: dict[str, Any], scheduler: Any) -> torch.Tensor:
+        """One optimiser step on ``batch``; returns its loss (a detached 0-d tensor)."""
         model = self.policy
         # A callback may have called predict (which puts a non-EMA network in eval mode).
         model.train()
@@ -106,10 +112,10 @@ class TrainingMixin:
         if self.ema is not None:
             self.ema.update(model)
         self.num_timesteps += 1
-        return loss.item()
+        return loss.detach()
 
-    def _log(self: BaseAgent, losses: list[float], scheduler: Any, steps_per_s: float) -> None:
-        self.logger.record("train/loss", float(np.mean(losses)))
+    def _log(self: BaseAgent, loss: float, scheduler: Any, steps_per_s: float) -> None:
+        self.logger.record("train/loss", loss)
         self.logger.record("train/learning_rate", scheduler.get_last_lr()[0])
         self.logger.record("time/steps_per_second", steps_per_s)
         self.logger.dump(self.num_timesteps)

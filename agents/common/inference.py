@@ -1,0 +1,168 @@
+"""The fixed-NFE sampler as one module: raw obs window and initial noise in, chunk out.
+
+`ChunkSampler` holds everything between ``predict``'s validated arrays and its result:
+observation normalisation, the encoder, the solver's exactly-``nfe`` network calls (unrolled,
+with the agent's solver and NFE fixed when it is built) and the action unnormalisation.
+`trace_sampler` records it as one TorchScript graph, which `predict` runs on its fast path
+and `export_policy` saves as a standalone artifact.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+
+if TYPE_CHECKING:
+    from agents.common.base_agent import BaseAgent
+
+#: ``(model, global_cond, noise) -> normalised chunks``: the agent's ``_sample``.
+SampleFn = Callable[[nn.Module, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class ChunkSampler(nn.Module):
+    """``(obs window dict, noise (B, horizon, A)) -> chunks (B, horizon, A)`` in env units.
+
+    Low-dim keys take raw float windows ``(B, n_obs_steps, *shape)``; image keys raw uint8
+    windows ``(B, n_obs_steps, H, W, C)``, as ``predict`` receives them.
+
+    Args:
+        agent: A trained agent; its inference network, normalisers and current sampler
+            (solver and NFE) are captured.
+        device: Where the module runs (default: the agent's device).
+    """
+
+    def __init__(self, agent: BaseAgent, device: torch.device | None = None) -> None:
+        super().__init__()
+        device = agent.device if device is None else device
+        model = agent.inference_model
+        # A copy only when moved (export to the CPU): the fast path shares the live weights.
+        self.model = model if device == agent.device else copy.deepcopy(model).to(device)
+        self.sample_fn: SampleFn = agent._sample
+        self.obs_keys = list(agent.obs_shapes)
+        self.image_keys = [k for k in self.obs_keys if k in agent.image_keys]
+        # Buffers by position: state-dict names may not hold the '/' of nested obs keys.
+        for i, key in enumerate(self.obs_keys):
+            if key in self.image_keys:
+                continue
+            normalizer = agent.obs_normalizers[key]
+            self.register_buffer(
+                f"obs_offset_{i}", torch.as_tensor(normalizer.offset, device=device)
+            )
+            self.register_buffer(f"obs_scale_{i}", torch.as_tensor(normalizer.scale, device=device))
+        actions = agent.action_normalizer
+        self.register_buffer("action_offset", torch.as_tensor(actions.offset, device=device))
+        self.register_buffer("action_scale", torch.as_tensor(actions.scale, device=device))
+
+    def forward(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
+        normalized = {}
+        for i, key in enumerate(self.obs_keys):
+            value = obs[key]
+            if key in self.image_keys:
+                # As `normalize_image`: (..., H, W, C) uint8 -> (..., C, H, W) in [-1, 1].
+                value = value.movedim(-1, -3).float() * (2.0 / 255.0) - 1.0
+            else:
+                value = (value.float() - getattr(self, f"obs_offset_{i}")) * getattr(
+                    self, f"obs_scale_{i}"
+                )
+            normalized[key] = value
+        chunks = self.sample_fn(self.model, self.model.encode(normalized), noise)
+        return chunks / self.action_scale + self.action_offset
+
+
+def trace_sampler(
+    sampler: ChunkSampler, obs: Mapping[str, torch.Tensor], noise: torch.Tensor
+) -> torch.jit.ScriptModule:
+    """`sampler` as one TorchScript graph, traced on example inputs.
+
+    The graph shares the sampler's parameters, so in-place weight updates (optimiser, EMA,
+    ``load_state_dict``) reach it; the solver, NFE and time grid are constants in it.
+
+    Args:
+        sampler: The module to trace.
+        obs: An example raw observation window dict, as `ChunkSampler` takes it.
+        noise: An example initial noise ``(B, horizon, A)``.
+    """
+    with warnings.catch_warnings(), torch.no_grad():
+        # torch.jit is deprecated in favour of torch.export, whose CPU runtime needs a C++
+        # toolchain (AOTInductor); traced graphs run on plain torch, which deployment needs.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        return torch.jit.trace(sampler.eval(), (dict(obs), noise), check_trace=False)
+
+
+class ExportedPolicy(nn.Module):
+    """What `export_policy` scripts: a traced `ChunkSampler` plus the noise draw.
+
+    ``forward(obs, noise=None, seed=0)``: with ``noise`` None, the initial noise is
+    ``torch.randn((B, horizon, A), generator=torch.Generator().manual_seed(seed))``.
+    """
+
+    def __init__(self, traced: torch.jit.ScriptModule, horizon: int, action_dim: int) -> None:
+        super().__init__()
+        self.sampler = traced
+        self.horizon = horizon
+        self.action_dim = action_dim
+
+    def forward(
+        self, obs: dict[str, torch.Tensor], noise: torch.Tensor | None = None, seed: int = 0
+    ) -> torch.Tensor:
+        if noise is None:
+            batch = 1
+            for value in obs.values():
+                batch = value.shape[0]
+            generator = torch.Generator()
+            generator.manual_seed(seed)
+            noise = torch.randn([batch, self.horizon, self.action_dim], generator=generator)
+        return self.sampler(obs, noise)
+
+
+def export_policy(agent: BaseAgent, path: str | Path) -> Path:
+    """Write ``agent``'s fixed-NFE policy as a TorchScript file; see `BaseAgent.export`.
+
+    Args:
+        agent: A trained agent, with the solver and NFE to export set.
+        path: The file to write (conventionally ``.pt``).
+
+    Returns:
+        The path written.
+    """
+    if agent.policy is None:
+        raise RuntimeError("nothing to export: the agent has not been trained or loaded")
+    cpu = torch.device("cpu")
+    obs = {
+        key: torch.zeros(
+            (1, agent.n_obs_steps, *shape),
+            dtype=torch.uint8 if key in agent.image_keys else torch.float32,
+        )
+        for key, shape in agent.obs_shapes.items()
+    }
+    noise = torch.zeros((1, agent.horizon, agent.action_dim))
+    traced = trace_sampler(ChunkSampler(agent, cpu), obs, noise)
+    metadata = {
+        "agent": type(agent).__name__,
+        "obs_shapes": {k: list(v) for k, v in agent.obs_shapes.items()},
+        "image_keys": agent.image_keys,
+        "n_obs_steps": agent.n_obs_steps,
+        "n_action_steps": agent.n_action_steps,
+        "horizon": agent.horizon,
+        "action_dim": agent.action_dim,
+        "solver": getattr(agent, "solver", "ddim"),
+        "nfe": agent.nfe,
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.script(ExportedPolicy(traced, agent.horizon, agent.action_dim))
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.jit.save(scripted, str(path), _extra_files={"policy.json": json.dumps(metadata)})
+    return path
+
+
+__all__ = ["ChunkSampler", "ExportedPolicy", "export_policy", "trace_sampler"]

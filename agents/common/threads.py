@@ -1,0 +1,99 @@
+"""Thread defaults that hold up when other processes share the cores.
+
+torch's OpenMP threads spin-wait between parallel regions. When a process runs more threads
+than there are idle cores, a spinning thread holds a core that the thread it waits for
+needs, and a batch-1 forward can slow down by two orders of magnitude
+(``docs/results/speed.md``, contention table). Hence:
+
+- `predict` runs with :data:`PREDICT_THREADS` torch threads (an agent's ``predict_threads``):
+  a batch-1 chunk of these networks is a chain of small kernels that one core runs about as
+  fast as two, and one thread has nobody to wait for.
+- `warn_if_oversubscribed` warns once per process when torch's threads plus the load of
+  other processes exceed the cores; `learn` calls it before training.
+- ``agents`` sets ``OMP_WAIT_POLICY=PASSIVE`` when it is imported before torch and the
+  variable is unset (waiting threads sleep instead of spinning; see `agents/__init__.py`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+
+#: Torch threads `predict` uses by default (None: whatever torch is set to).
+PREDICT_THREADS: int | None = 1
+
+# The process's CPU time and wall clock at import, to tell its own load from others'.
+_START_WALL, _START_CPU = time.monotonic(), time.process_time()
+_warned = False
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity, else the machine's count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def other_load() -> float:
+    """The 1-minute load average less this process's own average CPU use since import."""
+    if not hasattr(os, "getloadavg"):
+        return 0.0
+    elapsed = time.monotonic() - _START_WALL
+    own = (time.process_time() - _START_CPU) / elapsed if elapsed > 0 else 0.0
+    return max(0.0, os.getloadavg()[0] - own)
+
+
+def warn_if_oversubscribed(threads: int | None = None) -> bool:
+    """Warn (once per process) when ``threads`` plus other processes' load exceed the cores.
+
+    Args:
+        threads: The torch threads about to be used (default: ``torch.get_num_threads()``).
+
+    Returns:
+        Whether the process is oversubscribed now (whether or not it warned this time).
+    """
+    global _warned
+    threads = torch.get_num_threads() if threads is None else threads
+    cores = available_cores()
+    load = other_load()
+    # One thread never waits on another; half a core of slack absorbs short spikes.
+    oversubscribed = threads > 1 and load + threads > cores + 0.5
+    if oversubscribed and not _warned:
+        _warned = True
+        warnings.warn(
+            f"torch uses {threads} threads on {cores} cores while other processes keep "
+            f"{load:.1f} cores busy: OpenMP threads spin-waiting on shared cores can make "
+            "every step many times slower. Use torch.set_num_threads(1) (or "
+            "OMP_NUM_THREADS=1), or fewer threads than the free cores.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return oversubscribed
+
+
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with at most ``n`` torch threads (None: unchanged), then restore."""
+    previous = torch.get_num_threads()
+    if n is None or n >= previous:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+__all__ = [
+    "PREDICT_THREADS",
+    "available_cores",
+    "other_load",
+    "torch_threads",
+    "warn_if_oversubscribed",
+]
