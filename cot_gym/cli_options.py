@@ -158,7 +158,7 @@ def add_optimiser_options(parser: argparse.ArgumentParser, defaults: Any) -> Non
         metavar="LR",
         type=float,
         default=defaults.learning_rate,
-        help="peak AdamW learning rate",
+        help="peak AdamW learning rate (None: the task's recipe, 1e-3 for low-dim MLPs)",
     )
 
 

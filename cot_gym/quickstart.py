@@ -1,14 +1,16 @@
 """``cot-gym quickstart``: the README's main job, from nothing to COT vs CFM on push-T.
 
-1. Collect push-T (state) demos with the scripted expert, once (``OUT/datasets``).
+1. Collect push-T (keypoints) demos with the scripted expert, once (``OUT/datasets``).
 2. Train COT (``coupling="cot"``) and plain conditional flow matching (CFM,
    ``coupling="independent"``) with the same network, data, seed and number of steps,
-   side by side in two processes (one core each).
+   side by side in two processes (one core each). The number of steps fits a wall-clock
+   budget: a short probe measures this machine's training step first.
 3. Evaluate both on the same held-out seeds at the same NFE, print the table, save both
    agents, a GIF of COT rollouts and ``OUT/quickstart.json``.
 
-Every seed is fixed (demos, weights, batches, initial noise, evaluation resets), so a rerun
-on the same machine reproduces the numbers.
+Every seed is fixed (demos, weights, batches, initial noise, evaluation resets): a rerun that
+trains the same number of steps (``train_minutes=0`` with ``steps``, or the same machine)
+reproduces the numbers.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from agents.config import EVALS_PER_STEP, CotConfig, TrainConfig
 from cot_gym.cli_options import HelpFormatter, _positive, add_optimiser_options, fields_from_args
+from cot_gym.tasks import STATE_LEARNING_RATE, STATE_POLICY
 from cot_gym.train import (
     EVAL_SEED,
     TrainSettings,
@@ -49,20 +52,22 @@ class QuickstartConfig:
     """The quickstart's budget; the defaults are the README's run (its time and table:
     ``docs/results/quickstart.md``).
 
-    ``policy="MlpPolicy"`` because a CPU core trains it many times more steps per minute than
-    the U-Net ``cpu`` preset, which is what decides the score in a few minutes of training;
-    for the same reason the learning rate is above the agents' default. Every other
-    training default is the agents' own (`agents.config`).
+    Network and learning rate are the low-dim recipe of ``cot-gym train`` (`cot_gym.tasks`);
+    every other training default is the agents' own (`agents.config`). ``train_minutes``
+    is the wall-clock budget of the training phase: the steps of both methods are set to
+    what fits it at the measured step time (at most ``steps``); 0 trains exactly ``steps``.
     """
 
     out: Path = Path("quickstart")
     episodes: int = 200
+    obs_mode: str = "keypoints"
+    train_minutes: float = 7.0
     steps: int = 36000
-    policy: str = "MlpPolicy"
+    policy: str = STATE_POLICY
     preset: str | None = "cpu"
     policy_kwargs: dict[str, Any] | None = None
     batch_size: int = TrainConfig.batch_size
-    learning_rate: float = 1e-3
+    learning_rate: float = STATE_LEARNING_RATE
     eval_episodes: int = 50
     nfe: int = CotConfig.nfe
     solver: str = CotConfig.solver
@@ -81,13 +86,14 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     start = time.perf_counter()
     out = Path(config.out)
     dataset = ensure_dataset(
-        "pusht", "state", episodes=config.episodes, root=out / "datasets", progress=config.progress
-    )
+        "pusht", config.obs_mode, episodes=config.episodes, root=out / "datasets",
+        progress=config.progress,
+    )  # fmt: skip
     collect_s = time.perf_counter() - start
 
     base = TrainSettings(
         task="pusht",
-        obs_mode="state",
+        obs_mode=config.obs_mode,
         steps=config.steps,
         policy=config.policy,
         preset=config.preset,
@@ -99,8 +105,16 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         seed=config.seed,
         device=config.device,
     )
-    runs = {label: replace(base, method=method) for label, method in METHODS.items()}
     train_start = time.perf_counter()
+    step_ms = None
+    if config.train_minutes > 0:
+        threads = _threads_per_job(config.jobs, len(METHODS))
+        steps, step_ms = _steps_in_budget(base, dataset, config.train_minutes * 60, threads)
+        base = replace(base, steps=steps)
+        if config.progress:
+            print(f"training step {step_ms:.1f} ms here: {steps} steps per method fit "
+                  f"{config.train_minutes:g} min")  # fmt: skip
+    runs = {label: replace(base, method=method) for label, method in METHODS.items()}
     model_paths = _train_all(runs, dataset, out, config.jobs, config.progress)
     train_s = time.perf_counter() - train_start
 
@@ -116,16 +130,17 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
             headline = (solver, nfe) == samplers[0]
             gif = out / "cot_rollouts.gif" if config.gif and headline and method == "COT" else None
             results[f"{method} {solver} NFE {nfe}"] = evaluate_agent(
-                agent, "pusht", "state", config.eval_episodes, n_envs=2, seed=EVAL_SEED,
+                agent, "pusht", config.obs_mode, config.eval_episodes, n_envs=2, seed=EVAL_SEED,
                 gif=gif, n_gif_episodes=1,
             )  # fmt: skip
     eval_s = time.perf_counter() - eval_start
 
     table = results_table(list(results.values()), list(results))
     wall_s = time.perf_counter() - start
+    budget = f", fitted to {config.train_minutes:g} min at {step_ms:.1f} ms/step" if step_ms else ""
     print(
-        f"\npush-T (state), {config.episodes} expert demos, {config.policy}, "
-        f"{config.steps} training steps each (batch {config.batch_size}), "
+        f"\npush-T ({config.obs_mode}), {config.episodes} expert demos, {config.policy}, "
+        f"{base.steps} training steps each (batch {config.batch_size}{budget}), "
         f"{config.eval_episodes} held-out seeds from {EVAL_SEED}:\n"
     )
     print(table)
@@ -142,6 +157,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     record = {
         "config": {**asdict(config), "out": str(config.out)},
         "table": table,
+        "steps": base.steps,
+        "step_ms": step_ms,
         "results": {label: result.to_dict() for label, result in results.items()},
         "models": {label: str(path) for label, path in model_paths.items()},
         "wall_s": wall_s,
@@ -163,7 +180,7 @@ def _train_all(
 ) -> dict[str, Path]:
     """Train every run, ``jobs`` at a time in spawned processes; returns the model paths."""
     jobs = max(1, min(jobs, len(runs)))
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = _threads_per_job(jobs, len(runs))
     context = multiprocessing.get_context("spawn")
     with context.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=context) as pool:
         done_steps = manager.dict({label: 0 for label in runs})
@@ -175,6 +192,42 @@ def _train_all(
         }
         _show_progress(futures, done_steps, runs, progress)
         return {label: future.result() for label, future in futures.items()}
+
+
+def _threads_per_job(jobs: int, n_runs: int) -> int:
+    return max(1, (os.cpu_count() or 1) // max(1, min(jobs, n_runs)))
+
+
+def _steps_in_budget(
+    settings: TrainSettings, dataset: Path, budget_s: float, threads: int
+) -> tuple[int, float]:
+    """Steps that fit ``budget_s`` of training, and the median step time in ms.
+
+    A 60-step COT probe (the slower coupling: it solves an assignment per batch) on
+    ``threads`` measures the step; the result is a multiple of 100, at least 100 and at most
+    ``settings.steps``.
+    """
+    import numpy as np
+    import torch
+
+    from cot_gym.train import _as_dataset, make_agent
+
+    stamps: list[float] = []
+
+    def stamp(_locals: dict, _globals: dict) -> bool:
+        stamps.append(time.perf_counter())
+        return True
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        probe = make_agent(replace(settings, method="cot"))
+        probe.learn(_as_dataset(dataset), 60, callback=stamp, progress_bar=False)
+    finally:
+        torch.set_num_threads(previous)
+    step_s = float(np.median(np.diff(stamps[20:])))
+    fitted = int(budget_s / step_s) // 100 * 100
+    return min(settings.steps, max(fitted, 100)), step_s * 1000
 
 
 def _show_progress(
@@ -250,7 +303,21 @@ def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
         "--episodes", type=_positive, default=d.episodes, help="expert demos to collect"
     )
     parser.add_argument(
-        "--steps", type=_positive, default=d.steps, help="training steps of each method"
+        "--obs",
+        dest="obs_mode",
+        choices=("keypoints", "state"),
+        default=d.obs_mode,
+        help="push-T observation mode",
+    )
+    parser.add_argument(
+        "--train-minutes",
+        type=float,
+        default=d.train_minutes,
+        help="wall-clock budget of training: both methods train the steps that fit it at the "
+        "step time measured here (at most --steps); 0 trains exactly --steps",
+    )
+    parser.add_argument(
+        "--steps", type=_positive, default=d.steps, help="training steps of each method (cap)"
     )
     parser.add_argument(
         "--policy",

@@ -25,7 +25,11 @@ import gymnasium as gym
 from cot_gym.experts.base import Expert
 
 PIXEL_POLICY = "CnnUnetPolicy"
-STATE_POLICY = "UnetPolicy"
+#: The low-dim recipe (measured in ``docs/results/pusht_recipe.md``): on a CPU core the
+#: residual MLP trains many times more steps per minute than the U-Net, which decides the
+#: score at CPU budgets; it takes a larger learning rate than the agents' U-Net default.
+STATE_POLICY = "MlpPolicy"
+STATE_LEARNING_RATE = 1e-3
 
 _SUITE_IDS = {
     "cot_gym/PointMaze-v0": "cot_gym.suites.pointmaze:make_pointmaze_env",
@@ -139,10 +143,13 @@ class TaskSpec:
         return getattr(importlib.import_module(module), cls)(env, seed=seed)
 
     def agent_settings(self, obs_mode: str | None = None) -> dict[str, Any]:
-        """``CotAgent`` kwargs for ``obs_mode``: image modes use :data:`PIXEL_POLICY`."""
+        """``CotAgent`` kwargs for ``obs_mode``: the low-dim recipe (:data:`STATE_POLICY`,
+        :data:`STATE_LEARNING_RATE`), or for image modes :data:`PIXEL_POLICY` with the
+        agents' own learning rate."""
         settings = dict(self.agent_kwargs)
         if (obs_mode or self.default_obs_mode).startswith("pixels"):
             settings["policy"] = PIXEL_POLICY
+            settings.pop("learning_rate")
         return settings
 
 
@@ -150,6 +157,7 @@ def _agent(horizon: int, n_obs_steps: int, n_action_steps: int) -> Mapping[str, 
     return _frozen(
         {
             "policy": STATE_POLICY,
+            "learning_rate": STATE_LEARNING_RATE,
             "horizon": horizon,
             "n_obs_steps": n_obs_steps,
             "n_action_steps": n_action_steps,
@@ -212,7 +220,8 @@ _PUSHT = TaskSpec(
     name="pusht",
     env_id="cot_gym/PushT-v0",
     env_kwargs=_frozen(),
-    obs_modes=("state", "keypoints", "pixels", "pixels_agent_pos"),
+    # Keypoints first (the default), as Diffusion Policy's low-dim push-T: no angle wrapping.
+    obs_modes=("keypoints", "state", "pixels", "pixels_agent_pos"),
     max_episode_steps=300,
     expert="cot_gym.experts.pusht:PushTExpert",
     success_key="is_success",

@@ -63,7 +63,7 @@ class TrainSettings:
             :data:`DEFAULT_DP_NFE` for Diffusion Policy).
         solver: The flows' ODE solver (None: `CotConfig.solver`); not for ``"dp"``.
         batch_size: Minibatch size.
-        learning_rate: Peak learning rate.
+        learning_rate: Peak learning rate (None: the task's, `TaskSpec.agent_settings`).
         n_clusters: K-means clusters of the COT conditions.
         seed: Seed of weights, batches and noise.
         device: Torch device.
@@ -80,7 +80,7 @@ class TrainSettings:
     nfe: int | None = None
     solver: str | None = None
     batch_size: int = TrainConfig.batch_size
-    learning_rate: float = TrainConfig.learning_rate
+    learning_rate: float | None = None
     n_clusters: int = CotConfig.n_clusters
     seed: int = 0
     device: str = "auto"
@@ -150,13 +150,16 @@ def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
     task_kwargs = get_task(settings.task).agent_settings(settings.obs_mode)
     policy = settings.policy or task_kwargs.pop("policy")
     task_kwargs.pop("policy", None)
+    learning_rate = task_kwargs.pop("learning_rate", TrainConfig.learning_rate)
+    if settings.learning_rate is not None:
+        learning_rate = settings.learning_rate
     policy_kwargs = dict(settings.policy_kwargs or {})
     if policy in _UNET_POLICIES and settings.preset is not None:
         policy_kwargs.setdefault("preset", settings.preset)
     common: dict[str, Any] = dict(
         **task_kwargs,
         batch_size=settings.batch_size,
-        learning_rate=settings.learning_rate,
+        learning_rate=learning_rate,
         policy_kwargs=policy_kwargs,
         device=settings.device,
         seed=settings.seed,

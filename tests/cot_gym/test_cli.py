@@ -11,7 +11,8 @@ import pytest
 from agents import CotAgent
 from cot_gym import cli
 from cot_gym.cli import HelpFormatter, build_parser, main
-from cot_gym.train import load_agent
+from cot_gym.quickstart import _steps_in_budget
+from cot_gym.train import TrainSettings, load_agent
 
 SUBCOMMAND_NAMES = ["collect", "train", "eval", "bench", "quickstart"]
 
@@ -49,7 +50,8 @@ def trained(tmp_path_factory) -> Path:
     """A 4-step tiny U-Net COT agent on 2 collected push-T demos, checkpointed every 2 steps."""
     root = tmp_path_factory.mktemp("cli")
     argv = ["train", "--task", "pusht", "--coupling", "cot", "--steps", "4", "--episodes", "2",
-            "--preset", "tiny", "--batch-size", "16", "--datasets-dir", str(root / "data"),
+            "--policy", "UnetPolicy", "--preset", "tiny", "--batch-size", "16",
+            "--datasets-dir", str(root / "data"),
             "--out", str(root / "run"), "--checkpoint-every", "2", "--eval-episodes", "1",
             "--eval-envs", "1", "--device", "cpu", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
@@ -58,7 +60,7 @@ def trained(tmp_path_factory) -> Path:
 
 def test_train_collects_trains_checkpoints_and_evaluates(trained):
     run = trained / "run"
-    assert (trained / "data" / "cot_gym" / "pusht-state-v0").is_dir()
+    assert (trained / "data" / "cot_gym" / "pusht-keypoints-v0").is_dir()
     agent = CotAgent.load(run / "model.zip", device="cpu")
     assert agent.num_timesteps == 4 and agent.coupling_name == "cot"
     assert agent.policy_kwargs == {"preset": "tiny"}
@@ -153,9 +155,19 @@ def test_console_script_entry_point():
     assert entry.value == "cot_gym.cli:main"
 
 
+def test_quickstart_fits_the_steps_to_its_time_budget(trained):
+    dataset = trained / "data" / "cot_gym" / "pusht-keypoints-v0"
+    settings = TrainSettings(task="pusht", steps=250, policy="MlpPolicy", batch_size=16,
+                             device="cpu")  # fmt: skip
+    steps, step_ms = _steps_in_budget(settings, dataset, budget_s=1e9, threads=1)
+    assert steps == 250 and step_ms > 0  # capped at settings.steps
+    assert _steps_in_budget(settings, dataset, budget_s=1e-6, threads=1)[0] == 100  # floor
+
+
 @pytest.mark.slow
 def test_quickstart_tiny_budget(tmp_path, capsys):
     argv = ["quickstart", "--out", str(tmp_path), "--episodes", "2", "--steps", "6",
+            "--train-minutes", "0",
             "--batch-size", "16", "--eval-episodes", "2", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     text = capsys.readouterr().out

@@ -122,6 +122,6 @@ def test_pointmaze_start_goal_pair_has_two_distinct_shortest_routes(name):
 
 def test_agent_settings_pick_an_image_policy_for_pixels():
     spec = get_task("pointmaze-medium")
-    assert spec.agent_settings("state")["policy"] == "UnetPolicy"
+    assert spec.agent_settings("state")["policy"] == "MlpPolicy"
     assert spec.agent_settings("pixels")["policy"] == "CnnUnetPolicy"
     assert {"horizon", "n_obs_steps", "n_action_steps"} <= set(spec.agent_settings())

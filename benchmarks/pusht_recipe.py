@@ -1,0 +1,386 @@
+"""The push-T training recipe, measured: learning curves of COT, CFM and Diffusion Policy.
+
+Each ``run`` trains one agent on push-T expert demos and, every ``--eval-every`` steps,
+evaluates the EMA network on 50 held-out seeds (100000-100049, fresh seeded noise per
+chunk): mean max coverage (Diffusion Policy's push-T score) and success rate (coverage >
+0.95), at midpoint NFE 2 and Euler NFE 1 for flows, DDIM 20 and 100 for Diffusion Policy.
+Each point records the training steps and the CPU seconds the training itself used
+(``time.process_time`` of this process, evaluation excluded), so curves from runs that
+shared the machine compare on CPU time; wall time is recorded too. A run is one process
+with one torch thread and batches built in-process, so "60 CPU minutes" means one core.
+
+``report`` gathers every run under ``--out`` into ``docs/results/pusht_recipe.md``, a JSON
+twin and a PNG of the curves (coverage vs steps and vs CPU minutes).
+
+Examples::
+
+    python benchmarks/pusht_recipe.py run --name mlp512 --method cot --episodes 500 \\
+        --policy-kwargs '{"hidden_dim": 512, "n_blocks": 4}' --steps 60000
+    python benchmarks/pusht_recipe.py report
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from _common import describe_machine
+from stable_baselines3.common.callbacks import BaseCallback
+
+RUNS = Path("runs/pusht_recipe")
+RESULTS = Path("docs/results")
+EVAL_SEED = 100_000
+METHODS = {"cot": "cot", "cfm": "independent", "ot": "ot", "dp": "dp"}
+FLOW_SAMPLERS = [("midpoint", 2), ("euler", 1)]
+DP_SAMPLERS = [("ddim", 20), ("ddim", 100)]
+#: (coupling, K, batch size) rows of the ``couplings`` diagnostic.
+COUPLING_GRID = [
+    ("independent", 64, 256), ("ot", 64, 256), ("cot", 1, 256), ("cot", 8, 256),
+    ("cot", 64, 256), ("cot", 256, 256), ("independent", 64, 1024), ("cot", 16, 1024),
+    ("cot", 64, 1024),
+]  # fmt: skip
+
+
+class CurveRecorder(BaseCallback):
+    """Every ``every`` steps (and at the end), evaluate and append a point to ``path``."""
+
+    def __init__(self, every: int, n_steps: int, evaluate_fn, path: Path) -> None:
+        super().__init__()
+        self.every, self.n_steps, self.evaluate_fn, self.path = every, n_steps, evaluate_fn, path
+        self.eval_cpu = 0.0
+        self.start_cpu = time.process_time()
+        self.start_wall = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        step = self.model.num_timesteps
+        if step % self.every == 0 or step == self.n_steps:
+            train_cpu = time.process_time() - self.start_cpu - self.eval_cpu
+            train_wall = time.perf_counter() - self.start_wall
+            before = time.process_time()
+            scores = self.evaluate_fn(self.model)
+            self.eval_cpu += time.process_time() - before
+            point = {"step": step, "train_cpu_s": train_cpu, "wall_s": train_wall, **scores}
+            with self.path.open("a") as log:
+                log.write(json.dumps(point) + "\n")
+            print(json.dumps(point), flush=True)
+        return True
+
+
+def evaluate_samplers(agent, samplers, episodes: int, obs_mode: str) -> dict[str, Any]:
+    from cot_gym.evaluate import evaluate
+
+    scores: dict[str, Any] = {}
+    for solver, nfe in samplers:
+        if solver != "ddim":
+            agent.solver = solver
+        agent.nfe = nfe
+        result = evaluate(
+            agent,
+            "pusht",
+            seeds=range(EVAL_SEED, EVAL_SEED + episodes),
+            n_envs=10,
+            obs_mode=obs_mode,
+            deterministic=False,
+            vectorization="sync",
+        )
+        label = f"{solver}-{nfe}"
+        scores[label] = {
+            "coverage": result.mean_score,
+            "success": result.success_rate,
+            "trajectory_variance": result.trajectory_variance,
+        }
+    return scores
+
+
+def demo_episodes(obs: str, episodes: int, pool: int, root: Path) -> list[dict[str, Any]]:
+    """The first ``episodes`` of a pool of expert demos (seeds 0, 1, ...), collected once."""
+    import minari
+
+    from cot_gym.train import ensure_dataset
+
+    if episodes > pool:
+        raise ValueError(f"--episodes {episodes} exceeds the demo pool of {pool}")
+    folder = ensure_dataset(
+        "pusht", obs, dataset_id=f"cot_gym/pusht-{obs}-pool{pool}-v0", episodes=pool,
+        root=root, progress=False,
+    )  # fmt: skip
+    data = minari.MinariDataset(folder / "data")
+    return [
+        {"observations": ep.observations, "actions": ep.actions}
+        for ep in data.iterate_episodes(range(episodes))
+    ]
+
+
+def run(args: argparse.Namespace) -> None:
+    from agents import CotAgent, DiffusionAgent
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out) / args.name / f"{args.method}-s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    curve = out / "curve.jsonl"
+    curve.unlink(missing_ok=True)
+    dataset = demo_episodes(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
+    common = dict(
+        horizon=args.horizon,
+        n_obs_steps=args.n_obs_steps,
+        n_action_steps=args.n_action_steps,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        policy_kwargs=json.loads(args.policy_kwargs),
+        device="cpu",
+        seed=args.seed,
+        verbose=0,
+    )
+    if args.lr_warmup_steps is not None:
+        common["lr_warmup_steps"] = args.lr_warmup_steps
+    if args.method == "dp":
+        agent = DiffusionAgent(args.policy, nfe=20, **common)
+        samplers = DP_SAMPLERS
+    else:
+        extra = {} if args.n_clusters is None else {"n_clusters": args.n_clusters}
+        agent = CotAgent(args.policy, coupling=METHODS[args.method], **extra, **common)
+        samplers = FLOW_SAMPLERS
+    config = {
+        **vars(args),
+        "demo_steps": sum(len(e["actions"]) for e in dataset),
+        "machine": describe_machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    recorder = CurveRecorder(
+        args.eval_every,
+        args.steps,
+        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs),
+        curve,
+    )
+    agent.learn(dataset, args.steps, callback=recorder, progress_bar=False)
+    agent.save(out / "model.zip")
+
+
+def coupling_costs(args: argparse.Namespace) -> None:
+    """Mean ``||x0 - x1||^2`` of the pairs each coupling builds on the recipe's demos.
+
+    Minibatch OT straightens the flow only as far as it shortens the pairs: this measures, on
+    the training batches themselves (no network involved), how much shorter OT and COT make
+    them than independent pairing, for several K and batch sizes.
+    """
+    from agents import CotAgent
+    from agents.data import Demonstrations
+
+    demos = Demonstrations.from_dataset(
+        demo_episodes(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
+    )
+    rows = []
+    for coupling, k, batch_size in COUPLING_GRID:
+        agent = CotAgent(args.policy, coupling=coupling, n_clusters=k, batch_size=batch_size,
+                         device="cpu", seed=0, verbose=0)  # fmt: skip
+        windows = agent._setup(demos)
+        builder = agent._batch_builder(windows, agent._prepare_training(windows))
+        costs = []
+        for b in range(args.batches):
+            batch = builder(np.random.default_rng([args.seed, b]))
+            x1 = batch["actions"].reshape(batch_size, -1)
+            x0 = batch["noise"].reshape(batch_size, -1)
+            costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
+        sharing = None
+        if builder.conditions is not None:
+            # Expected batch rows in a row's own cluster: 1 + (B - 1) * sum_k p_k^2.
+            _, counts = np.unique(builder.conditions, axis=0, return_counts=True)
+            p = counts / counts.sum()
+            sharing = float(1 + (batch_size - 1) * np.sum(p**2))
+        rows.append(
+            {
+                "coupling": coupling,
+                "n_clusters": k if coupling == "cot" else None,
+                "batch_size": batch_size,
+                "pair_cost": float(np.mean(costs)),
+                "batch_per_cluster": sharing,
+            }
+        )
+        print(rows[-1], flush=True)
+    independent = {r["batch_size"]: r["pair_cost"] for r in rows if r["coupling"] == "independent"}
+    lines = [
+        f"Pairs built from the recipe's demos ({args.episodes} demos, {args.obs} obs, "
+        f"chunks of {agent.config.horizon} x 2 normalised actions = "
+        f"{2 * agent.config.horizon}-D noise), mean over {args.batches} batches:",
+        "",
+        "| coupling | K | batch | mean ||x0 - x1||^2 | vs independent | batch rows per cluster |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ratio = r["pair_cost"] / independent[r["batch_size"]]
+        share = "" if r["batch_per_cluster"] is None else f"{r['batch_per_cluster']:.1f}"
+        lines.append(
+            f"| {r['coupling']} | {r['n_clusters'] or ''} | {r['batch_size']} | "
+            f"{r['pair_cost']:.2f} | {ratio:.3f} | {share} |"
+        )
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "pusht_recipe_couplings.md").write_text("\n".join(lines) + "\n")
+    (RESULTS / "pusht_recipe_couplings.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print("\n".join(lines))
+
+
+def load_runs(root: Path) -> list[dict[str, Any]]:
+    runs = []
+    for config_path in sorted(root.glob("*/*/config.json")):
+        curve_path = config_path.parent / "curve.jsonl"
+        if not curve_path.exists():
+            continue
+        points = [json.loads(line) for line in curve_path.read_text().splitlines() if line]
+        if points:
+            runs.append({"config": json.loads(config_path.read_text()), "points": points})
+    return runs
+
+
+def _headline(point: dict[str, Any]) -> tuple[str, str]:
+    return ("midpoint-2", "euler-1") if "midpoint-2" in point else ("ddim-20", "ddim-100")
+
+
+NOTES_MARKER = "<!-- notes: kept by `report` -->"
+
+
+def report(args: argparse.Namespace) -> None:
+    runs = load_runs(Path(args.out))
+    if not runs:
+        sys.exit(f"no runs with results under {args.out}")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "pusht_recipe.json").write_text(json.dumps({"runs": runs}, indent=2) + "\n")
+    _plot(runs, RESULTS / "pusht_recipe.png")
+    md = RESULTS / "pusht_recipe.md"
+    notes = ""
+    if md.exists() and NOTES_MARKER in md.read_text():
+        notes = md.read_text().split(NOTES_MARKER, 1)[1]
+    machines = sorted({r["config"]["machine"] for r in runs})
+    lines = [
+        "# push-T training recipe: learning curves of COT, CFM and Diffusion Policy",
+        "",
+        "Written by `python benchmarks/pusht_recipe.py report` from the runs of "
+        "`benchmarks/pusht_recipe.py run` (each: one process, one torch thread, batches built "
+        "in-process). Machine: " + "; ".join(machines) + ". Evaluation: 50 held-out seeds "
+        f"({EVAL_SEED}-{EVAL_SEED + 49}), fresh seeded noise per chunk, EMA weights. "
+        "*coverage* = mean over episodes of each episode's max coverage (Diffusion Policy's "
+        "push-T score); *success* = share of episodes reaching coverage > 0.95. Training CPU "
+        "minutes exclude evaluation.",
+        "",
+        "![curves](pusht_recipe.png)",
+        "",
+        "## Last checkpoint of each run",
+        "",
+        "| run | method | seed | obs | demos | network | batch | lr | steps (planned) "
+        "| train CPU min | NFE 2 coverage / success | NFE 1 coverage / success |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        c, last = r["config"], r["points"][-1]
+        first, second = _headline(last)
+        network = c["policy"] + ("" if c["policy_kwargs"] == "{}" else f" {c['policy_kwargs']}")
+        lines.append(
+            f"| {c['name']} | {c['method']} | {c['seed']} | {c['obs']} | {c['episodes']} | "
+            f"{network} | {c['batch_size']} | {c['lr']:g} | {last['step']} ({c['steps']}) | "
+            f"{last['train_cpu_s'] / 60:.1f} | {first}: {last[first]['coverage']:.3f} / "
+            f"{last[first]['success']:.2f} | {second}: {last[second]['coverage']:.3f} / "
+            f"{last[second]['success']:.2f} |"
+        )
+    lines += [
+        "",
+        "## Every checkpoint",
+        "",
+        "| run | method | seed | step | train CPU min | NFE 2 cov / succ | NFE 1 cov / succ |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        c = r["config"]
+        for p in r["points"]:
+            first, second = _headline(p)
+            lines.append(
+                f"| {c['name']} | {c['method']} | {c['seed']} | {p['step']} | "
+                f"{p['train_cpu_s'] / 60:.1f} | {p[first]['coverage']:.3f} / "
+                f"{p[first]['success']:.2f} | {p[second]['coverage']:.3f} / "
+                f"{p[second]['success']:.2f} |"
+            )
+    couplings = RESULTS / "pusht_recipe_couplings.md"
+    if couplings.exists():
+        lines += ["", "## How much each coupling shortens the pairs", "",
+                  "From `python benchmarks/pusht_recipe.py couplings`.", "",
+                  couplings.read_text().rstrip()]  # fmt: skip
+    md.write_text("\n".join(lines) + "\n\n" + NOTES_MARKER + (notes or "\n"))
+    print(md.read_text())
+
+
+def _plot(runs: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(13, 9), sharey=True)
+    for r in runs:
+        c, points = r["config"], r["points"]
+        label = f"{c['name']} {c['method']} s{c['seed']}"
+        first, second = _headline(points[0])
+        steps = [p["step"] for p in points]
+        cpu = [p["train_cpu_s"] / 60 for p in points]
+        for col, key in enumerate((first, second)):
+            cov = [p[key]["coverage"] for p in points]
+            style = "--" if c["method"] == "cfm" else (":" if c["method"] == "dp" else "-")
+            axes[col, 0].plot(steps, cov, style, marker="o", ms=3, label=label)
+            axes[col, 1].plot(cpu, cov, style, marker="o", ms=3, label=label)
+    for col, name in enumerate(("NFE 2 (midpoint; DP: DDIM 20)", "NFE 1 (Euler; DP: DDIM 100)")):
+        axes[col, 0].set_ylabel(f"mean max coverage, {name}")
+        axes[col, 0].set_xlabel("training steps")
+        axes[col, 1].set_xlabel("training CPU minutes (one core)")
+    for ax in axes.flat:
+        ax.axhline(0.85, color="grey", lw=0.8)
+        ax.grid(alpha=0.3)
+    axes[0, 1].legend(fontsize=7, loc="lower right")
+    fig.suptitle("push-T: mean max coverage on 50 held-out seeds during training")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="train one agent, evaluating checkpoints as it goes")
+    p.add_argument("--name", required=True, help="recipe label (runs sharing it are compared)")
+    p.add_argument("--method", choices=sorted(METHODS), default="cot")
+    p.add_argument("--obs", default="keypoints", choices=["state", "keypoints"])
+    p.add_argument("--episodes", type=int, default=200, help="demos trained on")
+    p.add_argument("--pool", type=int, default=1000, help="demos collected (seeds 0..pool-1)")
+    p.add_argument("--policy", default="MlpPolicy")
+    p.add_argument("--policy-kwargs", default="{}")
+    p.add_argument("--horizon", type=int, default=16)
+    p.add_argument("--n-obs-steps", type=int, default=2)
+    p.add_argument("--n-action-steps", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-warmup-steps", type=int, default=None)
+    p.add_argument("--n-clusters", type=int, default=None)
+    p.add_argument("--steps", type=int, default=30_000)
+    p.add_argument("--eval-every", type=int, default=5_000)
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=str(RUNS))
+    r = sub.add_parser("report", help="tables and plot from every run under --out")
+    r.add_argument("--out", default=str(RUNS))
+    c = sub.add_parser("couplings", help="pair lengths of each coupling on the demos")
+    c.add_argument("--obs", default="keypoints", choices=["state", "keypoints"])
+    c.add_argument("--episodes", type=int, default=1000)
+    c.add_argument("--pool", type=int, default=1000)
+    c.add_argument("--policy", default="MlpPolicy")
+    c.add_argument("--batches", type=int, default=20)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", default=str(RUNS))
+    args = parser.parse_args(argv)
+    {"run": run, "report": report, "couplings": coupling_costs}[args.command](args)
+
+
+if __name__ == "__main__":
+    main()
