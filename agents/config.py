@@ -17,6 +17,7 @@ line can use it without loading them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -42,8 +43,39 @@ UNET_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: Seeds go to numpy's and torch's generators, which take integers in [0, 2**32).
+MAX_SEED = 2**32 - 1
+#: Assignment solvers of the couplings.
+ASSIGNMENTS = ("scipy", "pot")
+
+
 def _is_int(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_real(value: Any) -> bool:
+    """A real number (Python or numpy, not bool); NaN and inf pass, so check them apart."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+
+
+def _described(value: Any) -> str:
+    """``value`` for an error message, with its type when that is not obvious from repr."""
+    return f"{value!r} (a {type(value).__name__})" if isinstance(value, str) else repr(value)
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if not _is_int(value) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {_described(value)}")
+
+
+def _check_real(name: str, value: Any, positive: bool) -> float:
+    """``value`` as a float; raise unless it is a finite number > 0 (or >= 0)."""
+    bound = "> 0" if positive else ">= 0"
+    if not _is_real(value) or not np.isfinite(value) or (value <= 0 if positive else value < 0):
+        raise ValueError(f"{name} must be a finite number {bound}, got {_described(value)}")
+    return float(value)
 
 
 def check_solver(solver: str, nfe: int | None) -> None:
@@ -80,17 +112,22 @@ class TrainConfig:
         n_obs_steps: Observations in the window a chunk is predicted from.
         n_action_steps: Actions executed per chunk, at most ``horizon - n_obs_steps + 1``.
         batch_size: Training windows per AdamW step.
-        learning_rate: Peak learning rate (linear warm-up, then cosine decay to 0).
+        learning_rate: Peak learning rate, a finite number > 0 (linear warm-up, then cosine
+            decay to 0).
         lr_warmup_steps: Warm-up steps (capped at a tenth of each `learn` call).
-        weight_decay: AdamW weight decay.
-        max_grad_norm: Gradient-norm clip, or None for none.
+        weight_decay: AdamW weight decay, a finite number >= 0.
+        max_grad_norm: Gradient-norm clip (a finite number > 0), or None for none.
         ema: Predict with an exponential moving average of the weights.
         num_workers: DataLoader workers building batches (and solving couplings) beside
             training; 0 builds them in the training process.
         policy_kwargs: Network sizes (see `agents.policies.build_policy`).
         tensorboard_log: Folder for CSV and TensorBoard logs, or None.
-        seed: Seeds weights, batches and predict noise; None draws one (and saves it).
+        seed: Seeds weights, batches and predict noise, an integer in [0, 2**32 - 1];
+            None draws one (and saves it).
         verbose: 0 silent, 1 info.
+
+    Raises:
+        ValueError: On any setting out of its range or of the wrong type, naming it.
     """
 
     policy: str = "UnetPolicy"
@@ -115,12 +152,32 @@ class TrainConfig:
                 f"unknown policy {self.policy!r}; expected one of {list(POLICY_NAMES)}"
             )
         for name in ("horizon", "n_obs_steps", "n_action_steps", "batch_size"):
-            value = getattr(self, name)
-            if not _is_int(value) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+            _check_int(name, getattr(self, name), 1)
         check_chunk_layout(self.horizon, self.n_obs_steps, self.n_action_steps)
-        if self.num_workers < 0:
-            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        self.verbose = int(self.verbose) if isinstance(self.verbose, bool) else self.verbose
+        for name in ("lr_warmup_steps", "num_workers", "verbose"):
+            _check_int(name, getattr(self, name), 0)
+        self.learning_rate = _check_real("learning_rate", self.learning_rate, positive=True)
+        self.weight_decay = _check_real("weight_decay", self.weight_decay, positive=False)
+        if self.max_grad_norm is not None:
+            # A clip <= 0 scales every gradient by a negative or zero factor: ascent, or none.
+            self.max_grad_norm = _check_real("max_grad_norm", self.max_grad_norm, positive=True)
+        if not isinstance(self.ema, (bool, np.bool_)):
+            raise ValueError(f"ema must be True or False, got {_described(self.ema)}")
+        if self.seed is not None and (not _is_int(self.seed) or not 0 <= self.seed <= MAX_SEED):
+            raise ValueError(
+                f"seed must be an integer in [0, {MAX_SEED}] or None, got {_described(self.seed)}"
+            )
+        if self.policy_kwargs is not None and not isinstance(self.policy_kwargs, dict):
+            raise ValueError(
+                f"policy_kwargs must be a dict of network settings, got {self.policy_kwargs!r}"
+            )
+        if self.tensorboard_log is not None:
+            if not isinstance(self.tensorboard_log, (str, Path)):
+                raise ValueError(
+                    f"tensorboard_log must be a folder path or None, got {self.tensorboard_log!r}"
+                )
+            self.tensorboard_log = str(self.tensorboard_log)
         self.policy_kwargs = dict(self.policy_kwargs or {})
 
 
@@ -155,7 +212,22 @@ class CotConfig(TrainConfig):
                 f"unknown coupling {self.coupling!r}; expected one of {list(COUPLINGS)}"
             )
         if self.n_clusters is not None and (not _is_int(self.n_clusters) or self.n_clusters < 1):
-            raise ValueError(f"n_clusters must be an integer >= 1 or None, got {self.n_clusters!r}")
+            raise ValueError(
+                f"n_clusters must be an integer >= 1 or None, got {_described(self.n_clusters)}"
+            )
+        if self.gamma != "adaptive":
+            # numpy numbers are numbers: np.float32(2) is gamma 2.0 (inf allowed, NaN not).
+            if not _is_real(self.gamma) or np.isnan(self.gamma) or self.gamma < 0:
+                raise ValueError(
+                    "gamma must be 'adaptive', a number >= 0 or float('inf'), got "
+                    f"{_described(self.gamma)}"
+                )
+            self.gamma = float(self.gamma)
+        _check_int("pca_components", self.pca_components, 1)
+        if self.assignment not in ASSIGNMENTS:
+            raise ValueError(
+                f"assignment must be one of {list(ASSIGNMENTS)}, got {_described(self.assignment)}"
+            )
         check_solver(self.solver, self.nfe)
 
 
@@ -173,4 +245,5 @@ class DiffusionConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _check_int("num_train_timesteps", self.num_train_timesteps, 1)
         check_ddim_nfe(self.nfe, self.num_train_timesteps)
