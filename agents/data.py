@@ -24,7 +24,7 @@ import numpy as np
 
 from agents.chunking import current_row
 from agents.common.normalize import MinMaxNormalizer, normalize_image
-from agents.common.observations import flatten_obs, is_image
+from agents.common.observations import check_values, flatten_obs, is_image
 
 #: What `learn` accepts: a MinariDataset, a Minari id or folder, or a list of episode dicts.
 DatasetLike = Any
@@ -58,11 +58,29 @@ def _resolve(dataset: DatasetLike) -> list[Mapping[str, Any]]:
     if isinstance(dataset, Mapping):
         return [dataset]
     if isinstance(dataset, Sequence):
-        return list(dataset)
+        episodes = list(dataset)
+        for i, episode in enumerate(episodes):
+            if not isinstance(episode, Mapping):
+                raise TypeError(
+                    f"episode {i} must be a dict with 'observations' and 'actions', got a "
+                    f"{type(episode).__name__}; e.g. {{'observations': obs, 'actions': actions}}"
+                )
+        return episodes
     raise TypeError(
         "dataset must be a minari.MinariDataset, a Minari dataset id or folder, or a list of "
         f"episode dicts with 'observations' and 'actions'; got {type(dataset).__name__}"
     )
+
+
+def _as_array(value: Any, name: str) -> np.ndarray:
+    """``np.asarray(value)``, with ragged rows reported as such (index = step of the episode)."""
+    try:
+        return np.asarray(value)
+    except ValueError as err:  # numpy refuses ragged nested lists
+        raise ValueError(
+            f"{name} must be an array with one row per step (all rows of one length), got a "
+            f"{type(value).__name__} numpy cannot stack ({err})"
+        ) from None
 
 
 @dataclass
@@ -91,7 +109,9 @@ class Demonstrations:
             missing = {"observations", "actions"} - set(episode)
             if missing:
                 raise KeyError(f"episode {i} lacks {sorted(missing)}; it has {sorted(episode)}")
-            actions = np.asarray(episode["actions"], dtype=np.float32)
+            actions = _as_array(episode["actions"], f"episode {i}: actions")
+            check_values(f"episode {i}: actions", actions)
+            actions = actions.astype(np.float32)
             if actions.ndim == 1:
                 actions = actions[:, None]
             if actions.ndim != 2 or actions.shape[0] == 0:
@@ -99,7 +119,10 @@ class Demonstrations:
                     f"episode {i}: actions must be (T, act_dim) with T >= 1, got {actions.shape}"
                 )
             steps = actions.shape[0]
-            obs = flatten_obs(episode["observations"])
+            obs = {
+                key: _as_array(value, f"episode {i}: observation {key!r}")
+                for key, value in flatten_obs(episode["observations"]).items()
+            }
             if i == 0:
                 obs_parts = {key: [] for key in obs}
             elif set(obs) != set(obs_parts):
@@ -115,6 +138,7 @@ class Demonstrations:
                         f"episode {i}: observation {key!r} has {value.shape[0]} rows for "
                         f"{steps} actions; expected {steps} or {steps + 1}"
                     )
+                check_values(f"episode {i}: observation {key!r}", value[:steps])
                 ref = obs_parts[key][0] if obs_parts[key] else None
                 if ref is not None and value.shape[1:] != ref.shape[1:]:
                     raise ValueError(
@@ -129,21 +153,11 @@ class Demonstrations:
                 )
             act_parts.append(actions)
             lengths.append(steps)
-        demos = cls(
+        return cls(
             observations={k: np.concatenate(v) for k, v in obs_parts.items()},
             actions=np.concatenate(act_parts),
             episode_ends=np.cumsum(lengths),
         )
-        demos.check_finite()
-        return demos
-
-    def check_finite(self) -> None:
-        for name, array in [("actions", self.actions), *self.observations.items()]:
-            if array.dtype != np.uint8 and not np.isfinite(array).all():
-                rows = np.unique(np.nonzero(~np.isfinite(array))[0])
-                raise ValueError(
-                    f"{name} holds NaN or inf in {rows.size} rows (first at row {rows[0]})"
-                )
 
     @property
     def obs_shapes(self) -> dict[str, tuple[int, ...]]:

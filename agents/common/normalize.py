@@ -15,13 +15,28 @@ class MinMaxNormalizer:
     Features are the trailing dimensions of the fitted array (``x`` of shape ``(N, *shape)``
     gives per-element statistics of ``shape``). A feature whose range is below ``MIN_RANGE``
     is mapped to 0 at its mean (scale 1), so constant inputs neither blow up nor get lost.
+
+    Args:
+        offset: Per-feature centre, finite.
+        scale: Per-feature factor, finite and non-zero (its inverse unnormalises).
+
+    Raises:
+        ValueError: If the shapes differ, an offset is not finite or a scale is 0 or not
+            finite in float32 (e.g. an edited archive, or data spanning more than float32).
     """
 
     def __init__(self, offset: np.ndarray, scale: np.ndarray) -> None:
-        self.offset = np.asarray(offset, dtype=np.float32)
-        self.scale = np.asarray(scale, dtype=np.float32)
+        with np.errstate(over="ignore"):
+            self.offset = np.asarray(offset, dtype=np.float32)
+            self.scale = np.asarray(scale, dtype=np.float32)
         if self.offset.shape != self.scale.shape:
             raise ValueError(f"offset {self.offset.shape} and scale {self.scale.shape} differ")
+        _check_entries("normaliser offset must be finite", self.offset, np.isfinite(self.offset))
+        _check_entries(
+            "normaliser scale must be finite and non-zero",
+            self.scale,
+            np.isfinite(self.scale) & (self.scale != 0),
+        )
 
     @classmethod
     def fit(cls, x: np.ndarray) -> MinMaxNormalizer:
@@ -57,6 +72,13 @@ class MinMaxNormalizer:
     @classmethod
     def from_state_dict(cls, state: dict[str, list]) -> MinMaxNormalizer:
         return cls(np.asarray(state["offset"]), np.asarray(state["scale"]))
+
+
+def _check_entries(requirement: str, values: np.ndarray, ok: np.ndarray) -> None:
+    """Raise ``"<requirement> in float32, got <value> at index <i>"`` unless ``ok`` holds."""
+    if not ok.all():
+        index = tuple(int(i) for i in np.argwhere(~ok)[0])
+        raise ValueError(f"{requirement} in float32, got {values[index].item()} at index {index}")
 
 
 def normalize_image(images: np.ndarray) -> np.ndarray:

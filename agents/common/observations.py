@@ -22,6 +22,9 @@ DEFAULT_OBS_KEY = "obs"
 
 ObsShapes = dict[str, tuple[int, ...]]
 
+#: The largest magnitude the float32 networks and normalisers can hold.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
 
 def is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     """An observation is an image when it is uint8 and shaped (H, W, C) with C in {1, 3, 4}."""
@@ -67,6 +70,39 @@ def step_obs_spaces(space: gym.Space, n_obs_steps: int | None) -> dict[str, gym.
     return out
 
 
+def check_values(name: str, value: np.ndarray, rows: str = "row") -> None:
+    """Raise unless ``value`` is a numeric array whose entries fit float32 (uint8 passes).
+
+    Args:
+        name: What ``value`` is, for the message (e.g. ``"observation 'obs'"``).
+        value: The array; the message names the first bad entry along its leading axis.
+        rows: What that axis counts, for the message (``"row"`` of an episode, ``"env"``).
+    """
+    if value.dtype == np.uint8:
+        return
+    if value.dtype.kind not in "biuf":
+        if value.dtype.kind in "US":
+            given = f"strings (dtype {value.dtype})"
+        elif value.size and isinstance(value.flat[0], Mapping):
+            given = "a list of per-step dicts (give one dict of per-key arrays instead)"
+        else:
+            given = f"dtype {value.dtype} (rows of unequal length?)"
+        raise ValueError(f"{name} must be a numeric array, got {given}")
+    if value.dtype.kind == "f" and value.size:
+        bad = ~np.isfinite(value)
+        if value.dtype.itemsize > 4:
+            # Finite float64 beyond float32's range becomes inf in the float32 normalisers.
+            bad |= np.abs(value) > FLOAT32_MAX
+        if bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            where = f" at {rows} {index[0]}" if index else ""
+            where += f" (index {index})" if len(index) > 1 else ""
+            raise ValueError(
+                f"{name} must be finite and within float32's range (|x| <= {FLOAT32_MAX:.3g}),"
+                f" got {value[index].item()}{where}"
+            )
+
+
 def check_obs(
     observation: Any, obs_shapes: ObsShapes, window: int | None
 ) -> tuple[dict[str, np.ndarray], bool]:
@@ -101,10 +137,15 @@ def check_obs(
         if batched is not None and batched != is_batched:
             raise ValueError("observation keys disagree on whether the input is batched")
         batched = is_batched
-        if value.dtype != np.uint8 and not np.isfinite(value).all():
-            raise ValueError(f"observation {key!r} holds NaN or inf")
+        if batched and value.shape[0] == 0:
+            raise ValueError(
+                f"observation {key!r} is a batch of 0 observations, shape {value.shape}; "
+                "expected at least one"
+            )
     if not batched:
         obs = {k: v[None] for k, v in obs.items()}
+    for key, value in obs.items():
+        check_values(f"observation {key!r}", value, rows="env")
     return obs, bool(batched)
 
 

@@ -106,7 +106,7 @@ def test_other_bad_arguments() -> None:
     with pytest.raises(ValueError, match="n_steps must be an integer >= 1, got 0"):
         agent.learn(random_episodes(), 0)
     agent.learn(random_episodes(), 1, progress_bar=False)
-    with pytest.raises(ValueError, match="'obs' holds NaN or inf"):
+    with pytest.raises(ValueError, match=r"observation 'obs' must be finite .*got nan at env 0"):
         agent.predict(np.array([0.0, np.nan, 1.0], np.float32))
     with pytest.raises(TypeError, match=r"dataset must be a minari\.MinariDataset"):
         agent.learn(42, 1)

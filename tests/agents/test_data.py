@@ -146,5 +146,7 @@ def test_bad_episodes_raise_clear_errors() -> None:
         )
     bad = obs.copy()
     bad[2, 1] = np.nan
-    with pytest.raises(ValueError, match="NaN or inf in 1 rows"):
+    with pytest.raises(
+        ValueError, match=r"episode 0: observation 'obs' must be finite .*nan at row 2"
+    ):
         Demonstrations.from_dataset([{"observations": bad, "actions": actions}])
