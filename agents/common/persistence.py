@@ -7,8 +7,10 @@ from there. Archives of another format version are refused by `load_archive`, na
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -17,12 +19,30 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv
 
 from agents.common.normalize import MinMaxNormalizer
-from agents.common.save_util import load_archive, save_archive, space_from_json, space_to_json
+from agents.common.save_util import (
+    load_archive,
+    save_archive,
+    space_from_json,
+    space_to_json,
+)
 
 if TYPE_CHECKING:
     from agents.common.base_agent import BaseAgent
 
 SelfAgent = TypeVar("SelfAgent", bound="BaseAgent")
+
+#: Settings that shape the saved network, its weights or what was fitted with them:
+#: `load` refuses to override them (the state dicts would not fit, or mean something else).
+NETWORK_SETTINGS = (
+    "policy",
+    "horizon",
+    "n_obs_steps",
+    "policy_kwargs",
+    "ema",
+    "num_train_timesteps",
+    "pca_components",
+    "n_clusters",
+)
 
 #: Agent class names, as archives record them, -> where the class lives.
 AGENT_CLASSES = {
@@ -55,7 +75,7 @@ def load(
     """Load whichever agent ``path`` holds (`CotAgent`, `DiffusionAgent`); see `BaseAgent.load`."""
     target = resolve_device(device)
     metadata, states = load_archive(path, device=target)
-    return _restore(agent_class(metadata["agent"]), metadata, states, env, target, overrides)
+    return _restore(agent_class(metadata["agent"]), metadata, states, env, target, overrides, path)
 
 
 class PersistenceMixin:
@@ -107,13 +127,14 @@ class PersistenceMixin:
             env: An env to take the spaces of (see `set_env`).
             device: Where to put the networks.
             **overrides: Saved settings to replace that leave the network as it is (e.g.
-                ``nfe``, ``solver``, ``verbose``).
+                ``nfe``, ``solver``, ``verbose``); those of :data:`NETWORK_SETTINGS` are
+                refused with a ``ValueError``.
         """
         target = resolve_device(device)
         metadata, states = load_archive(path, device=target)
         if metadata["agent"] != cls.__name__:
             raise ValueError(f"{str(path)!r} holds a {metadata['agent']}, not a {cls.__name__}")
-        return _restore(cls, metadata, states, env, target, overrides)
+        return _restore(cls, metadata, states, env, target, overrides, path)
 
 
 def _restore(
@@ -123,31 +144,62 @@ def _restore(
     env: gym.Env | VecEnv | None,
     device: torch.device,
     overrides: dict[str, Any],
+    path: str | Path,
 ) -> SelfAgent:
-    saved = cls.make_config(None, metadata["config"])
-    agent = cls(
-        config=saved,
-        device=device,
-        observation_space=space_from_json(metadata["observation_space"]),
-        action_space=space_from_json(metadata["action_space"]),
-        **overrides,
-    )
+    changed = [name for name in overrides if name in NETWORK_SETTINGS]
+    if changed:
+        raise ValueError(
+            f"cannot override {changed} when loading {str(path)!r}: they shape the saved "
+            f"network; only settings that leave it as it is can be overridden (e.g. nfe, "
+            f"solver, verbose); train a new agent to change them"
+        )
+    with _archive_fields(path):
+        saved = cls.make_config(None, metadata["config"])
+        spaces = [space_from_json(metadata[f"{k}_space"]) for k in ("observation", "action")]
+    agent = cls(config=saved, device=device, observation_space=spaces[0],
+                action_space=spaces[1], **overrides)  # fmt: skip
     if env is not None:
         agent.set_env(env)
-    agent.obs_shapes = {k: tuple(v) for k, v in metadata["obs_shapes"].items()}
-    agent.image_keys = list(metadata["image_keys"])
-    agent.action_dim = int(metadata["action_dim"])
-    agent.num_timesteps = int(metadata["num_timesteps"])
-    agent._n_learn_calls = int(metadata["n_learn_calls"])
-    agent.obs_normalizers = {
-        k: MinMaxNormalizer.from_state_dict(v) for k, v in metadata["obs_normalizers"].items()
-    }
-    agent.action_normalizer = MinMaxNormalizer.from_state_dict(metadata["action_normalizer"])
-    agent._build()
-    agent.policy.load_state_dict(states["policy"])
-    agent.optimizer.load_state_dict(states["optimizer"])
-    if agent.ema is not None:
-        agent.ema.load_state_dict(states["ema"])
-    agent._predict_rng.set_state(states["predict_rng"].cpu())
-    agent._load_extra_state(states["extra"])
+    with _archive_fields(path):
+        agent.obs_shapes = {k: tuple(v) for k, v in metadata["obs_shapes"].items()}
+        agent.image_keys = list(metadata["image_keys"])
+        agent.action_dim = int(metadata["action_dim"])
+        agent.num_timesteps = int(metadata["num_timesteps"])
+        agent._n_learn_calls = int(metadata["n_learn_calls"])
+        agent.obs_normalizers = {
+            k: _normalizer(f"observation {k!r}", v) for k, v in metadata["obs_normalizers"].items()
+        }
+        agent.action_normalizer = _normalizer("action", metadata["action_normalizer"])
+        agent._build()
+        agent.policy.load_state_dict(states["policy"])
+        agent.optimizer.load_state_dict(states["optimizer"])
+        if agent.ema is not None:
+            agent.ema.load_state_dict(states["ema"])
+        agent._predict_rng.set_state(states["predict_rng"].cpu())
+        agent._load_extra_state(states["extra"])
     return agent
+
+
+def _normalizer(name: str, state: dict[str, Any]) -> MinMaxNormalizer:
+    try:
+        return MinMaxNormalizer.from_state_dict(state)
+    except ValueError as err:
+        raise ValueError(f"the {name} {err}") from None
+
+
+@contextlib.contextmanager
+def _archive_fields(path: str | Path) -> Iterator[None]:
+    """Report a missing, garbled or edited part of the archive at ``path`` as a ValueError."""
+    try:
+        yield
+    except KeyError as err:
+        raise ValueError(
+            f"{str(path)!r} is not a complete agent archive: it lacks {err}; save the agent again"
+        ) from None
+    except (TypeError, ValueError, RuntimeError) as err:
+        # RuntimeError: state dicts that do not fit the network built from the settings.
+        reason = str(err).strip().splitlines()[0]
+        raise ValueError(
+            f"{str(path)!r}: the archive's contents do not fit together ({reason}); it was "
+            "edited or damaged: save the agent again"
+        ) from None
