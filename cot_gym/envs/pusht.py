@@ -102,7 +102,9 @@ class PushTEnv(gym.Env):
     30 x 90 stem, mass 1) sliding without friction; with the space's damping at 0 it moves
     only while pushed (quasi-static).
 
-    * **Action**: ``Box(0, 512, (2,), float32)``, the pusher's target position in px.
+    * **Action**: ``Box(0, 512, (2,), float32)``, the pusher's target position in px. A
+      target outside the workspace is clipped to it (as Gymnasium's ``ClipAction`` does);
+      a NaN or infinite one raises ``ValueError``.
     * **Observation** (``obs_type``):
 
       - ``"state"``: ``(5,)`` float64, ``[agent_x, agent_y, block_x, block_y, block_angle]``;
@@ -119,9 +121,10 @@ class PushTEnv(gym.Env):
       which is not the success rate.
     * **Reset**: agent xy ~ U-int[50, 450), block xy ~ U-int[100, 400), angle ~
       U(-pi, pi), from the seed exactly as gym-pusht draws them, or
-      ``options={"reset_to_state": [agent_x, agent_y, block_x, block_y, angle]}``. As in
-      the original, the block's position is set before its angle, and the angle turns the
-      block about its centre of gravity (0, 45), so the origin ends at
+      ``options={"reset_to_state": [agent_x, agent_y, block_x, block_y, angle]}`` (the
+      positions inside the workspace [0, 512], the angle any finite number; else
+      ``ValueError``). As in the original, the block's position is set before its angle,
+      and the angle turns the block about its centre of gravity (0, 45), so the origin ends at
       ``(x + 45 sin a, y + 45 - 45 cos a)``; one 0.01 s physics step follows.
     * **Info**: ``coverage``, ``is_success``, ``pos_agent``, ``block_pose`` (origin xy and
       unwrapped angle) and ``n_contacts`` (contact points summed over the substeps).
@@ -291,11 +294,19 @@ class PushTEnv(gym.Env):
                 rng.integers(100, 400),
                 rng.uniform(-math.pi, math.pi),
             ]
-        state = np.asarray(state, dtype=np.float64)
+        try:
+            state = np.asarray(state, dtype=np.float64)
+        except (TypeError, ValueError):
+            state = np.full(0, np.nan)  # not numbers: reported below
         if state.shape != (5,) or not np.all(np.isfinite(state)):
             raise ValueError(
                 "reset_to_state must be 5 finite numbers [agent_x, agent_y, block_x, block_y, "
                 f"angle], got {options['reset_to_state']!r}"
+            )
+        if not np.all((state[:4] >= 0.0) & (state[:4] <= _WORKSPACE)):
+            raise ValueError(
+                f"reset_to_state positions [agent_x, agent_y, block_x, block_y] must lie in the "
+                f"workspace [0, {_WORKSPACE:g}], got {state[:4].tolist()}"
             )
         self.agent.position = (state[0], state[1])
         # Position first, then angle (about the centre of gravity), as the original does.
@@ -313,6 +324,9 @@ class PushTEnv(gym.Env):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (2,):
             raise ValueError(f"action must have shape (2,) (target x, y), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be a finite target (x, y) in px, got {action.tolist()}")
+        action = np.clip(action, 0.0, _WORKSPACE)
         self._n_contacts = 0
         self._simulate(action)
         coverage = self.coverage()

@@ -34,7 +34,8 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The wrapped observation stacks the last ``n_obs_steps`` observations along a new first
     axis, ``(n_obs_steps, *obs_shape)`` (per key for a Dict space); right after ``reset``
     the first observation fills the whole window. The action is a chunk
-    ``(horizon, act_dim)`` whose bounds are the inner Box's, repeated per row.
+    ``(horizon, act_dim)`` whose bounds are the inner Box's, repeated per row; a chunk with
+    NaN or inf anywhere raises ``ValueError`` (bounds are the inner env's to enforce).
 
     Chunks are aligned as in Diffusion Policy (`agents.chunking`): row ``n_obs_steps - 1`` of
     a chunk predicted from the window ending at step t is the action for step t. One ``step``
@@ -155,6 +156,11 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"expected an action chunk of shape (horizon, act_dim) = "
                 f"{self.action_space.shape}, got {chunk.shape}"
             )
+        if chunk.dtype.kind not in "biuf":
+            raise ValueError(f"action chunk must hold numbers, got dtype {chunk.dtype}")
+        if not np.isfinite(chunk).all():
+            rows = np.unique(np.argwhere(~np.isfinite(chunk))[:, 0]).tolist()
+            raise ValueError(f"action chunk must be finite, got NaN or inf in rows {rows}")
         if self.temporal_ensemble is None:
             rows = executed_rows(chunk, self.n_obs_steps, self.n_action_steps)
         else:
