@@ -37,6 +37,10 @@ logger = logging.getLogger(__name__)
 
 _NAMESPACE_METADATA = "namespace_metadata.json"
 
+#: Steps after which an episode of an env with no time limit (and no ``max_steps``) is an
+#: error: an expert that never finishes would otherwise collect forever.
+MAX_STEPS_WITHOUT_TIME_LIMIT = 10_000
+
 
 @dataclass
 class CollectionResult:
@@ -87,7 +91,8 @@ def collect_dataset(
 
     Args:
         env_factory: Builds the env, once; it should carry a time limit (or pass
-            ``max_steps``).
+            ``max_steps``): without either, an episode still running after
+            :data:`MAX_STEPS_WITHOUT_TIME_LIMIT` steps raises a ``RuntimeError``.
         expert_factory: ``(env, seed) -> Expert``.
         n_episodes: Episodes to run (attempts: failures are dropped unless ``keep_failed``).
         dataset_id: Minari id, ``[namespace/]name-v<version>``.
@@ -98,6 +103,8 @@ def collect_dataset(
         info_keys: ``info`` entries to store (they must be in the reset info as well).
         max_steps: Cut episodes after this many steps (the last step is then truncated).
         root: Datasets folder; default ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``.
+            It must be a folder or not exist yet (a file there is an error, raised before
+            collecting).
         overwrite: Replace an existing dataset of the same id (only once the new one is
             complete); otherwise an existing one is an error, raised before collecting.
         progress: Show a tqdm progress bar.
@@ -112,6 +119,8 @@ def collect_dataset(
     """
     if not (isinstance(n_episodes, (int, np.integer)) and n_episodes > 0):
         raise ValueError(f"n_episodes must be a positive int, got {n_episodes!r}")
+    if max_steps is not None and not (isinstance(max_steps, (int, np.integer)) and max_steps > 0):
+        raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
     seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
     if len(seeds) != n_episodes:
         raise ValueError(f"need one seed per episode: {n_episodes} episodes, {len(seeds)} seeds")
@@ -119,11 +128,20 @@ def collect_dataset(
         raise ValueError("seeds must be distinct (a repeated seed repeats its episode)")
     # Absolute: Minari joins a relative datasets path onto itself when sizing the files.
     root = (Path(root) if root is not None else Path(get_dataset_path())).resolve()
+    for folder in (root, *root.parents):
+        if folder.exists() and not folder.is_dir():
+            raise NotADirectoryError(
+                f"the datasets folder must be a folder, but {str(folder)!r} is a file; pass a "
+                "folder (it is created if missing)"
+            )
     final = root / dataset_id
     if final.exists() and not overwrite:
         raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}")
 
     env = env_factory()
+    limit_is_ours = max_steps is None and not _has_time_limit(env)
+    if limit_is_ours:
+        max_steps = MAX_STEPS_WITHOUT_TIME_LIMIT
     expert_name = None
     result = CollectionResult(dataset=None, path=final)  # type: ignore[arg-type]
     buffers: list[EpisodeBuffer] = []
@@ -133,6 +151,12 @@ def collect_dataset(
             buffer, success, expert_name = _run_episode(
                 env, expert_factory, seed, is_success, info_keys, max_steps, len(buffers)
             )
+            if limit_is_ours and len(buffer.actions) >= max_steps and not buffer.terminations[-1]:
+                raise RuntimeError(
+                    f"episode of seed {seed} ran {max_steps} steps without terminating: the env "
+                    "has no time limit and the expert did not finish; wrap the env in "
+                    "gymnasium.wrappers.TimeLimit or pass max_steps"
+                )
             if success:
                 result.success_seeds.append(seed)
             if success or keep_failed:
@@ -201,6 +225,18 @@ def _run_episode(
         infos=_stack_tree(infos) if info_keys else {},
     )
     return buffer, success, type(expert).__name__
+
+
+def _has_time_limit(env: gym.Env) -> bool:
+    """Whether ``env`` truncates on its own: a ``TimeLimit`` wrapper or a spec's step limit."""
+    spec = getattr(env, "spec", None)
+    if spec is not None and spec.max_episode_steps is not None:
+        return True
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            return True
+        env = env.env
+    return False
 
 
 def _pick(info: Mapping[str, Any], keys: Sequence[str], where: str) -> dict[str, Any]:

@@ -90,6 +90,10 @@ def evaluate(
             ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
             (MuJoCo rendering) and OpenMP (torch) state and can hang on its first render.
         name: The label of the result (default: the task name, or the factory's name).
+
+    Raises:
+        ValueError: If ``policy.predict`` returns NaN or inf (or not one action per
+            sub-env): no score is computed from such a run.
     """
     seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
     if not seeds:
@@ -247,7 +251,7 @@ class _Rollouts:
                 obs, state=state, episode_start=episode_start, deterministic=self.deterministic
             )
             elapsed_ms = 1e3 * (time.perf_counter() - start)
-            actions = np.asarray(actions)
+            actions = self._checked(actions)
             obs, rewards, terminated, truncated, infos = self.envs.step(actions)
             done = terminated | truncated
             env_steps = 0
@@ -267,6 +271,25 @@ class _Rollouts:
                 reset_seeds = [self._assign(i) if done[i] else None for i in range(n)]
                 obs, _ = self.envs.reset(seed=reset_seeds, options={"reset_mask": done.copy()})
                 self._record_frames(done)
+
+    def _checked(self, actions: Any) -> np.ndarray:
+        """``predict``'s actions as an array, one row per sub-env, all finite numbers."""
+        actions = np.asarray(actions)
+        n = self.envs.num_envs
+        if actions.dtype.kind not in "biuf" or actions.ndim == 0 or actions.shape[0] != n:
+            raise ValueError(
+                f"policy.predict must return one numeric action per sub-env, (n_envs={n}, ...),"
+                f" got an array of shape {actions.shape} and dtype {actions.dtype}"
+            )
+        bad = ~np.isfinite(actions.reshape(n, -1)).all(axis=1)
+        if bad.any():
+            slots = np.flatnonzero(bad).tolist()
+            seeds = [self.seeds[e] for e in (self._episode[i] for i in slots) if e is not None]
+            raise ValueError(
+                f"policy.predict returned NaN or inf actions for sub-env(s) {slots} (episode "
+                f"seeds {seeds}); a policy must return finite actions, no score is reported"
+            )
+        return actions
 
     @staticmethod
     def _executed(action: np.ndarray, info: dict[str, Any]) -> np.ndarray:
