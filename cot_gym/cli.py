@@ -3,6 +3,11 @@
 Each subcommand is one ``_add_<name>(subparsers)`` function that declares its arguments
 and sets ``func`` to the function that runs it, ``(args) -> exit status``; listing it in
 :data:`SUBCOMMANDS` is all it takes to add one.
+
+A user error (a bad argument, path, archive or dataset: the :data:`USER_ERRORS` a
+subcommand raises) prints one line, ``cot-gym <verb>: error: <message>``, and exits with
+status 2, as argparse does for a bad option; ``-v`` shows its traceback too. Anything else
+is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -11,8 +16,10 @@ import argparse
 import logging
 import subprocess
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import NoReturn
 
 from agents.config import POLICY_NAMES, UNET_PRESETS
 from cot_gym.cli_options import (
@@ -31,7 +38,30 @@ from cot_gym.cli_options import (
 from cot_gym.quickstart import add_quickstart_command
 from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
 
-__all__ = ["SUBCOMMANDS", "build_parser", "main"]
+__all__ = ["SUBCOMMANDS", "USER_ERRORS", "build_parser", "main"]
+
+#: What a subcommand raises for bad input: reported in one line with exit status 2.
+USER_ERRORS = (ValueError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError,
+               IsADirectoryError, PermissionError)  # fmt: skip
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, ``<prog>: error: <message>``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _user_error(verb: str, err: BaseException) -> SystemExit:
+    """Print ``cot-gym <verb>: error: <message>`` to stderr; a SystemExit of status 2 whose
+    text is the message."""
+    # str(KeyError) quotes its message; its first argument is the message itself.
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    line = f"cot-gym {verb}: error: {text}"
+    print(line, file=sys.stderr)
+    exit_ = SystemExit(line)
+    exit_.code = 2
+    return exit_
 
 
 def _add_collect(subparsers: argparse._SubParsersAction) -> None:
@@ -47,7 +77,7 @@ def _add_collect(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
     )
     parser.add_argument("--task", required=True, help="task name, e.g. pusht (see cot_gym.tasks)")
-    parser.add_argument("--episodes", type=int, required=True, help="episodes to run")
+    parser.add_argument("--episodes", type=_positive, required=True, help="episodes to run")
     parser.add_argument(
         "--obs",
         default=None,
@@ -82,12 +112,7 @@ def _add_collect(subparsers: argparse._SubParsersAction) -> None:
 def _collect(args: argparse.Namespace) -> int:
     from cot_gym.collect import collect_dataset
 
-    if args.episodes < 1:
-        raise SystemExit(f"cot-gym collect: --episodes must be >= 1, got {args.episodes}")
-    try:
-        spec, env_factory, expert_factory = _task_pieces(args.task, args.obs)
-    except (KeyError, ValueError) as err:  # unknown task or obs mode: the message says which
-        raise SystemExit(f"cot-gym collect: error: {err}") from None
+    spec, env_factory, expert_factory = _task_pieces(args.task, args.obs)
     obs_mode = args.obs or spec.default_obs_mode
     dataset_id = args.dataset_id or spec.dataset_id(obs_mode)
     try:
@@ -107,9 +132,7 @@ def _collect(args: argparse.Namespace) -> int:
             description=f"{spec.description}; obs mode {obs_mode}",
         )
     except FileExistsError as err:
-        raise SystemExit(
-            f"cot-gym collect: error: {err} (pass --overwrite to replace it)"
-        ) from None
+        raise FileExistsError(f"{err} (pass --overwrite to replace it)") from None
     n_kept = len(result.kept_seeds)
     print(
         f"{dataset_id}: kept {n_kept} of {args.episodes} episodes "
@@ -209,14 +232,12 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from cot_gym.tasks import get_task
-    from cot_gym.train import ensure_dataset, evaluate_agent, train_agent
+    from cot_gym.train import ensure_dataset, evaluate_agent, make_agent, train_agent
 
-    try:
-        spec = get_task(args.task)
-        spec.make_env(args.obs).close()
-        settings = fields_from_args(TrainSettings, args, task=spec.name, obs_mode=args.obs)
-    except (KeyError, ValueError) as err:  # unknown task / obs mode, bad combination
-        raise SystemExit(f"cot-gym train: error: {err}") from None
+    spec = get_task(args.task)
+    spec.make_env(args.obs).close()
+    settings = fields_from_args(TrainSettings, args, task=spec.name, obs_mode=args.obs)
+    make_agent(settings)  # a bad setting (e.g. --lr -1) fails now, before any collection
     obs_mode = args.obs or spec.default_obs_mode
     out = Path(args.out or f"runs/{spec.name}-{obs_mode}-{settings.method}")
     progress = not args.no_progress
@@ -270,12 +291,9 @@ def _eval(args: argparse.Namespace) -> int:
     from cot_gym.train import evaluate_agent, load_agent
 
     overrides = {k: v for k, v in (("nfe", args.nfe), ("solver", args.solver)) if v is not None}
-    try:
-        spec = get_task(args.task)
-        spec.make_env(args.obs).close()
-        agent = load_agent(args.model, device=args.device, **overrides)
-    except (KeyError, ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"cot-gym eval: error: {err}") from None
+    spec = get_task(args.task)
+    spec.make_env(args.obs).close()
+    agent = load_agent(args.model, device=args.device, **overrides)
     result = evaluate_agent(
         agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif,
         deterministic=args.deterministic,
@@ -320,8 +338,8 @@ def _add_bench(subparsers: argparse._SubParsersAction) -> None:
 def _bench(args: argparse.Namespace) -> int:
     names = _benchmark_names()
     if args.name not in names:
-        raise SystemExit(
-            f"cot-gym bench: error: unknown benchmark {args.name!r}; available: "
+        raise ValueError(
+            f"unknown benchmark {args.name!r}; available: "
             f"{', '.join(names) or f'none (no {benchmarks_dir()}, which needs a source checkout)'}"
         )
     script = benchmarks_dir() / f"{args.name}.py"
@@ -341,7 +359,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``cot-gym`` argument parser with every subcommand in :data:`SUBCOMMANDS`."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cot-gym",
         description="Fast flow-matching robot policies with conditional optimal transport: "
         "demo collection, training, evaluation and benchmarks.",
@@ -358,7 +376,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cot-gym`` console script; returns the exit status."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except USER_ERRORS as err:
+        if args.verbose:
+            traceback.print_exc()
+        raise _user_error(args.command, err) from None
 
 
 if __name__ == "__main__":
