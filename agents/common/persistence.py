@@ -52,10 +52,23 @@ AGENT_CLASSES = {
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
-    """``"auto"`` is CUDA when present, else the CPU; anything else as torch reads it."""
+    """``"auto"`` is CUDA when present, else the CPU; anything else as torch reads it.
+
+    Raises:
+        ValueError: If torch cannot read ``device``, or it names CUDA and there is none.
+    """
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        target = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(
+            f"device must be 'auto', 'cpu', 'cuda', 'cuda:N' or another torch device, got "
+            f"{device!r}"
+        ) from None
+    if target.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asks for CUDA, but torch sees no GPU; use 'cpu'")
+    return target
 
 
 def agent_class(name: str) -> type[BaseAgent]:

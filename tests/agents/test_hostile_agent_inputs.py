@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from agent_test_utils import make_agent, random_episodes
 
 import agents
@@ -105,6 +106,18 @@ def test_bad_setting_is_refused_by_the_constructor(
     if config_cls is not DiffusionConfig:  # the agent refuses it before any learn()
         with pytest.raises(ValueError, match=message):
             CotAgent("MlpPolicy", **settings)
+
+
+@pytest.mark.parametrize("device", ["bogus", 3.5])
+def test_bad_device_is_refused_by_the_constructor(device: Any) -> None:
+    with pytest.raises(ValueError, match=r"device must be 'auto', 'cpu', 'cuda', 'cuda:N' or"):
+        CotAgent("MlpPolicy", device=device)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_a_gpu_is_refused_by_the_constructor() -> None:
+    with pytest.raises(ValueError, match=r"device 'cuda' asks for CUDA, but torch sees no GPU"):
+        CotAgent("MlpPolicy", device="cuda")
 
 
 def test_numpy_numbers_are_numbers() -> None:
