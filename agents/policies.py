@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from typing import Any
 
@@ -46,7 +47,8 @@ def build_policy(
 
     ``policy_kwargs`` go to the chunk network (`MlpNet`, or ConditionalUnet1D where a
     ``preset`` name may be given with overrides); for ``CnnUnetPolicy`` the key
-    ``obs_encoder_kwargs`` goes to the image encoder.
+    ``obs_encoder_kwargs`` goes to the image encoder. A keyword the network does not take
+    raises ``ValueError`` listing those it does.
     """
     kwargs = dict(policy_kwargs or {})
     lowdim = {k: tuple(s) for k, s in obs_shapes.items() if k not in image_keys}
@@ -57,6 +59,7 @@ def build_policy(
         )
     if name == "MlpPolicy":
         encoder = LowDimObsEncoder(lowdim, n_obs_steps)
+        _check_kwargs(name, kwargs, MlpNet, fixed=("action_dim", "horizon", "global_cond_dim"))
         return ChunkPolicy(encoder, MlpNet(action_dim, horizon, encoder.output_dim, **kwargs))
     from agents.nets.unet1d import ConditionalUnet1D
 
@@ -79,6 +82,23 @@ def build_policy(
     else:
         raise ValueError(f"unknown policy {name!r}; expected one of {list(POLICY_NAMES)}")
     preset = kwargs.pop("preset", "dp-image" if name == "CnnUnetPolicy" else "dp")
+    _check_kwargs(
+        name, kwargs, ConditionalUnet1D, fixed=("action_dim", "global_cond_dim", "horizon")
+    )
     net = ConditionalUnet1D.from_preset(preset, action_dim, encoder.output_dim, **kwargs)
     net.check_horizon(horizon)
     return ChunkPolicy(encoder, net)
+
+
+def _check_kwargs(name: str, kwargs: Mapping[str, Any], net: type, fixed: tuple[str, ...]) -> None:
+    """Raise unless every key of ``kwargs`` is a keyword of ``net`` the agent leaves free."""
+    free = [p for p in inspect.signature(net.__init__).parameters if p not in ("self", *fixed)]
+    unknown = sorted(set(kwargs) - set(free))
+    if unknown:
+        if name != "MlpPolicy":
+            free.append("preset")
+        if name == "CnnUnetPolicy":
+            free.append("obs_encoder_kwargs")
+        raise ValueError(
+            f"policy_kwargs {unknown} are not settings of {name}; expected some of {free}"
+        )

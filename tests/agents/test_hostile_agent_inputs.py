@@ -120,6 +120,15 @@ def test_cuda_without_a_gpu_is_refused_by_the_constructor() -> None:
         CotAgent("MlpPolicy", device="cuda")
 
 
+@pytest.mark.parametrize("policy", ["MlpPolicy", "UnetPolicy"])
+def test_unknown_policy_kwargs_list_the_valid_ones(policy: str) -> None:
+    agent = make_agent(CotAgent, policy, policy_kwargs={"hiden_dim": 8})
+    with pytest.raises(
+        ValueError, match=rf"policy_kwargs \['hiden_dim'\] are not settings of {policy}"
+    ):
+        agent.learn(random_episodes(), 1, progress_bar=False)
+
+
 def test_numpy_numbers_are_numbers() -> None:
     agent = CotAgent("MlpPolicy", gamma=np.float32(2), learning_rate=np.float64(1e-3), seed=0)
     assert agent.config.gamma == 2.0 and type(agent.config.gamma) is float
