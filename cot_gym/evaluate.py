@@ -95,11 +95,14 @@ def evaluate(
         ValueError: If ``policy.predict`` returns NaN or inf (or not one action per
             sub-env): no score is computed from such a run.
     """
+    for label, value in (("n_episodes", n_episodes), ("n_envs", n_envs)):
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+            raise ValueError(f"{label} must be an integer >= 1, got {value!r}")
     seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
     if not seeds:
         raise ValueError("nothing to evaluate: no seeds / n_episodes = 0")
     if n_envs < 1:
-        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        raise ValueError(f"n_envs must be an integer >= 1, got {n_envs}")
     if vectorization not in ("async", "sync"):
         raise ValueError(f"vectorization must be 'async' or 'sync', got {vectorization!r}")
     record = video_path is not None and n_video_episodes > 0

@@ -106,8 +106,15 @@ class ActionChunk(gym.Wrapper, gym.utils.RecordConstructorArgs):
                     "temporal ensembling queries the policy every step: n_action_steps must "
                     f"be 1 (or None), got {n_action_steps!r}"
                 )
-            if not np.isfinite(temporal_ensemble):
-                raise ValueError(f"temporal_ensemble must be finite, got {temporal_ensemble!r}")
+            number = isinstance(temporal_ensemble, (int, float, np.integer, np.floating))
+            if (
+                not number
+                or isinstance(temporal_ensemble, bool)
+                or not np.isfinite(temporal_ensemble)
+            ):
+                raise ValueError(
+                    f"temporal_ensemble must be a finite number or None, got {temporal_ensemble!r}"
+                )
             n_action_steps = 1
         elif n_action_steps is None:
             n_action_steps = min(8, limit)

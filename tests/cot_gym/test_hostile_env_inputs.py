@@ -99,6 +99,26 @@ def test_evaluate_refuses_a_policy_that_returns_nan() -> None:
         )
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"n_episodes": "3"}, r"n_episodes must be an integer >= 1, got '3'"),
+        ({"n_envs": 1.5}, r"n_envs must be an integer >= 1, got 1\.5"),
+        ({"n_envs": 0}, r"n_envs must be an integer >= 1, got 0"),
+    ],
+    ids=["n-episodes-str", "n-envs-float", "n-envs-0"],
+)
+def test_evaluate_refuses_bad_counts(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        evaluate(_NanPolicy(), lambda: PushTEnv(render_mode=None), **kwargs)
+
+
+@pytest.mark.parametrize("coefficient", ["0.1", True, np.nan])
+def test_action_chunk_refuses_a_bad_ensembling_coefficient(coefficient: Any) -> None:
+    with pytest.raises(ValueError, match=r"temporal_ensemble must be a finite number or None"):
+        ActionChunk(PushTEnv(render_mode=None), horizon=4, temporal_ensemble=coefficient)
+
+
 # ---------------------------------------------------------------- collect
 class _Endless(gym.Env):
     """An env with no time limit that never terminates."""
