@@ -6,9 +6,15 @@ position):
 
 1. Predict latency per chunk: public ``agent.predict`` on one obs window (batch 1, warm,
    a chunk env's spaces so it returns the whole chunk), median and p95 over ``--calls``
-   calls, for COT at NFE 1 (Euler), 2 and 4 (midpoint) and DP-DDIM at NFE 2 / 20 / 100, on
-   the MLP and the "cpu" and "dp" U-Net presets (and the image policy). The per env step
+   calls, for COT at NFE 1 (Euler), 2 and 4 (midpoint) and DP-DDIM at NFE 10 / 100, on
+   the MLP and the "cpu" and "dp" U-Net presets (and the image policy), on three paths:
+   eager (``fast_predict=False``), the default traced fast path, and the `agent.export`
+   artifact called directly; with the ratio to issue 12's targets. The per env step
    figure is the chunk latency amortised over ``n_action_steps = 8`` executed actions.
+   Beside it: the sampler graph under each backend measured (eager module, TorchScript
+   trace, trace + freeze, ``torch.compile``, TorchScript script), AdamW's CPU
+   implementations and the EMA update, and the contention defaults before / after
+   (`agents.common.threads`) with and without busy processes on every core.
 2. Training step time: median wall time between consecutive `learn` steps after warm-up
    (batch 256 low-dim; batch 64 images at 96x96 with the "cpu" U-Net preset, which is what
    this CPU can train, not DP's image network).
@@ -21,7 +27,9 @@ position):
    peak memory (in a fresh subprocess: ``ru_maxrss`` and tracemalloc's peak).
 
 Every ratio is computed from numbers of the same run. Writes ``docs/results/speed.md`` and
-``speed.json``. ``--smoke`` runs every section with tiny counts (a check, not a result).
+``speed.json``. ``--smoke`` runs every section with tiny counts (a check, not a result);
+``--quick`` runs the inference sections only (latency, backends, optimiser, contention),
+writing ``speed_quick.md``.
 """
 
 from __future__ import annotations
@@ -32,8 +40,10 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +54,9 @@ from _common import describe_machine, step_times
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
+from agents.common.ema import EMA
+from agents.common.inference import ChunkSampler, trace_sampler
+from agents.common.observations import flatten_obs
 from agents.data import Demonstrations, WindowDataset
 from agents.diffusion_agent import DiffusionBatchBuilder
 from agents.flow.batches import FlowBatchBuilder
@@ -62,10 +75,17 @@ SAMPLERS = [
     ("COT", "euler", 1),
     ("COT", "midpoint", 2),
     ("COT", "midpoint", 4),
-    ("DP", "ddim", 2),
-    ("DP", "ddim", 20),
+    ("DP", "ddim", 10),
     ("DP", "ddim", 100),
 ]
+#: Issue 12's per-chunk targets (ms, batch 1, fast path) by (network, method, NFE).
+TARGETS_MS = {
+    ("MLP", "COT", 1): 1.0,
+    ("MLP", "COT", 2): 1.0,
+    ("U-Net cpu", "COT", 1): 3.0,
+    ("U-Net cpu", "COT", 2): 5.0,
+    ("U-Net dp", "COT", 2): 40.0,
+}
 PCA_FRAMES, PCA_LIMIT_BYTES = 25_000, 2 * 1024**3
 
 
@@ -120,17 +140,38 @@ def make_agent(method: str, policy: str, policy_kwargs: dict, **kwargs: Any) -> 
 
 
 # ---------------------------------------------------------------------------- measures
-def predict_latency(agent: BaseAgent, window: Any, calls: int, warmup: int = 2) -> list[float]:
-    """Wall seconds of ``calls`` batch-1 ``predict`` calls on one obs window (after warm-up)."""
+def call_times(fn: Any, calls: int, warmup: int = 2) -> list[float]:
+    """Wall seconds of ``calls`` calls of ``fn()`` after ``warmup`` calls."""
     for _ in range(warmup):
-        agent.predict(window)
+        fn()
     times = []
     for _ in range(calls):
         start = time.perf_counter()
-        chunk, _ = agent.predict(window)
+        fn()
         times.append(time.perf_counter() - start)
-    assert chunk.shape == (HORIZON, ACT_DIM)
     return times
+
+
+def predict_latency(agent: BaseAgent, window: Any, calls: int, warmup: int = 2) -> list[float]:
+    """Wall seconds of ``calls`` batch-1 ``predict`` calls on one obs window (after warm-up)."""
+    chunk, _ = agent.predict(window)
+    assert chunk.shape == (HORIZON, ACT_DIM)
+    return call_times(lambda: agent.predict(window), calls, warmup)
+
+
+def exported_latency(agent: BaseAgent, window: Any, calls: int, folder: Path) -> list[float]:
+    """Like `predict_latency`, calling the `agent.export` artifact on the numpy window."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        policy = torch.jit.load(str(agent.export(folder / "policy.pt")))
+    noise = torch.randn((1, HORIZON, ACT_DIM))
+
+    def call() -> np.ndarray:
+        obs = {k: torch.as_tensor(v)[None] for k, v in flatten_obs(window).items()}
+        with torch.inference_mode():
+            return policy(obs, noise)[0].numpy()
+
+    return call_times(call, calls)
 
 
 def summary(times: list[float]) -> dict[str, float]:
@@ -168,10 +209,211 @@ def latency_section(name: str, policy: str, kwargs: dict, dataset: list, calls: 
             if method == "COT":
                 agent.solver = solver
             n_calls = calls.get((name, method, nfe), calls["default"])
-            stats = summary(predict_latency(agent, window, n_calls))
-            assert agent.last_nfe == nfe
-            rows.append({"network": name, "method": method, "solver": solver, "nfe": nfe, **stats})
-            print(f"  latency {name:10s} {method} {solver:8s} NFE {nfe:3d}: {stats}", flush=True)
+            row: dict[str, Any] = {"network": name, "method": method, "solver": solver, "nfe": nfe}
+            for path, fast in (("eager", False), ("fast", True)):
+                agent.fast_predict = fast
+                row[path] = summary(predict_latency(agent, window, n_calls))
+                assert agent.last_nfe == nfe
+            # The artifact is the fast path's graph: timed for the few-NFE rows only.
+            if method == "COT":
+                with tempfile.TemporaryDirectory() as folder:
+                    row["exported"] = summary(
+                        exported_latency(agent, window, n_calls, Path(folder))
+                    )
+            rows.append(row)
+            print(f"  latency {name:10s} {method} {solver:8s} NFE {nfe:3d}: {row}", flush=True)
+    return rows
+
+
+def backend_section(dataset: list, calls: int, compile_: bool) -> list:
+    """The midpoint-2 sampler graph of the MLP and "cpu" U-Net under each backend."""
+    obs_space, act_space = chunk_spaces(False)
+    rows = []
+    for name in ("MLP", "U-Net cpu"):
+        policy, kwargs = LOWDIM_NETS[name]
+        agent = make_agent(
+            "COT",
+            policy,
+            kwargs,
+            observation_space=obs_space,
+            action_space=act_space,
+            batch_size=8,
+            n_clusters=8,
+            solver="midpoint",
+            nfe=2,
+        )
+        agent.learn(dataset, 1, progress_bar=False)
+        obs = {"obs": torch.zeros((1, N_OBS, OBS_DIM))}
+        noise = torch.randn((1, HORIZON, ACT_DIM))
+        sampler = ChunkSampler(agent).eval()
+        with torch.no_grad():
+            reference = sampler(obs, noise)
+        traced = trace_sampler(sampler, obs, noise)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            frozen = torch.jit.freeze(trace_sampler(ChunkSampler(agent), obs, noise))
+        graphs: dict[str, Any] = {
+            "eager module": sampler,
+            "TorchScript trace (chosen)": traced,
+            "trace + torch.jit.freeze": frozen,
+        }
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                torch.jit.script(ChunkSampler(agent))
+            script_note = "scripts"
+        except Exception as error:  # what fails is the point of the row
+            script_note = f"fails: {type(error).__name__}"
+        if compile_:
+            graphs["torch.compile (inductor)"] = torch.compile(ChunkSampler(agent), dynamic=False)
+        for backend, graph in graphs.items():
+            start = time.perf_counter()
+            with torch.inference_mode():
+                out = graph(obs, noise)
+            first_s = time.perf_counter() - start
+            with torch.inference_mode():
+                stats = summary(call_times(lambda g=graph, o=obs, n=noise: g(o, n), calls))
+            diff = float((out - reference).abs().max())
+            rows.append(
+                {
+                    "network": name,
+                    "backend": backend,
+                    "first_call_s": first_s,
+                    "max_abs_diff": diff,
+                    **stats,
+                }
+            )
+            print(f"  backend {name} {backend}: {rows[-1]}", flush=True)
+        rows.append({"network": name, "backend": "TorchScript script", "note": script_note})
+    return rows
+
+
+def optimizer_section(steps: int) -> list:
+    """AdamW step on random gradients (single-tensor / foreach / fused) and the EMA update."""
+    from agents.nets.mlp import MlpNet
+    from agents.nets.unet1d import ConditionalUnet1D
+
+    nets = {
+        "MLP": MlpNet(ACT_DIM, HORIZON, N_OBS * OBS_DIM),
+        "U-Net cpu": ConditionalUnet1D.from_preset("cpu", ACT_DIM, N_OBS * OBS_DIM),
+    }
+    variants = {
+        "single-tensor (CPU default)": {"foreach": False},
+        "foreach": {"foreach": True},
+        "fused (chosen)": {"fused": True},
+    }
+    rows = []
+    for name, net in nets.items():
+        for param in net.parameters():
+            param.grad = torch.randn_like(param)
+        times: dict[str, list[float]] = {}
+        for _ in range(3):  # rounds alternate between variants, to share load drift
+            for variant, kwargs in variants.items():
+                optimizer = torch.optim.AdamW(net.parameters(), lr=1e-4, **kwargs)
+                times.setdefault(variant, []).extend(call_times(optimizer.step, steps))
+        ema = EMA(net)
+        averaged, live = list(ema.averaged.parameters()), list(net.parameters())
+
+        def loop(averaged: list = averaged, live: list = live) -> None:
+            with torch.no_grad():
+                for avg, new in zip(averaged, live, strict=True):
+                    avg.lerp_(new, 0.01)
+
+        times["EMA: Python loop of lerp_"] = call_times(loop, steps)
+
+        def fused(averaged: list = averaged, live: list = live) -> None:
+            with torch.no_grad():
+                torch._foreach_lerp_(averaged, live, 0.01)
+
+        times["EMA: torch._foreach_lerp_ (chosen)"] = call_times(fused, steps)
+        for variant, t in times.items():
+            rows.append({"network": name, "update": variant, **summary(t)})
+            print(f"  optimiser {name} {variant}: {rows[-1]}", flush=True)
+    return rows
+
+
+CONTENTION_MODES = {
+    "before: torch defaults": "all cores' threads for both, OpenMP's default wait policy",
+    "after: library defaults": "predict on 1 thread, OMP_WAIT_POLICY=PASSIVE, learn warns",
+    "after + torch.set_num_threads(1)": "what the oversubscription warning advises",
+}
+
+
+def contention_child(mode: str, calls: int, steps: int) -> None:
+    """Predict and train in this fresh process under ``mode``'s defaults; print JSON.
+
+    Run by `contention_section` after importing torch first ("before": then `agents` leaves
+    OpenMP's wait policy alone) or `agents` first (the library's default).
+    """
+    obs_space, act_space = chunk_spaces(False)
+    agent = CotAgent(
+        "UnetPolicy",
+        horizon=HORIZON,
+        n_obs_steps=N_OBS,
+        n_action_steps=N_ACT,
+        policy_kwargs={"preset": "cpu"},
+        observation_space=obs_space,
+        action_space=act_space,
+        batch_size=8,
+        n_clusters=8,
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    dataset = lowdim_episodes(10, 100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the oversubscription warning
+        agent.learn(dataset, 1, progress_bar=False)
+    if mode.startswith("before"):
+        agent.predict_threads = None
+    if mode.endswith("(1)"):
+        torch.set_num_threads(1)
+    window = np.zeros((N_OBS, OBS_DIM), np.float32)
+    out = {"predict": summary(predict_latency(agent, window, calls))}
+    trainer = make_agent("COT", "MlpPolicy", {}, coupling="independent", batch_size=256)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out["train"] = summary(step_times(trainer, dataset, 2, steps))
+    out["torch_threads"] = torch.get_num_threads()
+    out["omp_wait_policy"] = os.environ.get("OMP_WAIT_POLICY")
+    print(json.dumps(out))
+
+
+def contention_section(calls: int, steps: int) -> list:
+    """Each mode in a fresh process, on an idle machine and with a busy loop on every core."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
+    rows = []
+    for busy in (False, True):
+        spinners = []
+        if busy:
+            spinners = [
+                subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                for _ in range(os.cpu_count() or 1)
+            ]
+            time.sleep(1.0)
+        try:
+            for mode in CONTENTION_MODES:
+                first = "torch" if mode.startswith("before") else "agents"
+                code = (
+                    f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+                    f"import {first}; import speed; "
+                    f"speed.contention_child({mode!r}, {calls}, {steps})"
+                )
+                out = subprocess.run(
+                    [sys.executable, "-c", code],
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                    env=env,
+                    timeout=900,
+                )
+                stats = json.loads(out.stdout.strip().splitlines()[-1])
+                rows.append({"busy_loops": len(spinners), "mode": mode, **stats})
+                print(f"  contention {rows[-1]}", flush=True)
+        finally:
+            for spinner in spinners:
+                spinner.kill()
+                spinner.wait()
     return rows
 
 
@@ -323,44 +565,70 @@ def machine() -> dict[str, Any]:
 
 
 def ratios(results: dict) -> dict[str, Any]:
-    lat = {(r["network"], r["method"], r["nfe"]): r["median_ms"] for r in results["latency"]}
-    train = {(r["network"], r["method"]): r["median_ms"] for r in results["training"]}
-    coupling = {k: v["median_ms"] for k, v in results["coupling_overhead"].items()}
-    cot_builder = results["data"][0]["samples_per_s"]
+    lat = {
+        (r["network"], r["method"], r["nfe"]): r["fast"]["median_ms"] for r in results["latency"]
+    }
     out: dict[str, Any] = {
         "dp100_over_cot2": {
             net: lat[(net, "DP", 100)] / lat[(net, "COT", 2)]
             for net, _, _ in lat
             if (net, "COT", 2) in lat
         },
-        "coupling_overhead": {
-            f"num_workers={w}": coupling[f"cot, num_workers={w}"]
-            / coupling[f"independent, num_workers={w}"]
-            - 1
-            for w in (1, 0)
+        "eager_over_fast": {
+            f"{r['network']}, {r['method']} {r['solver']} {r['nfe']}": r["eager"]["median_ms"]
+            / r["fast"]["median_ms"]
+            for r in results["latency"]
         },
-        # Both at batch 256: samples/s of the builder over samples/s of the step.
-        "data_over_step": {
-            net: cot_builder * train[(net, "COT")] / 1e3 / 256 for net in LOWDIM_NETS
+        "fast_over_target": {
+            f"{net}, COT NFE {nfe}": lat[(net, method, nfe)] / target
+            for (net, method, nfe), target in TARGETS_MS.items()
+            if (net, method, nfe) in lat
         },
     }
     speedup = min(out["dp100_over_cot2"][net] for net in LOWDIM_NETS)
     out["checks"] = {
         "COT NFE 2 >= 10x faster per chunk than DP NFE 100 (MLP, U-Net cpu and dp)": speedup >= 10,
-        "COT coupling adds < 10% to the cpu U-Net step (num_workers=1)": (
-            out["coupling_overhead"]["num_workers=1"] < 0.10
-        ),
-        "data pipeline >= 10x the training step's samples/s (default dp U-Net)": (
-            out["data_over_step"]["U-Net dp"] >= 10
-        ),
-        "image PCA fit peak RSS < 2 GB": results["pca"]["peak_rss_bytes"] < PCA_LIMIT_BYTES,
+        "fast path faster than eager on every row": min(out["eager_over_fast"].values()) > 1,
     }
+    if "training" in results:
+        train = {(r["network"], r["method"]): r["median_ms"] for r in results["training"]}
+        coupling = {k: v["median_ms"] for k, v in results["coupling_overhead"].items()}
+        cot_builder = results["data"][0]["samples_per_s"]
+        out["coupling_overhead"] = {
+            f"num_workers={w}": coupling[f"cot, num_workers={w}"]
+            / coupling[f"independent, num_workers={w}"]
+            - 1
+            for w in (1, 0)
+        }
+        # Both at batch 256: samples/s of the builder over samples/s of the step.
+        out["data_over_step"] = {
+            net: cot_builder * train[(net, "COT")] / 1e3 / 256 for net in LOWDIM_NETS
+        }
+        out["checks"].update(
+            {
+                "COT coupling adds < 10% to the cpu U-Net step (num_workers=1)": (
+                    out["coupling_overhead"]["num_workers=1"] < 0.10
+                ),
+                "data pipeline >= 10x the training step's samples/s (default dp U-Net)": (
+                    out["data_over_step"]["U-Net dp"] >= 10
+                ),
+                "image PCA fit peak RSS < 2 GB": (
+                    results["pca"]["peak_rss_bytes"] < PCA_LIMIT_BYTES
+                ),
+            }
+        )
     return out
+
+
+def _ms(stats: dict | None) -> str:
+    return "" if stats is None else f"{stats['median_ms']:.2f} / {stats['p95_ms']:.2f}"
 
 
 def markdown(results: dict) -> str:
     m, r, cfg = results["machine"], results["ratios"], results["config"]
     shared = m["load_average_start"] > 0.5 or m["load_average_end"] > 0.5
+    mode = " **(--smoke: tiny counts, not a result)**" if cfg["smoke"] else ""
+    mode += " (--quick: inference sections only)" if cfg["quick"] else ""
     lines = [
         "# Speed: COT Policy vs Diffusion Policy on CPU",
         "",
@@ -369,7 +637,7 @@ def markdown(results: dict) -> str:
         f"{m['load_average_end']:.1f} at the end"
         + (
             ": **the machine was shared with other jobs during the run**, so absolute times "
-            "are inflated and noisy; the ratios compare numbers of the same run."
+            "are inflated and noisy; read the ratios between rows of this run."
             if shared
             else "."
         ),
@@ -377,37 +645,120 @@ def markdown(results: dict) -> str:
         "Synthetic data with push-T's shapes: chunks of 16 x 2-D actions, obs windows of 2 "
         "frames (a 5-D state, or a 96x96 RGB camera + 2-D agent position); 8 actions "
         "executed per chunk. Generated by `python benchmarks/speed.py`"
-        + (" **(--smoke: tiny counts, not a result)**" if cfg["smoke"] else "")
-        + f"; wall time {results['wall_s'] / 60:.1f} min. torch runs with "
-        f"{m['torch_threads']} thread(s) (set by `--threads`; with `num_workers=1` the "
-        "DataLoader worker has a core of its own).",
+        + mode
+        + f"; wall time {results['wall_s'] / 60:.1f} min. The process runs "
+        f"{m['torch_threads']} torch thread(s) (`--threads`); `predict` runs with the "
+        "library default `predict_threads=1` (`agents.common.threads`).",
         "",
         "## Checks",
         "",
         *[f"- [{'x' if ok else ' '}] {name}" for name, ok in r["checks"].items()],
         "",
+        "## Issue 12's targets (fast path, median per chunk, batch 1)",
+        "",
+        "| row | target ms | measured / target |",
+        "|---|---:|---:|",
+        *[
+            f"| {net}, {method} NFE {nfe} | {target:.0f} | {ratio:.2f} |"
+            for (net, method, nfe), target in TARGETS_MS.items()
+            if (ratio := r["fast_over_target"].get(f"{net}, COT NFE {nfe}")) is not None
+        ],
+        "",
         "## Predict latency per chunk (batch 1, warm, CPU)",
         "",
         "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
-        "unnormalisation). Per env step = chunk / 8 executed actions.",
+        "unnormalisation) on the eager path (`agent.fast_predict = False`) and the default fast "
+        "path (the fixed-NFE sampler traced to one TorchScript graph, "
+        "`agents.common.inference`), and the `agent.export` artifact called on the same "
+        "window (numpy to tensors included). Cells: median / p95 ms per chunk. Per env step "
+        "= fast median / 8 executed actions.",
         "",
-        "| network | method | sampler | NFE | median ms / chunk | p95 ms | per env step ms "
-        "| calls |",
-        "|---|---|---|---:|---:|---:|---:|---:|",
+        "| network | method | sampler | NFE | eager | fast | exported | eager / fast "
+        "| per env step ms | calls |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in results["latency"]:
         lines.append(
             f"| {row['network']} | {row['method']} | {row['solver']} | {row['nfe']} | "
-            f"{row['median_ms']:.2f} | {row['p95_ms']:.2f} | {row['median_ms'] / N_ACT:.3f} | "
-            f"{row['n']} |"
+            f"{_ms(row['eager'])} | {_ms(row['fast'])} | {_ms(row.get('exported'))} | "
+            f"{row['eager']['median_ms'] / row['fast']['median_ms']:.2f}x | "
+            f"{row['fast']['median_ms'] / N_ACT:.3f} | {row['fast']['n']} |"
         )
     lines += [
         "",
-        "DP NFE 100 / COT NFE 2 per chunk (median): "
+        "DP NFE 100 / COT NFE 2 per chunk (fast path, median): "
         + ", ".join(f"{net} **{x:.0f}x**" for net, x in r["dp100_over_cot2"].items())
         + ". With images the ResNet-18 encoder runs once per chunk whatever the NFE, which "
         "bounds the ratio.",
         "",
+        "## Sampler graph backends (midpoint NFE 2, batch 1)",
+        "",
+        "The `ChunkSampler` module (normalise, encode, 2 network calls, unnormalise) called "
+        "directly under `torch.inference_mode`. First call: tracing / compilation included "
+        "for `torch.compile` (the trace itself is done before). Max |diff| against the eager "
+        "module. The plain trace is what `predict` and `export` use: exact, built in under a "
+        "second, sharing the live weights (so learning and `load_state_dict` reach it "
+        "without a rebuild) and running on plain torch. `freeze` copies the weights into the "
+        "graph (a rebuild after every weight change); `torch.compile` needs a C++ toolchain "
+        "and its first call is the build; `torch.jit.script` does not compile these "
+        "networks as written. ONNX Runtime was not measured (it would add the `onnx` "
+        "exporter stack as a dependency for a path torch already runs).",
+        "",
+        "| network | backend | median ms | p95 ms | first call s | max abs diff |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for row in results["backends"]:
+        if "note" in row:
+            lines.append(f"| {row['network']} | {row['backend']} | {row['note']} | | | |")
+        else:
+            lines.append(
+                f"| {row['network']} | {row['backend']} | {row['median_ms']:.3f} | "
+                f"{row['p95_ms']:.3f} | {row['first_call_s']:.2f} | {row['max_abs_diff']:.1e} |"
+            )
+    lines += [
+        "",
+        "## Optimiser step and EMA update (one update on random gradients)",
+        "",
+        "`agents` builds AdamW with `fused=True` (CPU and CUDA) and updates the EMA with one "
+        "`torch._foreach_lerp_`; the loss is read once per log interval, not every step "
+        "(no per-step device sync on CUDA). Seeded CPU training stays bit-reproducible "
+        "(`tests/agents/test_reproducibility.py`).",
+        "",
+        "| network | update | median ms | p95 ms | calls |",
+        "|---|---|---:|---:|---:|",
+        *[
+            f"| {row['network']} | {row['update']} | {row['median_ms']:.3f} | "
+            f"{row['p95_ms']:.3f} | {row['n']} |"
+            for row in results["optimizer"]
+        ],
+        "",
+        "## Contention defaults, before / after",
+        "",
+        'Each mode in a fresh process: batch-1 `predict` of the "cpu" U-Net at midpoint NFE '
+        "2, and the MLP's training step (batch 256, batches built in-process), with no extra "
+        "load and with one busy-loop process per core started by the benchmark (the machine's "
+        "own load comes on top). Modes: "
+        + "; ".join(f"**{k}**: {v}" for k, v in CONTENTION_MODES.items())
+        + ". Cells: median / p95 ms.",
+        "",
+        "| busy loops | mode | torch threads | predict ms / chunk | train ms / step |",
+        "|---:|---|---:|---:|---:|",
+        *[
+            f"| {row['busy_loops']} | {row['mode']} | {row['torch_threads']} | "
+            f"{_ms(row['predict'])} | {_ms(row['train'])} |"
+            for row in results["contention"]
+        ],
+        "",
+    ]
+    if "training" in results:
+        lines += training_markdown(results)
+    return "\n".join(lines)
+
+
+def training_markdown(results: dict) -> list[str]:
+    """The training, coupling, data and PCA sections of the report."""
+    r, cfg = results["ratios"], results["config"]
+    lines = [
         "## Training step (median wall time between consecutive `learn` steps)",
         "",
         "Batches built in one DataLoader worker (`num_workers=1`); EMA on. Images: "
@@ -474,13 +825,15 @@ def markdown(results: dict) -> str:
         "traced peak is what the encoding allocated through numpy (tracemalloc).",
         "",
     ]
-    return "\n".join(lines)
+    return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     parser.add_argument("--smoke", action="store_true", help="tiny counts: a check, not a result")
+    parser.add_argument("--quick", action="store_true", help="the inference sections only")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile row")
     parser.add_argument("--calls", type=int, default=50, help="predict calls per latency row")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the trainer")
     parser.add_argument("--pca-child", type=int, default=None, help=argparse.SUPPRESS)
@@ -489,10 +842,15 @@ def main() -> None:
         pca_child(args.pca_child)
         return
     torch.set_num_threads(args.threads)
-    smoke = args.smoke
+    smoke, quick = args.smoke, args.quick
     config = {
         "smoke": smoke,
+        "quick": quick,
         "calls": 5 if smoke else args.calls,
+        "compile": not (smoke or quick or args.no_compile),
+        "optimizer_steps": 3 if smoke else 20,
+        "contention_calls": 5 if smoke else 30,
+        "contention_steps": 2 if smoke else 10,
         "train_warmup": 1 if smoke else 3,
         "train_measure": 2 if smoke else 10,
         "slow_train_measure": 1 if smoke else 3,
@@ -507,13 +865,12 @@ def main() -> None:
     images = image_episodes(n_episodes=4 if smoke else 8, length=60)
 
     print("latency", flush=True)
-    # DP NFE 20 / 100 on the big networks take 0.3-6 s per chunk here: fewer calls.
+    # DP NFE 100 on the big networks takes 0.5-7 s per chunk here: fewer calls.
     calls = {
         "default": config["calls"],
-        ("U-Net dp", "DP", 20): max(5, config["calls"] * 2 // 5),
-        ("U-Net dp", "DP", 100): max(5, config["calls"] // 5),
-        ("images, U-Net cpu", "DP", 20): max(5, config["calls"] * 2 // 5),
-        ("images, U-Net cpu", "DP", 100): max(5, config["calls"] * 2 // 5),
+        ("U-Net dp", "DP", 10): max(5, config["calls"] * 2 // 5),
+        ("U-Net dp", "DP", 100): max(5, config["calls"] // 10),
+        ("images, U-Net cpu", "DP", 100): max(5, config["calls"] // 5),
     }
     results["latency"] = [
         row
@@ -521,37 +878,51 @@ def main() -> None:
         for row in latency_section(name, policy, kwargs, lowdim, calls)
     ]
     results["latency"] += latency_section("images, U-Net cpu", *IMAGE_NET, images, calls)
-
-    print("training", flush=True)
-    results["training"] = []
-    for name, (policy, kwargs) in LOWDIM_NETS.items():
-        if name == "U-Net dp":  # seconds per step here: fewer steps, and COT only (DP's
-            # step is the same network's forward and backward)
-            results["training"] += training_section(
-                name, policy, kwargs, lowdim, 256, 1, config["slow_train_measure"], ("COT",)
-            )
-        else:
-            results["training"] += training_section(
-                name, policy, kwargs, lowdim, 256, config["train_warmup"], config["train_measure"]
-            )
-    results["training"] += training_section(
-        "images, U-Net cpu", *IMAGE_NET, images, 64, 1, config["slow_train_measure"], ("COT",)
+    print("backends", flush=True)
+    results["backends"] = backend_section(lowdim, config["calls"], config["compile"])
+    print("optimiser", flush=True)
+    results["optimizer"] = optimizer_section(config["optimizer_steps"])
+    print("contention", flush=True)
+    results["contention"] = contention_section(
+        config["contention_calls"], config["contention_steps"]
     )
 
-    print("coupling overhead", flush=True)
-    results["coupling_overhead"] = coupling_overhead_section(
-        lowdim, config["coupling_rounds"], config["train_warmup"], config["coupling_measure"]
-    )
-    print("data", flush=True)
-    results["data"] = data_section(lowdim, images, config["builds"])
-    print("pca", flush=True)
-    results["pca"] = pca_section(config["pca_frames"])
+    if not quick:
+        print("training", flush=True)
+        results["training"] = []
+        for name, (policy, kwargs) in LOWDIM_NETS.items():
+            if name == "U-Net dp":  # seconds per step here: fewer steps, and COT only (DP's
+                # step is the same network's forward and backward)
+                results["training"] += training_section(
+                    name, policy, kwargs, lowdim, 256, 1, config["slow_train_measure"], ("COT",)
+                )
+            else:
+                results["training"] += training_section(
+                    name,
+                    policy,
+                    kwargs,
+                    lowdim,
+                    256,
+                    config["train_warmup"],
+                    config["train_measure"],
+                )
+        results["training"] += training_section(
+            "images, U-Net cpu", *IMAGE_NET, images, 64, 1, config["slow_train_measure"], ("COT",)
+        )
+        print("coupling overhead", flush=True)
+        results["coupling_overhead"] = coupling_overhead_section(
+            lowdim, config["coupling_rounds"], config["train_warmup"], config["coupling_measure"]
+        )
+        print("data", flush=True)
+        results["data"] = data_section(lowdim, images, config["builds"])
+        print("pca", flush=True)
+        results["pca"] = pca_section(config["pca_frames"])
 
     results["machine"]["load_average_end"] = os.getloadavg()[0]
     results["wall_s"] = time.perf_counter() - start
     results["ratios"] = ratios(results)
     args.out.mkdir(parents=True, exist_ok=True)
-    name = "speed_smoke" if smoke else "speed"
+    name = "speed_smoke" if smoke else "speed_quick" if quick else "speed"
     (args.out / f"{name}.json").write_text(json.dumps(results, indent=2) + "\n")
     (args.out / f"{name}.md").write_text(markdown(results))
     print(markdown(results))
