@@ -119,9 +119,13 @@ class Demonstrations:
                     f"episode {i}: actions must be (T, act_dim) with T >= 1, got {actions.shape}"
                 )
             steps = actions.shape[0]
+            try:
+                flat = flatten_obs(episode["observations"])
+            except ValueError as err:
+                raise ValueError(f"episode {i}: {err}") from None
             obs = {
                 key: _as_array(value, f"episode {i}: observation {key!r}")
-                for key, value in flatten_obs(episode["observations"]).items()
+                for key, value in flat.items()
             }
             if i == 0:
                 obs_parts = {key: [] for key in obs}

@@ -32,7 +32,18 @@ def is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
 
 
 def flatten_obs(obs: Any, prefix: str = "") -> dict[str, np.ndarray]:
-    """Nested dicts of arrays -> one flat dict, keys joined with '/'."""
+    """Nested dicts of arrays -> one flat dict, keys joined with '/'.
+
+    Raises:
+        ValueError: For a list (or tuple) of dicts, e.g. one per step or per env: they must
+            be stacked into one dict of arrays first.
+    """
+    if isinstance(obs, (list, tuple)) and obs and isinstance(obs[0], Mapping):
+        raise ValueError(
+            f"observations must be an array or a dict of arrays, got a {type(obs).__name__} of "
+            f"{len(obs)} dicts; stack them into one dict, e.g. "
+            "{key: np.stack([o[key] for o in observations])}"
+        )
     if isinstance(obs, Mapping):
         flat: dict[str, np.ndarray] = {}
         for key, value in obs.items():

@@ -164,7 +164,7 @@ DATASETS: dict[str, tuple[Callable[[], Any], str]] = {
     ),
     "per-step-dict-observations": (
         lambda: [_episode(obs=[{"pos": np.zeros(2)}] * 5)],
-        r"episode 0: observation 'obs' must be a numeric array, got a list of per-step dicts",
+        r"episode 0: observations must be an array or a dict of arrays, got a list of 5 dicts",
     ),
     "nan-names-episode-and-row": (
         _with_nan,
@@ -205,6 +205,10 @@ PREDICT_INPUTS: dict[str, tuple[Any, str]] = {
     ),
     "nan": (np.array([0.0, np.nan, 0.0]), r"observation 'obs' must be finite .*got nan"),
     "strings": (np.array(["a", "b", "c"]), r"observation 'obs' must be a numeric array"),
+    "list-of-dicts": (
+        [{"obs": np.zeros(3)}, {"obs": np.zeros(3)}],
+        r"observations must be an array or a dict of arrays, got a list of 2 dicts",
+    ),
 }
 
 
