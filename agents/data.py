@@ -45,7 +45,14 @@ def _resolve(dataset: DatasetLike) -> list[Mapping[str, Any]]:
         path = Path(dataset)
         if path.is_dir():
             data_dir = path / "data" if (path / "data").is_dir() else path
-            return _episodes_from_minari(minari.MinariDataset(data_dir))
+            try:
+                return _episodes_from_minari(minari.MinariDataset(data_dir))
+            except (AssertionError, KeyError, OSError, ValueError) as err:  # Minari, h5py
+                raise ValueError(
+                    f"dataset folder {str(path)!r} is not a readable Minari dataset "
+                    f"({type(err).__name__}: {err}); expected a folder written by Minari, "
+                    "with data/main_data.hdf5 and data/metadata.json"
+                ) from None
         try:
             return _episodes_from_minari(minari.load_dataset(str(dataset)))
         except FileNotFoundError as err:

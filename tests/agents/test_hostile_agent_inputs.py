@@ -188,6 +188,16 @@ def test_bad_dataset_is_refused_naming_the_episode(case: str) -> None:
         Demonstrations.from_dataset(make())
 
 
+@pytest.mark.parametrize("content", ["empty", "junk-hdf5"])
+def test_unreadable_dataset_folder(tmp_path: Path, content: str) -> None:
+    if content == "junk-hdf5":
+        (tmp_path / "data").mkdir()
+        (tmp_path / "data" / "main_data.hdf5").write_text("junk")
+        (tmp_path / "data" / "metadata.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"is not a readable Minari dataset .*expected a folder"):
+        Demonstrations.from_dataset(tmp_path)
+
+
 def test_normaliser_fit_beyond_float32_is_refused() -> None:
     with pytest.raises(ValueError, match=r"normaliser scale must be finite and non-zero"):
         MinMaxNormalizer.fit(np.array([[-1e300], [1e300]]))
