@@ -135,6 +135,11 @@ def export_policy(agent: BaseAgent, path: str | Path) -> Path:
     """
     if agent.policy is None:
         raise RuntimeError("nothing to export: the agent has not been trained or loaded")
+    if agent._sampler_settings() is None:
+        raise ValueError(
+            f"solver {getattr(agent, 'solver', None)!r} adapts its steps to each call: "
+            "export needs a fixed-grid solver (euler, midpoint, rk4)"
+        )
     cpu = torch.device("cpu")
     obs = {
         key: torch.zeros(

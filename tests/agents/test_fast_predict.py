@@ -25,7 +25,9 @@ jit_load = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:Dep
 SAMPLERS = [(CotAgent, "euler", 1), (CotAgent, "midpoint", 2), (DiffusionAgent, None, 3)]
 
 
-def trained(agent_cls: type[BaseAgent], policy: str, solver: str | None, nfe: int) -> BaseAgent:
+def trained(
+    agent_cls: type[BaseAgent], policy: str, solver: str | None, nfe: int | None
+) -> BaseAgent:
     images = policy == "CnnUnetPolicy"
     agent = make_agent(
         agent_cls, policy, batch_size=8, nfe=nfe, **({"solver": solver} if solver else {})
@@ -162,6 +164,12 @@ def test_export_matches_predict(agent_cls: type[BaseAgent], policy: str, tmp_pat
     np.testing.assert_allclose(given.numpy(), eager, atol=1e-5)
     other = exported({"obs": torch.as_tensor(obs)}, torch.randn((3, agent.horizon, ACT_DIM)))
     assert not torch.allclose(other, given)
+
+
+def test_export_refuses_an_adaptive_solver(tmp_path: Path) -> None:
+    agent = trained(CotAgent, "MlpPolicy", "dopri5", None)
+    with pytest.raises(ValueError, match="fixed-grid solver"):
+        agent.export(tmp_path / "policy.pt")
 
 
 def test_export_loads_in_a_fresh_process_without_the_package(tmp_path: Path) -> None:
