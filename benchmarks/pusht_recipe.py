@@ -206,11 +206,13 @@ def coupling_costs(args: argparse.Namespace) -> None:
         print(rows[-1], flush=True)
     independent = {r["batch_size"]: r["pair_cost"] for r in rows if r["coupling"] == "independent"}
     lines = [
-        f"Pairs built from the recipe's demos ({args.episodes} demos, {args.obs} obs, "
-        f"chunks of {agent.config.horizon} x 2 normalised actions = "
-        f"{2 * agent.config.horizon}-D noise), mean over {args.batches} batches:",
+        "Mean squared distance `||x0 - x1||^2` of the (noise, chunk) pairs each coupling builds "
+        f"on the recipe's demos ({args.episodes} demos, {args.obs} obs, chunks of "
+        f"{agent.config.horizon} x 2 normalised actions = {2 * agent.config.horizon}-D), "
+        f"mean over {args.batches} training batches:",
         "",
-        "| coupling | K | batch | mean ||x0 - x1||^2 | vs independent | batch rows per cluster |",
+        "| coupling | K | batch | mean squared pair distance | vs independent "
+        "| batch rows per cluster |",
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
