@@ -109,8 +109,8 @@ def check_values(name: str, value: np.ndarray, rows: str = "row") -> None:
             where = f" at {rows} {index[0]}" if index else ""
             where += f" (index {index})" if len(index) > 1 else ""
             raise ValueError(
-                f"{name} must be finite and within float32's range (|x| <= {FLOAT32_MAX:.3g}),"
-                f" got {value[index].item()}{where}"
+                f"{name} must be finite (no NaN or inf) and within float32's range "
+                f"(|x| <= {FLOAT32_MAX:.3g}), got {value[index].item()}{where}"
             )
 
 

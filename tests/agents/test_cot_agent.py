@@ -119,7 +119,7 @@ def test_bad_inputs_raise_clear_errors(moons):
         agent.learn([], n_steps=1)
     bad = {**moons, "actions": moons["actions"].copy()}
     bad["actions"][17, 1] = np.nan
-    with pytest.raises(ValueError, match=r"actions holds NaN or inf in 1 rows \(first at row 17\)"):
+    with pytest.raises(ValueError, match=r"episode 0: actions must be finite .*got nan at row 17"):
         agent.learn([bad], n_steps=1)
     with pytest.raises(ValueError, match="has 10 rows for 4000 actions"):
         agent.learn(

@@ -176,7 +176,8 @@ DATASETS: dict[str, tuple[Callable[[], Any], str]] = {
     ),
     "float64-beyond-float32": (
         lambda: [_episode(), _episode(obs=np.full((5, 3), 1e39))],
-        r"episode 1: observation 'obs' must be finite and within float32's range .*got 1e\+39",
+        r"episode 1: observation 'obs' must be finite \(no NaN or inf\) and within float32's "
+        r"range .*got 1e\+39",
     ),
 }
 
@@ -211,7 +212,7 @@ PREDICT_INPUTS: dict[str, tuple[Any, str]] = {
     ),
     "float64-beyond-float32": (
         np.full(3, 1e39),
-        r"observation 'obs' must be finite and within float32's range .*got 1e\+39",
+        r"observation 'obs' must be finite \(no NaN or inf\) and within float32's range .*1e\+39",
     ),
     "nan": (np.array([0.0, np.nan, 0.0]), r"observation 'obs' must be finite .*got nan"),
     "strings": (np.array(["a", "b", "c"]), r"observation 'obs' must be a numeric array"),
