@@ -17,7 +17,7 @@ import torch
 from agents.chunking import executed_rows
 from agents.common.inference import ChunkSampler, export_policy, trace_sampler
 from agents.common.observations import check_obs, normalize_obs
-from agents.common.predict_state import PredictState
+from agents.common.predict_state import PredictState, check_predict_inputs
 from agents.common.threads import PREDICT_THREADS, torch_threads
 from agents.policies import ChunkPolicy
 
@@ -86,12 +86,9 @@ class PredictionMixin:
             chunks = self._predict_chunks(obs, deterministic)
             return (chunks if batched else chunks[0]), state
         n_envs = next(iter(obs.values())).shape[0]
+        state, starts = check_predict_inputs(state, episode_start, n_envs)
         if state is None:
             state = PredictState.empty(n_envs, self.n_obs_steps)
-        elif state.n_envs != n_envs:
-            raise ValueError(f"state tracks {state.n_envs} envs, the observation has {n_envs}")
-        starts = np.zeros(n_envs, bool) if episode_start is None else np.asarray(episode_start)
-        starts = np.broadcast_to(starts.astype(bool).reshape(-1), (n_envs,))
         for i in range(n_envs):
             if starts[i]:
                 state.reset(i)

@@ -230,8 +230,6 @@ def test_bad_observation_to_predict(agent: BaseAgent, case: str) -> None:
         agent.predict(observation)
 
 
-# `check_predict_inputs` is what predict should call on state and episode_start (see the
-# issue 10 report: agents/common/prediction.py is being edited elsewhere).
 @pytest.mark.parametrize(
     ("state", "episode_start", "error", "message"),
     [
@@ -248,10 +246,11 @@ def test_bad_observation_to_predict(agent: BaseAgent, case: str) -> None:
     ids=["episode-start-length", "episode-start-strings", "state-type", "state-n-envs"],
 )
 def test_bad_predict_state_or_episode_start(
-    state: Any, episode_start: Any, error: type[Exception], message: str
+    agent: BaseAgent, state: Any, episode_start: Any, error: type[Exception], message: str
 ) -> None:
+    observations = np.zeros((2, *agent.obs_shapes["obs"]), np.float32)
     with pytest.raises(error, match=message):
-        check_predict_inputs(state, episode_start, n_envs=2)
+        agent.predict(observations, state=state, episode_start=episode_start)
 
 
 def test_good_predict_state_and_episode_start() -> None:
