@@ -1,10 +1,10 @@
-"""PushTExpert: solves push-T from seeded starts, within budget, in both rotation directions."""
+"""PushTExpert: solves push-T from seeded starts, within the step limit, in both rotation
+directions. Its CPU time per demo is measured by ``benchmarks/pusht_expert.py``, not here."""
 
 from __future__ import annotations
 
 import doctest
 import math
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -20,11 +20,10 @@ HALF_TURN = [100.0, 100.0, 300.0, 300.0, math.pi / 4 + math.pi]
 
 
 def run_episode(expert: PushTExpert, env: gym.Env, seed=None, options=None) -> dict:
-    """Roll one episode out; return success, length, CPU seconds and net block rotation."""
+    """Roll one episode out; return success, length and net block rotation."""
     obs, info = env.reset(seed=seed, options=options)
     expert.reset(obs, info)
     start_angle, actions = info["block_pose"][2], []
-    cpu = time.process_time()
     terminated = truncated = False
     while not (terminated or truncated):
         actions.append(expert.act(obs))
@@ -32,7 +31,7 @@ def run_episode(expert: PushTExpert, env: gym.Env, seed=None, options=None) -> d
         obs, _, terminated, truncated, info = env.step(actions[-1])
     return {
         "success": info["is_success"], "steps": len(actions),
-        "cpu": time.process_time() - cpu, "rotation": info["block_pose"][2] - start_angle,
+        "rotation": info["block_pose"][2] - start_angle,
         "actions": np.array(actions),
     }  # fmt: skip
 
@@ -43,13 +42,11 @@ def test_follows_the_expert_protocol() -> None:
 
 
 @pytest.mark.parametrize("obs_type", ["state", "pixels_agent_pos"])
-def test_solves_seeded_starts_within_budget(obs_type: str) -> None:
+def test_solves_seeded_starts_within_the_step_limit(obs_type: str) -> None:
     env = gym.make("cot_gym/PushT-v0", obs_type=obs_type)
     seeds = [0, 1, 2] if obs_type == "state" else [3]
     results = [run_episode(PushTExpert(env, seed=s), env, seed=s) for s in seeds]
     assert all(r["success"] and r["steps"] < 300 for r in results)
-    if obs_type == "state":  # pixel rendering is the env's cost, not the planner's
-        assert np.mean([r["cpu"] for r in results]) < 2.0
 
 
 @pytest.mark.parametrize(("rotation", "sign"), [("ccw", 1.0), ("cw", -1.0)])
@@ -103,4 +100,3 @@ def test_solves_95_of_100_seeded_starts() -> None:
     env = gym.make("cot_gym/PushT-v0")
     results = [run_episode(PushTExpert(env, seed=s), env, seed=s) for s in range(100)]
     assert np.mean([r["success"] for r in results]) >= 0.95
-    assert np.mean([r["cpu"] for r in results]) <= 2.0
