@@ -1,6 +1,6 @@
 """Speed of COT Policy vs Diffusion Policy on CPU: predict latency, training steps, data, PCA.
 
-Sections (DESIGN.md 5.4; issue 4), all on synthetic data of push-T's shapes (chunks of
+Sections, all on synthetic data of push-T's shapes (chunks of
 16 x 2-D actions, windows of 2 frames of a 5-D state, or of a 96x96 RGB camera + 2-D agent
 position):
 
