@@ -114,7 +114,12 @@ class TrainConfig:
         batch_size: Training windows per AdamW step.
         learning_rate: Peak learning rate, a finite number > 0 (linear warm-up, then cosine
             decay to 0).
-        lr_warmup_steps: Warm-up steps (capped at a tenth of each `learn` call).
+        lr_warmup_steps: Warm-up steps (capped at a tenth of the schedule).
+        lr_schedule_steps: Length, in optimiser steps, of the warm-up + cosine schedule of a
+            run; None: the ``n_steps`` of the `learn` call that starts the run. A run
+            continued with ``learn(..., reset_num_timesteps=False)`` keeps it, so set it to
+            the planned total to split a run into several calls (or raise it on `load`
+            to extend a finished one).
         weight_decay: AdamW weight decay, a finite number >= 0.
         max_grad_norm: Gradient-norm clip (a finite number > 0), or None for none.
         ema: Predict with an exponential moving average of the weights.
@@ -137,6 +142,7 @@ class TrainConfig:
     batch_size: int = 256
     learning_rate: float = 1e-4
     lr_warmup_steps: int = 500
+    lr_schedule_steps: int | None = None
     weight_decay: float = 1e-6
     max_grad_norm: float | None = None
     ema: bool = True
@@ -157,6 +163,8 @@ class TrainConfig:
         self.verbose = int(self.verbose) if isinstance(self.verbose, bool) else self.verbose
         for name in ("lr_warmup_steps", "num_workers", "verbose"):
             _check_int(name, getattr(self, name), 0)
+        if self.lr_schedule_steps is not None:
+            _check_int("lr_schedule_steps", self.lr_schedule_steps, 1)
         self.learning_rate = _check_real("learning_rate", self.learning_rate, positive=True)
         self.weight_decay = _check_real("weight_decay", self.weight_decay, positive=False)
         if self.max_grad_norm is not None:

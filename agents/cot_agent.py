@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from agents.common.base_agent import BaseAgent
+from agents.common.distributed import Shard
 from agents.common.normalize import normalize_image
 from agents.config import CotConfig, check_solver
 from agents.data import WindowDataset
@@ -118,13 +119,13 @@ class CotAgent(BaseAgent):
         return np.concatenate(parts, axis=1)
 
     def _batch_builder(
-        self, windows: WindowDataset, fitted: np.ndarray | None = None
+        self, windows: WindowDataset, fitted: np.ndarray | None = None, shard: Shard = (0, 1)
     ) -> FlowBatchBuilder:
         conditions = None
         if self.coupling_name == "cot":
             # Later learn() calls assign their windows to the clusters fitted on the first.
             conditions = fitted if fitted is not None else self._conditions_for(windows)
-        return FlowBatchBuilder(windows, self.coupling, conditions, self.config.batch_size)
+        return FlowBatchBuilder(windows, self.coupling, conditions, self.config.batch_size, shard)
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:
         features = self.condition_features(windows)

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from agents.common.base_agent import BaseAgent
+from agents.common.distributed import Shard, shard_rows
 from agents.config import DiffusionConfig, check_ddim_nfe
 from agents.data import WindowDataset
 from agents.diffusion_scheduler import DiffusionScheduler
@@ -29,18 +30,21 @@ class DiffusionBatchBuilder:
         windows: the training samples.
         num_train_timesteps: ``T``; steps are drawn uniformly from ``[0, T)``.
         batch_size: B; a batch never repeats a sample unless the set is smaller than B.
+        shard: ``(rank, world_size)``: build only this rank's rows of the B-row batch.
     """
 
     windows: WindowDataset
     num_train_timesteps: int
     batch_size: int
+    shard: Shard = (0, 1)
 
     def __call__(self, rng: np.random.Generator) -> dict[str, Any]:
-        n = len(self.windows)
-        samples = rng.choice(n, self.batch_size, replace=n < self.batch_size)
+        n, rows = len(self.windows), shard_rows(self.batch_size, self.shard)
+        samples = rng.choice(n, self.batch_size, replace=n < self.batch_size)[rows]
         batch = self.windows.batch(samples)
-        batch["noise"] = rng.standard_normal(batch["actions"].shape, dtype=np.float32)
-        batch["timesteps"] = rng.integers(0, self.num_train_timesteps, len(samples))
+        shape = (self.batch_size, *batch["actions"].shape[1:])
+        batch["noise"] = rng.standard_normal(shape, dtype=np.float32)[rows]
+        batch["timesteps"] = rng.integers(0, self.num_train_timesteps, self.batch_size)[rows]
         return batch
 
 
@@ -90,9 +94,11 @@ class DiffusionAgent(BaseAgent):
     def _prepare_training(self, windows: WindowDataset) -> None:
         """Nothing to fit beyond the normalisers (DDPM needs no pairing or conditions)."""
 
-    def _batch_builder(self, windows: WindowDataset, fitted: None = None) -> DiffusionBatchBuilder:
+    def _batch_builder(
+        self, windows: WindowDataset, fitted: None = None, shard: Shard = (0, 1)
+    ) -> DiffusionBatchBuilder:
         config = self.config
-        return DiffusionBatchBuilder(windows, config.num_train_timesteps, config.batch_size)
+        return DiffusionBatchBuilder(windows, config.num_train_timesteps, config.batch_size, shard)
 
     def _loss(self, model: ChunkPolicy, batch: dict[str, Any]) -> torch.Tensor:
         timesteps, noise = batch["timesteps"], batch["noise"]

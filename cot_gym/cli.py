@@ -227,6 +227,14 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
     _add_eval_options(parser, "--eval-episodes")
     parser.add_argument("--gif", default=None, help="write a GIF of 3 evaluation rollouts here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--resume",
+        default=None,
+        metavar="CHECKPOINT",
+        help="continue the run that saved CHECKPOINT (OUT/checkpoints/model_<step>_steps.zip) "
+        "to its planned end, with the settings and dataset recorded in OUT/train.json (give "
+        "no training options); the result equals an uninterrupted run",
+    )
     parser.set_defaults(func=_train)
 
 
@@ -234,25 +242,82 @@ def _train(args: argparse.Namespace) -> int:
     from cot_gym.tasks import get_task
     from cot_gym.train import ensure_dataset, evaluate_agent, make_agent, train_agent
 
+    if args.resume is not None:
+        return _resume(args)
     spec = get_task(args.task)
     spec.make_env(args.obs).close()
     settings = fields_from_args(TrainSettings, args, task=spec.name, obs_mode=args.obs)
     make_agent(settings)  # a bad setting (e.g. --lr -1) fails now, before any collection
+    main_rank = _join_process_group()
     obs_mode = args.obs or spec.default_obs_mode
     out = Path(args.out or f"runs/{spec.name}-{obs_mode}-{settings.method}")
-    progress = not args.no_progress
+    progress = not args.no_progress and main_rank
+    if main_rank:  # one rank collects a missing dataset; the others wait and read it
+        ensure_dataset(
+            spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=progress
+        )
+    _wait_for_every_rank()
     dataset = ensure_dataset(
-        spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=progress
+        spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=False
     )
     agent = train_agent(
         settings, dataset, out, checkpoint_every=args.checkpoint_every, progress=progress,
-        verbose=int(args.verbose),
+        verbose=int(args.verbose) if main_rank else 0,
     )  # fmt: skip
+    if not main_rank:
+        return 0
     print(f"saved {out / 'model.zip'}")
     if args.eval_episodes > 0:
         result = evaluate_agent(
             agent, spec.name, args.obs, args.eval_episodes, args.eval_envs, args.eval_seed,
             gif=args.gif, deterministic=args.deterministic,
+        )  # fmt: skip
+        _print_eval(result, _label(agent), out / "eval.json")
+    return 0
+
+
+def _join_process_group() -> bool:
+    """Join ``torchrun``'s process group if launched by it; True on the main rank."""
+    from agents.common.distributed import init_from_environment, is_main_process
+
+    init_from_environment()
+    return is_main_process()
+
+
+def _wait_for_every_rank() -> None:
+    from agents.common.distributed import barrier
+
+    barrier()
+
+
+#: `cot-gym train` options that do not define the run, so `--resume` accepts them.
+_RESUME_OPTIONS = {"resume", "no_progress", "eval_episodes", "eval_envs", "eval_seed", "gif",
+                   "deterministic", "verbose", "command", "func"}  # fmt: skip
+
+
+def _resume(args: argparse.Namespace) -> int:
+    from cot_gym.train import evaluate_agent, resume_training
+
+    defaults = build_parser().parse_args(["train"])
+    given = sorted(
+        f"--{name.replace('_', '-')}"
+        for name, value in vars(args).items()
+        if name not in _RESUME_OPTIONS and value != getattr(defaults, name, value)
+    )
+    if given:
+        raise ValueError(
+            f"--resume continues the recorded run with its own settings; drop {given} (only "
+            "--no-progress and the evaluation options apply)"
+        )
+    main_rank = _join_process_group()
+    agent, settings, out = resume_training(args.resume, progress=not args.no_progress and main_rank)
+    if not main_rank:
+        return 0
+    print(f"saved {out / 'model.zip'} (step {agent.num_timesteps} of {settings.steps})")
+    if args.eval_episodes > 0:
+        result = evaluate_agent(
+            agent, settings.task, settings.obs_mode, args.eval_episodes, args.eval_envs,
+            args.eval_seed, gif=args.gif, deterministic=args.deterministic,
         )  # fmt: skip
         _print_eval(result, _label(agent), out / "eval.json")
     return 0

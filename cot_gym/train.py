@@ -12,6 +12,7 @@ dataset is collected with the same code as ``cot-gym collect``.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ __all__ = [
     "evaluate_agent",
     "load_agent",
     "make_agent",
+    "resume_training",
     "train_agent",
 ]
 
@@ -40,6 +42,8 @@ METHOD_ALIASES = {"independent": "cfm"}
 #: DDIM steps of a Diffusion Policy training run when none is given (the agent's own default,
 #: `agents.config.DiffusionConfig.nfe`, is Diffusion Policy's full schedule).
 DEFAULT_DP_NFE = 10
+#: The run's record in its folder: settings, dataset, checkpoint cadence, resumptions.
+RUN_RECORD = "train.json"
 #: Reset seeds of evaluation episodes start here, far from the demo seeds (0, 1, ...).
 EVAL_SEED = 100_000
 _UNET_POLICIES = ("UnetPolicy", "CnnUnetPolicy")
@@ -189,6 +193,10 @@ def train_agent(
 ) -> BaseAgent:
     """Train per ``settings`` on ``dataset`` and save ``out_dir/model.zip`` and ``train.json``.
 
+    ``train.json`` (the settings, the dataset, the checkpoint cadence) is written before
+    training starts, so a run killed at any step can be continued from its last checkpoint
+    by `resume_training` to the same weights an uninterrupted run ends with.
+
     Args:
         settings: The run.
         dataset: A Minari dataset, its folder or its id (what ``agent.learn`` takes).
@@ -199,23 +207,91 @@ def train_agent(
         callbacks: More SB3 callbacks for ``learn``.
         verbose: The agent's verbosity.
     """
-    from stable_baselines3.common.callbacks import CheckpointCallback
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    callbacks = list(callbacks or [])
-    if checkpoint_every > 0:
-        callbacks.append(
-            CheckpointCallback(checkpoint_every, str(out_dir / "checkpoints"), name_prefix="model")
-        )
+    record = {"settings": asdict(settings), "dataset": str(dataset),
+              "checkpoint_every": checkpoint_every, "resumed_from": []}  # fmt: skip
+    _write_json(out_dir / RUN_RECORD, record)
     agent = make_agent(settings, verbose=verbose)
+    return _train(agent, settings.steps, dataset, out_dir, record, progress, callbacks)
+
+
+def resume_training(
+    checkpoint: str | Path,
+    progress: bool = True,
+    callbacks: list[Any] | None = None,
+    device: str | None = None,
+) -> tuple[BaseAgent, TrainSettings, Path]:
+    """Continue the `train_agent` run that saved ``checkpoint`` to its planned end.
+
+    The run's folder is the one holding ``train.json``: ``checkpoint``'s own folder or, for
+    ``<run>/checkpoints/model_<step>_steps.zip``, the one above. Training continues on the
+    recorded dataset with the batch stream, learning-rate schedule, EMA and optimiser state
+    where the checkpoint left them (``learn(..., reset_num_timesteps=False)``), saving
+    checkpoints at the same cadence, and ends with ``<run>/model.zip``.
+
+    Returns:
+        The trained agent, the run's settings and its folder.
+
+    Raises:
+        ValueError: If no ``train.json`` is found, or the checkpoint is not of that run.
+    """
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"checkpoint {str(checkpoint)!r} does not exist")
+    folders = [checkpoint.parent, checkpoint.parent.parent]
+    out_dir = next((f for f in folders if (f / RUN_RECORD).is_file()), None)
+    if out_dir is None:
+        raise ValueError(
+            f"no {RUN_RECORD} in {[str(f) for f in folders]}: --resume continues a run of "
+            "`cot-gym train`, whose folder holds the run's record"
+        )
+    record = json.loads((out_dir / RUN_RECORD).read_text())
+    settings = TrainSettings(**record["settings"])
+    agent = load_agent(checkpoint, device=device or settings.device)
+    if agent._schedule_steps != settings.steps or agent.num_timesteps > settings.steps:
+        raise ValueError(
+            f"{str(checkpoint)!r} is at step {agent.num_timesteps} of a {agent._schedule_steps}"
+            f"-step run, not of the {settings.steps}-step run recorded in {out_dir / RUN_RECORD}"
+        )
+    record["resumed_from"].append(str(checkpoint))
+    _write_json(out_dir / RUN_RECORD, record)
+    remaining = settings.steps - agent.num_timesteps
+    agent = _train(agent, remaining, record["dataset"], out_dir, record, progress, callbacks)
+    return agent, settings, out_dir
+
+
+def _train(
+    agent: BaseAgent,
+    n_steps: int,
+    dataset: str | Path | Any,
+    out_dir: Path,
+    record: dict[str, Any],
+    progress: bool,
+    callbacks: list[Any] | None,
+) -> BaseAgent:
+    """Run (or continue) ``agent``'s training for ``n_steps``; save the model and record."""
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    callbacks = list(callbacks or [])
+    if record["checkpoint_every"] > 0:
+        callbacks.append(
+            CheckpointCallback(
+                record["checkpoint_every"], str(out_dir / "checkpoints"), name_prefix="model"
+            )
+        )
     start = time.perf_counter()
-    agent.learn(_as_dataset(dataset), settings.steps, callback=callbacks, progress_bar=progress)
-    wall_s = time.perf_counter() - start
-    model_path = agent.save(out_dir / "model.zip")  # atomic: temp file renamed into place
-    record = {"settings": asdict(settings), "dataset": str(dataset), "train_wall_s": wall_s,
-              "model": str(model_path)}  # fmt: skip
-    _write_json(out_dir / "train.json", record)
+    if n_steps > 0:
+        agent.learn(
+            _as_dataset(dataset), n_steps, callback=callbacks, progress_bar=progress,
+            reset_num_timesteps=not record["resumed_from"],
+        )  # fmt: skip
+    record["train_wall_s"] = record.get("train_wall_s", 0.0) + time.perf_counter() - start
+    model = out_dir / "model.zip"
+    if _is_main_process():
+        agent.save(model)  # atomic: temp file renamed into place
+    record["model"] = str(model)
+    _write_json(out_dir / RUN_RECORD, record)
     return agent
 
 
@@ -267,14 +343,39 @@ def evaluate_agent(
 
 
 def _as_dataset(dataset: str | Path | Any) -> Any:
-    """A dataset folder as a ``MinariDataset`` (ids and dataset objects pass through)."""
+    """A dataset folder as a ``MinariDataset`` (ids and dataset objects pass through).
+
+    Raises:
+        ValueError: If the folder holds no Minari dataset.
+    """
     if isinstance(dataset, (str, Path)) and Path(dataset).is_dir():
         import minari
 
         data = Path(dataset) / "data"
-        return minari.MinariDataset(data if data.is_dir() else dataset)
+        folder = data if data.is_dir() else Path(dataset)
+        try:
+            return minari.MinariDataset(folder)
+        except (OSError, KeyError, ValueError) as err:
+            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ValueError(
+                f"{str(dataset)!r} is not a Minari dataset (expected data/main_data.hdf5 and "
+                f"data/metadata.json inside; {reason}); delete it to collect anew, or pass "
+                "another --dataset"
+            ) from None
     return dataset
 
 
+def _is_main_process() -> bool:
+    from agents.common.distributed import is_main_process  # torch loads with the agent
+
+    return is_main_process()
+
+
 def _write_json(path: Path, record: dict[str, Any]) -> None:
-    path.write_text(json.dumps(record, indent=2) + "\n")
+    """Write ``record`` atomically (a killed write leaves the previous file whole); under
+    several ranks, from rank 0 only."""
+    if not _is_main_process():
+        return
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    os.replace(tmp, path)

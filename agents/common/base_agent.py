@@ -21,6 +21,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from agents.common.batches import BatchBuilder
+from agents.common.distributed import Shard
 from agents.common.ema import EMA
 from agents.common.normalize import MinMaxNormalizer
 from agents.common.observations import step_obs_spaces
@@ -95,7 +96,10 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         self.image_keys: list[str] = []
         self.action_dim: int | None = None
         self.num_timesteps = 0
-        self._n_learn_calls = 0
+        #: Runs started (`learn` with ``reset_num_timesteps``); seeds each run's batch stream.
+        self._n_runs = 0
+        #: The current run's schedule length (see ``TrainConfig.lr_schedule_steps``).
+        self._schedule_steps = 0
         self._logger: Logger | None = None
         self._predict_rng = torch.Generator().manual_seed(self.seed)
         self._traced_samplers: dict[tuple[Any, ...], Any] = {}
@@ -133,8 +137,11 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         goes to that call's ``_batch_builder``."""
 
     @abstractmethod
-    def _batch_builder(self, windows: WindowDataset, fitted: Any = None) -> BatchBuilder:
-        """A picklable ``build(rng) -> batch dict`` for the DataLoader workers."""
+    def _batch_builder(
+        self, windows: WindowDataset, fitted: Any = None, shard: Shard = (0, 1)
+    ) -> BatchBuilder:
+        """A picklable ``build(rng) -> batch dict`` for the DataLoader workers, building
+        rank ``shard[0]``'s rows of each batch (`agents.common.distributed`)."""
 
     @abstractmethod
     def _loss(self, model: ChunkPolicy, batch: dict[str, Any]) -> torch.Tensor:

@@ -111,7 +111,8 @@ class PersistenceMixin:
             "image_keys": self.image_keys,
             "action_dim": self.action_dim,
             "num_timesteps": self.num_timesteps,
-            "n_learn_calls": self._n_learn_calls,
+            "n_runs": self._n_runs,
+            "schedule_steps": self._schedule_steps,
             "obs_normalizers": {k: n.state_dict() for k, n in self.obs_normalizers.items()},
             "action_normalizer": self.action_normalizer.state_dict(),
         }
@@ -178,7 +179,9 @@ def _restore(
         agent.image_keys = list(metadata["image_keys"])
         agent.action_dim = int(metadata["action_dim"])
         agent.num_timesteps = int(metadata["num_timesteps"])
-        agent._n_learn_calls = int(metadata["n_learn_calls"])
+        agent._n_runs = int(metadata["n_runs" if "n_runs" in metadata else "n_learn_calls"])
+        # Archives written before resumable runs: their run ended where it was saved.
+        agent._schedule_steps = int(metadata.get("schedule_steps", agent.num_timesteps))
         agent.obs_normalizers = {
             k: _normalizer(f"observation {k!r}", v) for k, v in metadata["obs_normalizers"].items()
         }

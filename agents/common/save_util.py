@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import io
 import json
 import os
@@ -57,13 +58,16 @@ def save_archive(path: str | os.PathLike, metadata: dict[str, Any], states: dict
     """Write ``metadata`` (JSON) and each ``states[name]`` (``torch.save``) to a zip.
 
     The zip is written to a temporary file next to ``path`` and renamed over it, so an
-    interrupted save never leaves a truncated archive (nor destroys an earlier one).
-    A path without a suffix gets ``.zip``, as in Stable-Baselines3.
+    interrupted save never leaves a truncated archive (nor destroys an earlier one); the
+    temporary files a killed save of ``path`` left behind are deleted by the next save of
+    ``path``. A path without a suffix gets ``.zip``, as in Stable-Baselines3.
     """
     path = Path(path)
     if path.suffix == "":
         path = path.with_suffix(".zip")
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        stale.unlink(missing_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as handle, zipfile.ZipFile(handle, "w") as archive:

@@ -13,8 +13,10 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import Logger, configure
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
+from agents.common import distributed
 from agents.common.batches import batch_loader
 from agents.common.threads import warn_if_oversubscribed
 from agents.data import DatasetLike, Demonstrations, WindowDataset
@@ -24,6 +26,37 @@ if TYPE_CHECKING:
 
 SelfAgent = TypeVar("SelfAgent", bound="BaseAgent")
 Callback = BaseCallback | list[BaseCallback] | Callable[[dict, dict], bool] | None
+
+
+class WarmupCosine:
+    """Learning rate at optimiser step ``k`` of a run of ``total`` steps.
+
+    Linear warm-up over ``min(warmup, total // 10)`` steps (at least 1), then cosine decay
+    from ``peak`` to 0 at step ``total``. A function of the step alone, so a run that is
+    stopped and continued follows the same curve.
+    """
+
+    def __init__(self, peak: float, total: int, warmup: int) -> None:
+        self.peak, self.total = peak, total
+        self.warmup = min(warmup, max(total // 10, 1))
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup:
+            return self.peak * (step + 1) / self.warmup
+        progress = min((step - self.warmup) / max(1, self.total - self.warmup), 1.0)
+        return self.peak * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+class TrainingLoss(nn.Module):
+    """``forward(batch) -> loss``: an agent's training loss as one module call, the shape
+    DistributedDataParallel wraps (the policy's ``encode`` and ``forward`` both inside)."""
+
+    def __init__(self, policy: nn.Module, loss: Callable[[nn.Module, dict], torch.Tensor]):
+        super().__init__()
+        self.policy, self.loss = policy, loss
+
+    def forward(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self.loss(self.policy, batch)
 
 
 class TrainingMixin:
@@ -48,75 +81,145 @@ class TrainingMixin:
         callback: Callback = None,
         progress_bar: bool = True,
         log_interval: int = 100,
+        reset_num_timesteps: bool = True,
     ) -> SelfAgent:
         """Train for ``n_steps`` gradient steps on demonstrations; returns ``self``.
+
+        A run is the optimiser steps ``0 .. lr_schedule_steps - 1``: step ``k`` trains on
+        batch ``k`` of a stream seeded by the run (``seed``) at the learning rate of the
+        schedule's step ``k``. ``learn(d, N)`` followed by
+        ``learn(d, M, reset_num_timesteps=False)`` therefore gives the same weights, EMA and
+        optimiser state as ``learn(d, N + M)`` when ``lr_schedule_steps = N + M``
+        (bit-for-bit on the CPU), and a run saved at any step and loaded continues as if
+        it had not stopped.
+
+        Under an initialised ``torch.distributed`` process group every rank calls `learn`
+        with the same arguments: ``batch_size`` is the global batch, split evenly over the
+        ranks, and DistributedDataParallel averages the gradients (see
+        `agents.common.distributed`; COT pairs within each rank's shard).
 
         Args:
             dataset: A ``minari.MinariDataset``, a Minari dataset id or folder, or a list of
                 episode dicts with ``observations`` (T or T+1 rows; array or dict of arrays)
                 and ``actions`` (T rows).
-            n_steps: Optimiser steps in this call (a later call continues from here).
+            n_steps: Optimiser steps in this call.
             callback: An SB3 ``BaseCallback``, a list of them, or ``f(locals, globals) -> bool``;
-                ``on_step`` returning False stops training.
+                ``on_step`` returning False stops training. Under several ranks
+                (`agents.common.distributed`) it runs on rank 0 only.
             progress_bar: Show a tqdm bar.
             log_interval: Log the loss every this many steps.
+            reset_num_timesteps: True (as Stable-Baselines3) starts a new run: the step count
+                restarts at 0 with a new batch stream and a schedule of
+                ``lr_schedule_steps`` (or ``n_steps``) steps, keeping the weights, EMA and
+                optimiser state (fine-tuning). False continues the current run.
+
+        Raises:
+            ValueError: If this call would train past the run's schedule (set
+                ``lr_schedule_steps`` to the planned total).
         """
         if not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
         first_call = self.policy is None
+        new_run = reset_num_timesteps or first_call
+        schedule_steps = self.config.lr_schedule_steps or (
+            n_steps if new_run else self._schedule_steps
+        )
+        start = 0 if new_run else self.num_timesteps
+        if start + n_steps > schedule_steps:
+            raise ValueError(
+                f"this learn call would train steps {start} .. {start + n_steps - 1}, past the "
+                f"run's learning-rate schedule of {schedule_steps} steps; set "
+                f"lr_schedule_steps to the planned total (a load override) to continue"
+            )
+        rank, world = distributed.rank_and_world()
+        distributed.shard_rows(self.config.batch_size, (rank, world))  # fail now if uneven
         warn_if_oversubscribed()
         # Traced samplers share the weights, but not a network or normaliser rebuilt here.
         self._traced_samplers.clear()
         windows = self._setup(Demonstrations.from_dataset(dataset))
         fitted = self._prepare_training(windows) if first_call else None
-        callback = self._init_callback(callback)
-        self._n_learn_calls += 1
+        if new_run:
+            self.num_timesteps = 0
+            self._n_runs += 1
+        self._schedule_steps = schedule_steps
+        # Rank 0 alone checkpoints, logs and evaluates; every rank stops when it says so.
+        callback = self._init_callback(callback if rank == 0 else None)
         loader = batch_loader(
-            self._batch_builder(windows, fitted),
-            seed=self.config.seed + 7919 * self._n_learn_calls,
-            start=0,
-            stop=n_steps,
+            self._batch_builder(windows, fitted, (rank, world)),
+            seed=self.config.seed + 7919 * self._n_runs,
+            start=start,
+            stop=start + n_steps,
             num_workers=self.config.num_workers,
         )
-        scheduler = self._scheduler(n_steps)
+        trainer = self._trainer(world)
+        config = self.config
+        schedule = WarmupCosine(config.learning_rate, schedule_steps, config.lr_warmup_steps)
         callback.on_training_start(locals(), globals())
-        bar = tqdm(total=n_steps, disable=not progress_bar, desc=type(self).__name__)
-        start, window_loss = time.perf_counter(), []
-        for step, batch in enumerate(loader, start=1):
-            window_loss.append(self._train_step(batch, scheduler))
-            bar.update()
-            if step % log_interval == 0 or step == n_steps:
-                # One device sync per log interval, not per step.
-                mean_loss = torch.stack(window_loss).mean().item()
-                bar.set_postfix(loss=f"{mean_loss:.4f}")
-                self._log(mean_loss, scheduler, step / (time.perf_counter() - start))
-                window_loss = []
-            if not callback.on_step():
-                break
+        bar = tqdm(total=n_steps, disable=not progress_bar or rank != 0, desc=type(self).__name__)
+        began, window_loss = time.perf_counter(), []
+        # Torch's own draws in a step (random crops) are seeded by (seed, run, step) in a
+        # forked generator: a continued run repeats them, and the caller's RNG is untouched.
+        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):
+            for step, batch in enumerate(loader, start=1):
+                torch.manual_seed(self._step_seed(rank if world > 1 else None))
+                lr = schedule(self.num_timesteps)
+                window_loss.append(self._train_step(trainer, batch, lr))
+                bar.update()
+                if step % log_interval == 0 or step == n_steps:
+                    # One device sync (and one collective) per log interval, not per step.
+                    mean_loss = distributed.mean_over_ranks(torch.stack(window_loss).mean())
+                    bar.set_postfix(loss=f"{mean_loss.item():.4f}")
+                    if rank == 0:
+                        self._log(mean_loss.item(), lr, step / (time.perf_counter() - began))
+                    window_loss = []
+                if not distributed.decision_of_rank_zero(callback.on_step(), self.device):
+                    break
         bar.close()
         callback.on_training_end()
         return self
 
-    def _train_step(self: BaseAgent, batch: dict[str, Any], scheduler: Any) -> torch.Tensor:
-        """One optimiser step on ``batch``; returns its loss (a detached 0-d tensor)."""
+    def _trainer(self: BaseAgent, world: int) -> nn.Module:
+        """The training loss as a module; under several ranks, wrapped in DDP (gloo, NCCL)."""
+        trainer = TrainingLoss(self.policy, self._loss)
+        if world == 1:
+            return trainer
+        # DDP starts every rank from rank 0's weights and averages gradients in backward.
+        if self.device.type == "cuda":
+            index = self.device.index
+            device_ids = [torch.cuda.current_device() if index is None else index]
+        else:
+            device_ids = None
+        return DistributedDataParallel(trainer, device_ids=device_ids)
+
+    def _step_seed(self: BaseAgent, rank: int | None) -> int:
+        entropy = [self.config.seed, self._n_runs, self.num_timesteps]
+        entropy += [] if rank is None else [rank]
+        return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
+
+    def _train_step(
+        self: BaseAgent, trainer: nn.Module, batch: dict[str, Any], lr: float
+    ) -> torch.Tensor:
+        """One optimiser step on ``batch`` at learning rate ``lr``; returns its detached loss."""
         model = self.policy
         # A callback may have called predict (which puts a non-EMA network in eval mode).
         model.train()
-        loss = self._loss(model, self._to_device(batch))
+        loss = trainer(self._to_device(batch))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.max_grad_norm is not None:
             nn.utils.clip_grad_norm_(model.parameters(), self.config.max_grad_norm)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         self.optimizer.step()
-        scheduler.step()
         if self.ema is not None:
             self.ema.update(model)
         self.num_timesteps += 1
         return loss.detach()
 
-    def _log(self: BaseAgent, loss: float, scheduler: Any, steps_per_s: float) -> None:
+    def _log(self: BaseAgent, loss: float, lr: float, steps_per_s: float) -> None:
         self.logger.record("train/loss", loss)
-        self.logger.record("train/learning_rate", scheduler.get_last_lr()[0])
+        self.logger.record("train/learning_rate", lr)
         self.logger.record("time/steps_per_second", steps_per_s)
         self.logger.dump(self.num_timesteps)
 
@@ -129,20 +232,6 @@ class TrainingMixin:
             callback = ConvertCallback(callback)
         callback.init_callback(self)
         return callback
-
-    def _scheduler(self: BaseAgent, n_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
-        """Linear warm-up then cosine decay to 0 over this `learn` call."""
-        warmup = min(self.config.lr_warmup_steps, max(n_steps // 10, 1))
-
-        def factor(step: int) -> float:
-            if step < warmup:
-                return (step + 1) / warmup
-            progress = (step - warmup) / max(1, n_steps - warmup)
-            return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-        for group in self.optimizer.param_groups:
-            group["lr"] = group["initial_lr"] = self.config.learning_rate
-        return torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
 
     def _setup(self: BaseAgent, demos: Demonstrations) -> WindowDataset:
         """Check the data against the agent; on the first call fit normalisers and build."""

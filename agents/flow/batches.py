@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.common.distributed import Shard, shard_rows
 from agents.data import WindowDataset
 from agents.flow.coupling import Coupling
 
@@ -20,20 +21,24 @@ class FlowBatchBuilder:
         coupling: how noise rows are paired with targets.
         conditions: ``(n_samples, C)`` condition vector of each sample (COT only, else None).
         batch_size: B; a batch never repeats a sample unless the set is smaller than B.
+        shard: ``(rank, world_size)``: build only this rank's rows of the B-row batch
+            (`agents.common.distributed`); the coupling pairs within them.
     """
 
     windows: WindowDataset
     coupling: Coupling
     conditions: np.ndarray | None
     batch_size: int
+    shard: Shard = (0, 1)
 
     def __call__(self, rng: np.random.Generator) -> dict[str, Any]:
-        n = len(self.windows)
-        samples = rng.choice(n, self.batch_size, replace=n < self.batch_size)
+        n, rows = len(self.windows), shard_rows(self.batch_size, self.shard)
+        # Every rank draws the whole batch's randomness and keeps its rows of it.
+        samples = rng.choice(n, self.batch_size, replace=n < self.batch_size)[rows]
         batch = self.windows.batch(samples)
         x1 = batch["actions"]
-        x0 = rng.standard_normal(x1.shape, dtype=np.float32)
-        batch["t"] = rng.random(len(samples), dtype=np.float32)
+        x0 = rng.standard_normal((self.batch_size, *x1.shape[1:]), dtype=np.float32)[rows]
+        batch["t"] = rng.random(self.batch_size, dtype=np.float32)[rows]
         # The coupling draws from rng last, so every coupling sees the same x0, x1 and t.
         cond = None if self.conditions is None else self.conditions[samples]
         batch["noise"] = self.coupling.couple(x0, x1, cond, rng)
