@@ -90,6 +90,32 @@ def build_policy(
     return ChunkPolicy(encoder, net)
 
 
+def check_policy_kwargs(name: str, policy_kwargs: Mapping[str, Any] | None) -> None:
+    """Raise ``ValueError`` naming any ``policy_kwargs`` key the network ``name`` does not
+    take, or an unknown U-Net ``preset``: checked when an agent is built, not at its first
+    `learn` (the shapes the network also needs come with the data)."""
+    kwargs = dict(policy_kwargs or {})
+    if name == "MlpPolicy":
+        _check_kwargs(name, kwargs, MlpNet, fixed=("action_dim", "horizon", "global_cond_dim"))
+        return
+    from agents.nets.unet1d import UNET_PRESETS, ConditionalUnet1D
+
+    preset = kwargs.pop("preset", None)
+    if preset is not None and preset not in UNET_PRESETS:
+        raise ValueError(f"unknown U-Net preset {preset!r}; choose one of {list(UNET_PRESETS)}")
+    encoder_kwargs = kwargs.pop("obs_encoder_kwargs", None)
+    if encoder_kwargs is not None and (
+        name != "CnnUnetPolicy" or not isinstance(encoder_kwargs, dict)
+    ):
+        raise ValueError(
+            f"obs_encoder_kwargs must be a dict, for CnnUnetPolicy only; got "
+            f"{encoder_kwargs!r} for {name}"
+        )
+    _check_kwargs(
+        name, kwargs, ConditionalUnet1D, fixed=("action_dim", "global_cond_dim", "horizon")
+    )
+
+
 def _check_kwargs(name: str, kwargs: Mapping[str, Any], net: type, fixed: tuple[str, ...]) -> None:
     """Raise unless every key of ``kwargs`` is a keyword of ``net`` the agent leaves free."""
     free = [p for p in inspect.signature(net.__init__).parameters if p not in ("self", *fixed)]

@@ -355,7 +355,8 @@ def _as_dataset(dataset: str | Path | Any) -> Any:
         folder = data if data.is_dir() else Path(dataset)
         try:
             return minari.MinariDataset(folder)
-        except (OSError, KeyError, ValueError) as err:
+        # Minari asserts on metadata it cannot read; h5py raises OSError on a bad file.
+        except (OSError, KeyError, ValueError, TypeError, AssertionError) as err:
             reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise ValueError(
                 f"{str(dataset)!r} is not a Minari dataset (expected data/main_data.hdf5 and "

@@ -30,7 +30,7 @@ from agents.common.prediction import PredictionMixin
 from agents.common.training import TrainingMixin
 from agents.config import TrainConfig
 from agents.data import WindowDataset
-from agents.policies import ChunkPolicy, build_policy
+from agents.policies import ChunkPolicy, build_policy, check_policy_kwargs
 
 
 def _fused_adamw(device: torch.device) -> bool | None:
@@ -78,6 +78,7 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         config = self.make_config(config, settings)
         if config.seed is None:
             config = dataclasses.replace(config, seed=int(np.random.SeedSequence().entropy % 2**31))
+        check_policy_kwargs(config.policy, config.policy_kwargs)
         self.config = config
         self.device = resolve_device(device)
         torch.manual_seed(self.seed)

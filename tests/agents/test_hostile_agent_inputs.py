@@ -120,13 +120,25 @@ def test_cuda_without_a_gpu_is_refused_by_the_constructor() -> None:
         CotAgent("MlpPolicy", device="cuda")
 
 
-@pytest.mark.parametrize("policy", ["MlpPolicy", "UnetPolicy"])
-def test_unknown_policy_kwargs_list_the_valid_ones(policy: str) -> None:
-    agent = make_agent(CotAgent, policy, policy_kwargs={"hiden_dim": 8})
+@pytest.mark.parametrize("policy", ["MlpPolicy", "UnetPolicy", "CnnUnetPolicy"])
+def test_unknown_policy_kwargs_are_refused_by_the_constructor(policy: str) -> None:
     with pytest.raises(
         ValueError, match=rf"policy_kwargs \['hiden_dim'\] are not settings of {policy}"
     ):
-        agent.learn(random_episodes(), 1, progress_bar=False)
+        make_agent(CotAgent, policy, policy_kwargs={"hiden_dim": 8})
+
+
+@pytest.mark.parametrize(
+    ("policy", "kwargs", "match"),
+    [
+        ("UnetPolicy", {"preset": "huge"}, r"unknown U-Net preset 'huge'; choose one of"),
+        ("UnetPolicy", {"obs_encoder_kwargs": {}}, r"obs_encoder_kwargs .* CnnUnetPolicy only"),
+        ("CnnUnetPolicy", {"obs_encoder_kwargs": 3}, r"obs_encoder_kwargs must be a dict"),
+    ],
+)
+def test_bad_network_settings_are_refused_by_the_constructor(policy, kwargs, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        CotAgent(policy, policy_kwargs=kwargs, verbose=0)
 
 
 def test_numpy_numbers_are_numbers() -> None:

@@ -121,6 +121,21 @@ def test_eval_of_a_missing_model_is_a_clear_error(tmp_path):
         main(["eval", "--model", str(tmp_path / "missing.zip")])
 
 
+@pytest.mark.parametrize("content", ["empty", "empty-data", "garbage"])
+def test_train_on_a_folder_that_is_no_dataset_is_a_clear_error(tmp_path, content):
+    folder = tmp_path / "data" / "cot_gym" / "broken-v0"
+    folder.mkdir(parents=True)
+    if content != "empty":
+        (folder / "data").mkdir()
+    if content == "garbage":
+        (folder / "data" / "main_data.hdf5").write_bytes(b"not hdf5")
+        (folder / "data" / "metadata.json").write_text("{}")
+    argv = ["train", "--dataset", "cot_gym/broken-v0", "--datasets-dir", str(tmp_path / "data"),
+            "--out", str(tmp_path / "run"), "--steps", "1", "--eval-episodes", "0"]  # fmt: skip
+    with pytest.raises(SystemExit, match="is not a Minari dataset"):
+        main(argv)
+
+
 def test_train_rejects_a_solver_for_diffusion_policy(tmp_path):
     with pytest.raises(SystemExit, match="DDIM: solver applies to flows only"):
         main(["train", "--coupling", "dp", "--solver", "euler", "--out", str(tmp_path)])
