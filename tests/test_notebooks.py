@@ -15,7 +15,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_notebooks_are_found():
-    assert [p.name for p in NOTEBOOKS] == ["quickstart.ipynb"]
+    assert [p.name for p in NOTEBOOKS] == ["couplings.ipynb", "quickstart.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -39,6 +39,11 @@ def test_notebook_runs_at_ci_budget(path, tmp_path, monkeypatch):
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     images = [o for o in outputs if o.output_type == "display_data"]
-    assert any("image/png" in o.data for o in images), "no flow-path figure"
-    assert any("image/gif" in o.data for o in images), "no rollout animation"
-    assert (tmp_path / "run" / "cot.zip").is_file() and (tmp_path / "run" / "cfm.zip").is_file()
+    assert any("image/png" in o.data for o in images), "no figure"
+    run = tmp_path / "run"
+    if path.stem == "quickstart":
+        assert any("image/gif" in o.data for o in images), "no rollout animation"
+        assert (run / "cot.zip").is_file() and (run / "cfm.zip").is_file()
+    if path.stem == "couplings":
+        assert sum("image/png" in o.data for o in images) == 2, "pairings and transport figures"
+        assert all((run / f"moons-{c}.zip").is_file() for c in ("independent", "ot", "cot"))
