@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_notebooks_are_found():
-    assert [p.name for p in NOTEBOOKS] == ["couplings.ipynb", "quickstart.ipynb"]
+    assert [p.name for p in NOTEBOOKS] == ["couplings.ipynb", "diversity.ipynb", "quickstart.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -47,3 +48,5 @@ def test_notebook_runs_at_ci_budget(path, tmp_path, monkeypatch):
     if path.stem == "couplings":
         assert sum("image/png" in o.data for o in images) == 2, "pairings and transport figures"
         assert all((run / f"moons-{c}.zip").is_file() for c in ("independent", "ot", "cot"))
+    if path.stem == "diversity":  # a fresh quick run of benchmarks/maze_routes.py
+        assert json.loads((run / "maze_routes_quick.json").read_text())["config"]["quick"]
