@@ -39,6 +39,9 @@ EVAL_SEED = 100_000
 METHODS = {"cot": "cot", "cfm": "independent", "ot": "ot", "dp": "dp"}
 FLOW_SAMPLERS = [("midpoint", 2), ("euler", 1)]
 DP_SAMPLERS = [("ddim", 20), ("ddim", 100)]
+#: The grids ``samplers`` evaluates each finished run's model on.
+FLOW_GRID = [("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10)]
+DP_GRID = [("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100)]
 #: (coupling, K, batch size) rows of the ``couplings`` diagnostic.
 COUPLING_GRID = [
     ("independent", 64, 256), ("ot", 64, 256), ("cot", 1, 256), ("cot", 8, 256),
@@ -69,6 +72,8 @@ class CurveRecorder(BaseCallback):
             with self.path.open("a") as log:
                 log.write(json.dumps(point) + "\n")
             print(json.dumps(point), flush=True)
+            # The latest checkpoint, so a run stopped early can still be graded.
+            self.model.save(self.path.parent / "model.zip")
         return True
 
 
@@ -228,6 +233,31 @@ def coupling_costs(args: argparse.Namespace) -> None:
     print("\n".join(lines))
 
 
+def sampler_grid(args: argparse.Namespace) -> None:
+    """Evaluate each run's latest model (saved at every checkpoint) on the sampler grid.
+
+    Separates the two things a few-step score mixes: how good the learned policy is (the
+    score at NFE 10) and how much of it a one- or two-step sampler keeps. Results go to
+    ``samplers.json`` beside each model; a model already evaluated at its step is skipped.
+    """
+    import agents
+
+    torch.set_num_threads(1)
+    for model in sorted(Path(args.out).glob("*/*/model.zip")):
+        target = model.parent / "samplers.json"
+        agent = agents.load(model, device="cpu")
+        if target.exists() and json.loads(target.read_text())["step"] == agent.num_timesteps:
+            continue
+        config = json.loads((model.parent / "config.json").read_text())
+        grid = DP_GRID if config["method"] == "dp" else FLOW_GRID
+        scores = evaluate_samplers(agent, grid, args.eval_episodes, config["obs"])
+        record = {"step": agent.num_timesteps, "scores": scores}
+        tmp = target.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2) + "\n")
+        tmp.replace(target)
+        print(model, json.dumps(record), flush=True)
+
+
 def load_runs(root: Path) -> list[dict[str, Any]]:
     runs = []
     for config_path in sorted(root.glob("*/*/config.json")):
@@ -236,7 +266,11 @@ def load_runs(root: Path) -> list[dict[str, Any]]:
             continue
         points = [json.loads(line) for line in curve_path.read_text().splitlines() if line]
         if points:
-            runs.append({"config": json.loads(config_path.read_text()), "points": points})
+            run = {"config": json.loads(config_path.read_text()), "points": points}
+            grid = config_path.parent / "samplers.json"
+            if grid.exists():
+                run["samplers"] = json.loads(grid.read_text())
+            runs.append(run)
     return runs
 
 
@@ -306,6 +340,7 @@ def report(args: argparse.Namespace) -> None:
                 f"{p[first]['success']:.2f} | {p[second]['coverage']:.3f} / "
                 f"{p[second]['success']:.2f} |"
             )
+    lines += _sampler_table(runs)
     couplings = RESULTS / "pusht_recipe_couplings.md"
     if couplings.exists():
         lines += ["", "## How much each coupling shortens the pairs", "",
@@ -313,6 +348,32 @@ def report(args: argparse.Namespace) -> None:
                   couplings.read_text().rstrip()]  # fmt: skip
     md.write_text("\n".join(lines) + "\n\n" + NOTES_MARKER + (notes or "\n"))
     print(md.read_text())
+
+
+def _sampler_table(runs: list[dict[str, Any]]) -> list[str]:
+    """Rows of coverage / success per sampler for the runs `sampler_grid` evaluated."""
+    graded = [r for r in runs if "samplers" in r]
+    if not graded:
+        return []
+    lines = ["", "## Latest models on every sampler", "",
+             "From `python benchmarks/pusht_recipe.py samplers`: each run's latest saved "
+             "EMA model on the same 50 seeds, coverage / success.", ""]  # fmt: skip
+    for grid in (FLOW_GRID, DP_GRID):
+        labels = [f"{solver}-{nfe}" for solver, nfe in grid]
+        rows = [r for r in graded if set(labels) <= set(r["samplers"]["scores"])]
+        if not rows:
+            continue
+        lines += ["| run | method | step | " + " | ".join(labels) + " |",
+                  "|---|---|---|" + "---|" * len(labels)]  # fmt: skip
+        for r in rows:
+            cells = [r["samplers"]["scores"][label] for label in labels]
+            lines.append(
+                f"| {r['config']['name']} | {r['config']['method']} | {r['samplers']['step']} | "
+                + " | ".join(f"{c['coverage']:.3f} / {c['success']:.2f}" for c in cells)
+                + " |"
+            )
+        lines.append("")
+    return lines
 
 
 def _plot(runs: list[dict[str, Any]], path: Path) -> None:
@@ -380,8 +441,13 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--batches", type=int, default=20)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--out", default=str(RUNS))
+    g = sub.add_parser("samplers", help="each run's latest model on the whole sampler grid")
+    g.add_argument("--eval-episodes", type=int, default=50)
+    g.add_argument("--out", default=str(RUNS))
     args = parser.parse_args(argv)
-    {"run": run, "report": report, "couplings": coupling_costs}[args.command](args)
+    commands = {"run": run, "report": report, "couplings": coupling_costs,
+                "samplers": sampler_grid}  # fmt: skip
+    commands[args.command](args)
 
 
 if __name__ == "__main__":
