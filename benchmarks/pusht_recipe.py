@@ -193,8 +193,13 @@ def coupling_costs(args: argparse.Namespace) -> None:
             x1 = batch["actions"].reshape(batch_size, -1)
             x0 = batch["noise"].reshape(batch_size, -1)
             costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
-        sharing = None
+        sharing = residual = None
         if builder.conditions is not None:
+            # The condition variance the clusters leave unexplained: how unlike one another
+            # the observations COT treats as "the same condition" still are.
+            features = agent.condition_features(windows)
+            spread = ((features - features.mean(0)) ** 2).sum()
+            residual = float(((features - builder.conditions) ** 2).sum() / spread)
             # Expected batch rows in a row's own cluster: 1 + (B - 1) * sum_k p_k^2.
             _, counts = np.unique(builder.conditions, axis=0, return_counts=True)
             p = counts / counts.sum()
@@ -206,6 +211,7 @@ def coupling_costs(args: argparse.Namespace) -> None:
                 "batch_size": batch_size,
                 "pair_cost": float(np.mean(costs)),
                 "batch_per_cluster": sharing,
+                "within_cluster_variance": residual,
             }
         )
         print(rows[-1], flush=True)
@@ -217,15 +223,17 @@ def coupling_costs(args: argparse.Namespace) -> None:
         f"mean over {args.batches} training batches:",
         "",
         "| coupling | K | batch | mean squared pair distance | vs independent "
-        "| batch rows per cluster |",
-        "|---|---|---|---|---|---|",
+        "| batch rows per cluster | condition variance left within clusters |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = r["pair_cost"] / independent[r["batch_size"]]
         share = "" if r["batch_per_cluster"] is None else f"{r['batch_per_cluster']:.1f}"
+        left = r["within_cluster_variance"]
+        left = "" if left is None else f"{left:.3f}"
         lines.append(
             f"| {r['coupling']} | {r['n_clusters'] or ''} | {r['batch_size']} | "
-            f"{r['pair_cost']:.2f} | {ratio:.3f} | {share} |"
+            f"{r['pair_cost']:.2f} | {ratio:.3f} | {share} | {left} |"
         )
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "pusht_recipe_couplings.md").write_text("\n".join(lines) + "\n")
