@@ -1,0 +1,793 @@
+"""Success vs NFE: CFM, OT-CFM, COT and Diffusion Policy on six tasks, one sampler grid.
+
+For each task (push-T with keypoint observations, PointMaze Medium, Fetch push, Meta-World
+push, pick-place and assembly, each in its default low-dim observation mode), every method
+trains on the same demos with the same network, batch, learning rate and number of steps:
+the task's own agent settings (`cot_gym.tasks.TaskSpec.agent_settings`: ``MlpPolicy``,
+width 256, 3 blocks, lr 1e-3, batch 256), built by `cot_gym.train.make_agent`. CFM is
+`CotAgent` with coupling ``"independent"``, OT-CFM ``"ot"``, COT ``"cot"``; DP is
+`DiffusionAgent`. Each trained agent is then evaluated, without retraining, at
+
+- flows: Euler at NFE 1 and 2, midpoint at NFE 2, 4 and 10;
+- Diffusion Policy: DDIM at 2, 4, 10, 20 and 100 steps,
+
+on ``--eval-episodes`` held-out reset seeds from 100000 (`cot_gym.train.EVAL_SEED`), with
+fresh seeded noise for every chunk and the EMA weights. Every evaluation loads the saved
+agent anew, so its noise stream does not depend on which samplers ran before it and a
+redone evaluation repeats the first one. Recorded per (task, method, training seed,
+sampler): success rate, the task's score (push-T: mean max coverage; otherwise mean max
+reward), trajectory variance of the executed actions and mean episode length [env steps].
+
+Default budgets (one process, one torch thread, batches built in-process):
+
+- push-T: 1000 demos and 40,000 steps, the recipe of ``docs/results/pusht_recipe.md``,
+  where a step costs 41 ms (CFM) to 48 ms (COT) of one core: 27-32 CPU minutes per method;
+- the other tasks: 200 demos and 30,000 steps, 20-25 CPU minutes per method at the same
+  step cost (the network is the same; their observations and chunks are as small);
+- 50 evaluation seeds and one training seed (``--seeds 2`` adds a second).
+
+Runs are cached under ``--out`` as ``<task>/<method>-s<seed>/`` (``model.zip``, the
+library's ``train.json``, and ``evals.json`` with the run's budget and one record per
+sampler); every file is written atomically. A rerun skips trained models and recorded
+evaluations, and a training killed midway continues from its last checkpoint (every 5,000
+steps) to the weights an uninterrupted run ends with (`cot_gym.train.resume_training`).
+``--jobs N`` runs N (task, method, seed) units side by side in worker processes, one
+core each; separate invocations for different tasks or methods may share ``--out`` too.
+
+``report`` rebuilds ``success_vs_nfe.md``, its JSON twin and one PNG per task from the
+cached runs alone. ``--quick`` runs the whole pipeline on tiny budgets (push-T and
+PointMaze Medium, 3 demos, 20 steps, 2 evaluation episodes) into
+``runs/success_vs_nfe_quick`` and its ``results/`` folder, never ``docs/results``
+unless ``--results`` names it. On a shared 2-core machine it took 85 CPU seconds in one
+process (``--jobs 2`` splits the runs over two cores), most of it evaluation episodes that
+run to the time limit and the one-off compilation of the trajectory-variance code.
+
+    python benchmarks/success_vs_nfe.py                        # everything, default budgets
+    python benchmarks/success_vs_nfe.py --tasks pusht --methods cot dp --seeds 2
+    python benchmarks/success_vs_nfe.py report                 # tables and plots only
+    python benchmarks/success_vs_nfe.py --quick --out /tmp/q   # minutes, for CI
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import re
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from _common import describe_machine
+
+from cot_gym.tasks import get_task
+from cot_gym.train import (
+    EVAL_SEED,
+    TrainSettings,
+    ensure_dataset,
+    load_agent,
+    resume_training,
+    train_agent,
+)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Demos collected (expert episodes, seeds 0 ..) and gradient steps of one run."""
+
+    demos: int
+    steps: int
+
+
+#: Default budget per task (see the module docstring for the CPU minutes they cost).
+TASKS = {
+    "pusht": Budget(demos=1000, steps=40_000),
+    "pointmaze-medium": Budget(demos=200, steps=30_000),
+    "fetch-push": Budget(demos=200, steps=30_000),
+    "mw-push": Budget(demos=200, steps=30_000),
+    "mw-pick-place": Budget(demos=200, steps=30_000),
+    "mw-assembly": Budget(demos=200, steps=30_000),
+}
+QUICK_TASKS = ("pusht", "pointmaze-medium")
+QUICK_BUDGET = Budget(demos=3, steps=20)
+QUICK_EVAL_EPISODES = 2
+DEFAULT_EVAL_EPISODES = 50
+#: ``--methods`` keys (those of `cot_gym.train.METHODS`) -> the names the tables use.
+METHODS = {"cfm": "CFM", "ot": "OT-CFM", "cot": "COT", "dp": "DP"}
+FLOW_SAMPLERS = (("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10))
+DP_SAMPLERS = (("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100))
+#: Table columns: a heading and, per kind of method, the sampler shown there.
+COLUMNS = (
+    ("NFE 1 Euler", {"flow": "euler-1"}),
+    ("NFE 2 Euler", {"flow": "euler-2"}),
+    ("NFE 2 midpoint / DDIM", {"flow": "midpoint-2", "dp": "ddim-2"}),
+    ("NFE 4 midpoint / DDIM", {"flow": "midpoint-4", "dp": "ddim-4"}),
+    ("NFE 10 midpoint / DDIM", {"flow": "midpoint-10", "dp": "ddim-10"}),
+    ("DDIM 20", {"dp": "ddim-20"}),
+    ("DDIM 100", {"dp": "ddim-100"}),
+)
+#: Tasks whose headline comparisons the report states in words.
+VERDICT_TASKS = ("pusht", "pointmaze-medium")
+#: Sub-envs stepped together in one process: one batched predict call serves them all.
+EVAL_ENVS = 10
+CHECKPOINT_EVERY = 5000
+RUN_FILE = "evals.json"
+STEM = "success_vs_nfe"
+
+
+def samplers_of(method: str) -> tuple[tuple[str, int], ...]:
+    """The (solver, NFE) grid a method is evaluated on."""
+    return DP_SAMPLERS if method == "dp" else FLOW_SAMPLERS
+
+
+def label_of(solver: str, nfe: int) -> str:
+    """A sampler's name in records and tables, e.g. ``"midpoint-2"``."""
+    return f"{solver}-{nfe}"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a unique temp file renamed into place, so a killed
+    write (or a second process writing the same file) never leaves a torn file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(
+        "w", dir=path.parent, prefix=f".{path.name}.", delete=False
+    ) as tmp:
+        tmp.write(text)
+    os.replace(tmp.name, path)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """`write_atomic` of ``obj`` as indented JSON."""
+    write_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def demo_dataset(task: str, obs_mode: str, demos: int, root: Path) -> Path:
+    """The folder of ``demos`` expert episodes of ``task`` under ``root``, collected once.
+
+    Collection goes to a private folder renamed into place when complete, so a killed
+    collection is never mistaken for a dataset and two processes never write one folder.
+    """
+    dataset_id = f"cot_gym/{task}-{obs_mode}-n{demos}-v0"
+    folder = root / dataset_id
+    if folder.is_dir():
+        return folder
+    root.mkdir(parents=True, exist_ok=True)
+    private = Path(tempfile.mkdtemp(dir=root, prefix=".collecting-"))
+    try:
+        collected = ensure_dataset(
+            task, obs_mode, dataset_id=dataset_id, episodes=demos, root=private, progress=False
+        )
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(collected, folder)
+        except OSError:  # another process finished the same dataset first: use theirs
+            if not folder.is_dir():
+                raise
+    finally:
+        shutil.rmtree(private, ignore_errors=True)
+    return folder
+
+
+def kept_demos(folder: Path) -> int:
+    """Episodes in a dataset folder (the expert's successful ones)."""
+    import minari
+
+    return minari.MinariDataset(folder / "data").total_episodes
+
+
+def train_run(settings: TrainSettings, dataset: Path, run_dir: Path) -> float | None:
+    """Train ``run_dir/model.zip`` unless it exists; returns this call's training CPU seconds.
+
+    A run with checkpoints but no model was killed: it continues from its last checkpoint
+    (the CPU seconds returned are then those after the resumption). Returns None when the
+    model was already there (nothing was trained).
+
+    Raises:
+        SystemExit: If ``run_dir`` holds a run of other settings or another dataset.
+    """
+    record_path = run_dir / "train.json"
+    if record_path.exists():
+        record = json.loads(record_path.read_text())
+        if record["settings"] != asdict(settings) or record["dataset"] != str(dataset):
+            raise SystemExit(
+                f"{run_dir} holds a run with other settings or demos than asked for "
+                f"({record['settings']}, {record['dataset']}); delete it or pass another --out"
+            )
+    if (run_dir / "model.zip").exists():
+        return None
+    start = time.process_time()
+    checkpoints = sorted(
+        (run_dir / "checkpoints").glob("model_*_steps.zip"),
+        key=lambda p: int(re.findall(r"\d+", p.name)[0]),
+    )
+    if checkpoints and record_path.exists():
+        resume_training(checkpoints[-1], progress=False)
+    else:
+        every = CHECKPOINT_EVERY if settings.steps > CHECKPOINT_EVERY else 0
+        train_agent(settings, dataset, run_dir, checkpoint_every=every, progress=False)
+    # The checkpoints served only a resumption; the finished model replaces them.
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
+    return time.process_time() - start
+
+
+def evaluate_sampler(
+    model: Path, task: str, obs_mode: str, solver: str, nfe: int, episodes: int, trace: bool
+) -> dict[str, Any]:
+    """Evaluate the saved agent at one sampler; the record `evals.json` keeps for it.
+
+    ``trace=False`` samples step by step instead of through the traced sampler graph (the
+    same chunks within 1e-5): tracing a 100-step DDIM graph takes longer than the few
+    chunks a quick evaluation samples.
+    """
+    from cot_gym.evaluate import evaluate
+
+    agent = load_agent(model, device="cpu")
+    agent.fast_predict = trace
+    if solver != "ddim":
+        agent.solver = solver
+    agent.nfe = nfe
+    result = evaluate(
+        agent,
+        task,
+        seeds=range(EVAL_SEED, EVAL_SEED + episodes),
+        n_envs=EVAL_ENVS,
+        obs_mode=obs_mode,
+        deterministic=False,
+        vectorization="sync",
+    )
+    by_coverage = result.score_name is not None
+    scores = [e.score if by_coverage else e.max_reward for e in result.episodes]
+    return {
+        "solver": solver,
+        "nfe": nfe,
+        "n_episodes": result.n_episodes,
+        "first_seed": EVAL_SEED,
+        "success": result.success_rate,
+        "score_name": f"mean max {result.score_name}" if by_coverage else "mean max reward",
+        "score": float(np.mean(scores)),
+        "trajectory_variance": result.trajectory_variance,
+        "mean_length": result.mean_length,
+        "episode_success": [e.success for e in result.episodes],
+        "episode_score": scores,
+        "episode_length": [e.length for e in result.episodes],
+        "wall_s": result.wall_s,
+        "evaluated_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+    }
+
+
+def run_one(
+    task: str,
+    method: str,
+    seed: int,
+    budget: Budget,
+    eval_episodes: int,
+    out: Path,
+    quick: bool,
+) -> None:
+    """Train (or reuse) one agent and record its missing evaluations in ``evals.json``.
+
+    A model trained by this call starts a new ``evals.json``: records of an earlier model
+    are not kept for it.
+    """
+    obs_mode = get_task(task).default_obs_mode
+    dataset = demo_dataset(task, obs_mode, budget.demos, out / "datasets")
+    run_dir = out / task / f"{method}-s{seed}"
+    settings = TrainSettings(
+        task=task,
+        obs_mode=obs_mode,
+        method=method,
+        steps=budget.steps,
+        seed=seed,
+        device="cpu",
+        num_workers=0,
+    )
+    train_cpu_s = train_run(settings, dataset, run_dir)
+    if train_cpu_s is not None:
+        print(f"trained {task} {run_dir.name} in {train_cpu_s / 60:.1f} CPU min", flush=True)
+    path = run_dir / RUN_FILE
+    if path.exists() and train_cpu_s is None:
+        run = json.loads(path.read_text())
+    else:
+        run = {
+            "task": task,
+            "method": method,
+            "seed": seed,
+            "obs_mode": obs_mode,
+            "demos_collected": budget.demos,
+            "demos": kept_demos(dataset),
+            "steps": budget.steps,
+            "quick": quick,
+            "train_cpu_s": train_cpu_s,
+            "machine": describe_machine(),
+            "trained_at": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            # What make_agent resolved from the task's settings (policy, lr, chunking).
+            "agent": asdict(load_agent(run_dir / "model.zip").config),
+            "evals": {},
+        }
+        write_json(path, run)
+    for solver, nfe in samplers_of(method):
+        label = label_of(solver, nfe)
+        old = run["evals"].get(label)
+        if old is not None and (old["n_episodes"], old["first_seed"]) == (eval_episodes, EVAL_SEED):
+            continue
+        run["evals"][label] = evaluate_sampler(
+            run_dir / "model.zip", task, obs_mode, solver, nfe, eval_episodes, trace=not quick
+        )
+        write_json(path, run)
+        r = run["evals"][label]
+        print(
+            f"evaluated {task} {run_dir.name} {label}: success {r['success']:.2f}, "
+            f"{r['score_name']} {r['score']:.3f}",
+            flush=True,
+        )
+
+
+def run_all(units: list[tuple[Any, ...]], jobs: int) -> None:
+    """`run_one` for every unit, in this process (``jobs=1``) or in ``jobs`` worker processes
+    of one torch thread each. Stopping the workers takes stopping their process group."""
+    if jobs == 1:
+        for unit in units:
+            run_one(*unit)
+        return
+    # Spawned, not forked: a forked child inherits torch's OpenMP state and can hang.
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        jobs, mp_context=context, initializer=torch.set_num_threads, initargs=(1,)
+    ) as pool:
+        for future in as_completed([pool.submit(run_one, *unit) for unit in units]):
+            future.result()
+
+
+# --------------------------------------------------------------------------------- report
+def load_runs(out: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """Every cached run under ``out`` as ``{task: {method: [run, ...]}}``, seeds in order."""
+    runs: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for path in sorted(out.glob(f"*/*-s*/{RUN_FILE}")):
+        run = json.loads(path.read_text())
+        runs.setdefault(run["task"], {}).setdefault(run["method"], []).append(run)
+    for methods in runs.values():
+        for seeds in methods.values():
+            seeds.sort(key=lambda r: r["seed"])
+    return runs
+
+
+def pooled(runs: list[dict[str, Any]], label: str, metric: str) -> list[float]:
+    """Per-episode ``metric`` (``"success"`` or ``"score"``) at ``label``, all seeds."""
+    return [
+        float(v)
+        for r in runs
+        if label in r["evals"]
+        for v in r["evals"][label][f"episode_{metric}"]
+    ]
+
+
+def spread(values: list[float | None]) -> dict[str, Any] | None:
+    """Mean, standard deviation and count of the values present; None where none is."""
+    present = [v for v in values if v is not None]
+    if not present:
+        return None
+    return {"mean": float(np.mean(present)), "std": float(np.std(present)), "n": len(present)}
+
+
+def cell(runs: list[dict[str, Any]], label: str, key: str) -> dict[str, Any] | None:
+    """`spread` over training seeds of one record entry at ``label``."""
+    return spread([r["evals"][label][key] for r in runs if label in r["evals"]])
+
+
+def compare(a: list[float], b: list[float]) -> dict[str, Any]:
+    """Whether per-episode values ``a`` average above, below or level with ``b``.
+
+    "Level" ("matches") means the means differ by at most two standard errors of the
+    difference (sample variances of the episodes, the seeds pooled).
+    """
+    diff = float(np.mean(a) - np.mean(b))
+    se = float(np.sqrt(np.var(a, ddof=1) / len(a) + np.var(b, ddof=1) / len(b)))
+    if abs(diff) <= 2 * se or diff == 0:
+        verdict = "matches"
+    else:
+        verdict = "above" if diff > 0 else "below"
+    return {
+        "a": float(np.mean(a)),
+        "b": float(np.mean(b)),
+        "diff": diff,
+        "two_se": 2 * se,
+        "verdict": verdict,
+    }
+
+
+def task_verdicts(methods: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """The headline comparisons of one task; a comparison lacking a run is left out."""
+
+    def versus(m1: str, l1: str, m2: str, l2: str) -> dict[str, Any] | None:
+        rows = {}
+        for metric in ("success", "score"):
+            a, b = pooled(methods.get(m1, []), l1, metric), pooled(methods.get(m2, []), l2, metric)
+            if len(a) < 2 or len(b) < 2:
+                return None
+            rows[metric] = compare(a, b)
+        return rows
+
+    out: dict[str, Any] = {
+        "cot_nfe2_vs_dp_ddim20": versus("cot", "midpoint-2", "dp", "ddim-20"),
+        "cot_nfe2_vs_cfm_nfe4": versus("cot", "midpoint-2", "cfm", "midpoint-4"),
+        "ot_vs_cot": {},
+    }
+    for solver, nfe in FLOW_SAMPLERS:
+        label = label_of(solver, nfe)
+        row = versus("ot", label, "cot", label)
+        if row is not None:
+            out["ot_vs_cot"][label] = row
+    return out
+
+
+#: The agent settings every method of a task must share to be compared.
+SHARED_SETTINGS = (
+    "policy",
+    "policy_kwargs",
+    "batch_size",
+    "learning_rate",
+    "horizon",
+    "n_obs_steps",
+    "n_action_steps",
+    "ema",
+)
+
+
+def task_notes(task: str, methods: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """What keeps a task's runs from being the full, like-for-like benchmark."""
+    every = [r for rs in methods.values() for r in rs]
+    budgets = sorted({(r["demos"], r["demos_collected"], r["steps"]) for r in every})
+    eval_episodes = {e["n_episodes"] for r in every for e in r["evals"].values()}
+    seeds = {METHODS[m]: [r["seed"] for r in rs] for m, rs in methods.items()}
+    agents = {json.dumps({k: r["agent"][k] for k in SHARED_SETTINGS}) for r in every}
+    default = TASKS.get(task)
+    notes = []
+    if any(r["quick"] for r in every):
+        notes.append("quick mode (tiny budgets): these numbers say nothing about the methods")
+    elif (
+        default is not None
+        and any(demos < default.demos or steps < default.steps for _, demos, steps in budgets)
+    ) or any(n < DEFAULT_EVAL_EPISODES for n in eval_episodes):
+        notes.append("below the default budget")
+    if len(budgets) > 1:
+        notes.append(f"methods trained on different (demos, collected, steps) {budgets}")
+    if len(agents) > 1:
+        notes.append(f"methods trained with different agent settings {sorted(agents)}")
+    if len({tuple(s) for s in seeds.values()}) > 1:
+        notes.append(f"methods have different training seeds {seeds}")
+    missing = [METHODS[m] for m in METHODS if m not in methods]
+    missing += [
+        f"{METHODS[m]} s{r['seed']} {label_of(*s)}"
+        for m, rs in methods.items()
+        for r in rs
+        for s in samplers_of(m)
+        if label_of(*s) not in r["evals"]
+    ]
+    if missing:
+        notes.append("partial: missing " + ", ".join(missing))
+    return notes
+
+
+def method_summary(method: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One table row: training CPU minutes and every sampler's numbers over the seeds."""
+    return {
+        "train_cpu_min": spread(
+            [None if r["train_cpu_s"] is None else r["train_cpu_s"] / 60 for r in runs]
+        ),
+        "samplers": {
+            label_of(*s): {
+                k: cell(runs, label_of(*s), k)
+                for k in ("success", "score", "trajectory_variance", "mean_length")
+            }
+            for s in samplers_of(method)
+        },
+    }
+
+
+def summarise(runs: dict[str, dict[str, list[dict[str, Any]]]]) -> dict[str, Any]:
+    """The tables' numbers per task and method, the verdicts and what the runs lack."""
+    tasks: dict[str, Any] = {}
+    for task in [t for t in TASKS if t in runs] + sorted(set(runs) - set(TASKS)):
+        methods = dict(sorted(runs[task].items(), key=lambda kv: list(METHODS).index(kv[0])))
+        first = next(iter(methods.values()))[0]
+        tasks[task] = {
+            "obs_mode": first["obs_mode"],
+            "demos": first["demos"],
+            "demos_collected": first["demos_collected"],
+            "steps": first["steps"],
+            "agent": {k: first["agent"][k] for k in SHARED_SETTINGS},
+            "eval_episodes": sorted(
+                {
+                    e["n_episodes"]
+                    for rs in methods.values()
+                    for r in rs
+                    for e in r["evals"].values()
+                }
+            ),
+            "seeds": {m: [r["seed"] for r in rs] for m, rs in methods.items()},
+            "score_name": next(
+                (
+                    e["score_name"]
+                    for rs in methods.values()
+                    for r in rs
+                    for e in r["evals"].values()
+                ),
+                "score",
+            ),
+            "notes": task_notes(task, methods),
+            "methods": {m: method_summary(m, rs) for m, rs in methods.items()},
+            "verdicts": task_verdicts(methods),
+        }
+    return tasks
+
+
+def _fmt(c: dict[str, Any] | None, digits: int) -> str:
+    if c is None:
+        return "-"
+    text = f"{c['mean']:.{digits}f}"
+    return text + (f" ± {c['std']:.{digits}f}" if c["n"] > 1 else "")
+
+
+def _comparison(name: str, rows: dict[str, Any], score_name: str) -> str:
+    parts = []
+    for metric, r in rows.items():
+        what = "success" if metric == "success" else score_name
+        parts.append(
+            f"{what} {r['a']:.3f} vs {r['b']:.3f} (difference {r['diff']:+.3f}, "
+            f"2 SE {r['two_se']:.3f}: {r['verdict']})"
+        )
+    verdicts = {r["verdict"] for r in rows.values()}
+    answer = "no" if "below" in verdicts else "yes, above" if "above" in verdicts else "yes"
+    return f"- {name}: **{answer}** — " + "; ".join(parts) + "."
+
+
+def verdict_lines(task: str, t: dict[str, Any] | None) -> list[str]:
+    """The plain-words answers for one of :data:`VERDICT_TASKS`."""
+    if t is None:
+        return [f"### {task}", "", "Not run.", ""]
+    v, score = t["verdicts"], t["score_name"]
+    lines = [f"### {task}", ""]
+    if t["notes"]:
+        lines += ["Caveat: " + "; ".join(t["notes"]) + ".", ""]
+    for key, name in (
+        ("cot_nfe2_vs_dp_ddim20", "COT at NFE 2 (midpoint) matches DP at DDIM 20"),
+        ("cot_nfe2_vs_cfm_nfe4", "COT at NFE 2 (midpoint) matches CFM at NFE 4 (midpoint)"),
+    ):
+        lines.append(
+            _comparison(name, v[key], score)
+            if v[key]
+            else f"- {name}: not computed (a run is missing)."
+        )
+    if not v["ot_vs_cot"]:
+        lines.append("- OT-CFM below COT: not computed (a run is missing).")
+    else:
+        for metric in ("success", "score"):
+            below = [lab for lab, r in v["ot_vs_cot"].items() if r[metric]["verdict"] == "below"]
+            above = [lab for lab, r in v["ot_vs_cot"].items() if r[metric]["verdict"] == "above"]
+            what = "success" if metric == "success" else score
+            lines.append(
+                f"- OT-CFM below COT on {what}: **{'yes' if below else 'no'}** — below at "
+                f"{len(below)} of {len(v['ot_vs_cot'])} samplers ({', '.join(below) or 'none'}),"
+                f" above at {len(above)} ({', '.join(above) or 'none'}), level elsewhere."
+            )
+    return [*lines, ""]
+
+
+def write_markdown(results: dict[str, Any], path: Path) -> None:
+    """The report: machine and budgets, the verdicts, and per task the tables and plot."""
+    c = results["config"]
+    lines = [
+        "# Success vs NFE: CFM, OT-CFM, COT and Diffusion Policy",
+        "",
+        f"Written by `python benchmarks/success_vs_nfe.py report` on {c['date']} from the runs "
+        f"cached under `{c['out']}` (trained {c['trained'][0]} to {c['trained'][1]}). "
+        f"Machine: {'; '.join(c['machines'])}. Each run: one "
+        "process, one torch thread, batches built in-process. Every method of a task trains "
+        "on the same demos with the same network, batch, learning rate and steps (the task's "
+        "`agent_settings`, via `cot_gym.train.make_agent`); CFM = coupling `independent`, "
+        "OT-CFM = `ot`, COT = `cot`, DP = `DiffusionAgent`. Evaluation: held-out reset seeds "
+        f"from {EVAL_SEED}, fresh seeded noise per chunk, EMA weights; flows at Euler NFE 1 "
+        "and 2 and midpoint NFE 2, 4, 10, DP at DDIM 2, 4, 10, 20, 100. Cells: mean over "
+        "training seeds (± their standard deviation when there are several). Score: push-T "
+        "mean max coverage, otherwise mean max reward. Trajectory variance: of the executed "
+        "actions normalised to [-1, 1]; episode length in env steps.",
+        "",
+    ]
+    if any(t["notes"] for t in results["tasks"].values()):
+        lines += [
+            "**Not the full benchmark:** "
+            + "; ".join(
+                f"{task}: {', '.join(t['notes'])}"
+                for task, t in results["tasks"].items()
+                if t["notes"]
+            )
+            + ".",
+            "",
+        ]
+    lines += [
+        "## Headline comparisons",
+        "",
+        "Computed from the numbers below, episodes of all training seeds pooled: *matches* = "
+        "the means differ by at most two standard errors of the difference, *above* / "
+        "*below* = by more. COT matches a reference (*yes*) unless it is below it on success "
+        "or on the score; OT-CFM is below COT at a sampler where it is *below* on that metric.",
+        "",
+    ]
+    for task in VERDICT_TASKS:
+        lines += verdict_lines(task, results["tasks"].get(task))
+    for task, t in results["tasks"].items():
+        a = t["agent"]
+        network = a["policy"] + (f" {a['policy_kwargs']}" if a["policy_kwargs"] else "")
+        all_seeds = sorted({s for seeds in t["seeds"].values() for s in seeds})
+        lines += [
+            f"## {task} ({t['obs_mode']} observations)",
+            "",
+            f"{t['demos']} demos (expert seeds 0-{t['demos_collected'] - 1}, successful ones "
+            f"kept), {t['steps']} steps of batch {a['batch_size']}, `{network}`, lr "
+            f"{a['learning_rate']:g}, chunks of {a['horizon']} actions from "
+            f"{a['n_obs_steps']} observations ({a['n_action_steps']} executed); training "
+            f"seeds {all_seeds}; "
+            f"{', '.join(map(str, t['eval_episodes']))} evaluation episodes per sampler.",
+            "",
+            f"![{task}]({STEM}_{task}.png)",
+            "",
+        ]
+        for title, key, digits in (
+            ("Success rate", "success", 2),
+            (t["score_name"].capitalize(), "score", 3),
+            ("Trajectory variance", "trajectory_variance", 1),
+            ("Mean episode length [env steps]", "mean_length", 0),
+        ):
+            extra = " train CPU min |" if key == "success" else ""
+            lines += [
+                f"{title}:",
+                "",
+                "| method |" + extra + "".join(f" {h} |" for h, _ in COLUMNS),
+                "|---|" + ("---|" if extra else "") + "---|" * len(COLUMNS),
+            ]
+            for m, row in t["methods"].items():
+                kind = "dp" if m == "dp" else "flow"
+                cells = [
+                    _fmt(row["samplers"][by[kind]][key], digits) if kind in by else ""
+                    for _, by in COLUMNS
+                ]
+                first = f" {_fmt(row['train_cpu_min'], 1)} |" if extra else ""
+                lines.append(f"| {METHODS[m]} |{first}" + "".join(f" {x} |" for x in cells))
+            lines.append("")
+    write_atomic(path, "\n".join(lines))
+
+
+def plot_task(task: str, t: dict[str, Any], path: Path) -> None:
+    """Success and score vs NFE (log x) for one task, one line per method; PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for i, (m, row) in enumerate(t["methods"].items()):
+        color = f"C{i}"
+        # The line follows each method's main schedule; flows' Euler NFE 2 is a lone marker.
+        line = [label_of(*s) for s in samplers_of(m) if s != ("euler", 2)]
+        for ax, key in zip(axes, ("success", "score"), strict=True):
+            points = [(row["samplers"][lab][key], int(lab.rsplit("-", 1)[1])) for lab in line]
+            points = [(c["mean"], nfe) for c, nfe in points if c is not None]
+            if points:
+                ax.plot(
+                    [n for _, n in points],
+                    [v for v, _ in points],
+                    "o:" if m == "dp" else "o-",
+                    color=color,
+                    label=METHODS[m],
+                )
+            euler2 = row["samplers"].get("euler-2", {}).get(key)
+            if euler2 is not None:
+                ax.plot(
+                    [2],
+                    [euler2["mean"]],
+                    "s",
+                    mfc="none",
+                    color=color,
+                    label=f"{METHODS[m]} Euler 2",
+                )
+    for ax, name in zip(axes, ("success rate", t["score_name"]), strict=True):
+        ax.set_xscale("log")
+        ax.set_xticks([1, 2, 4, 10, 20, 100], ["1", "2", "4", "10", "20", "100"])
+        ax.set_xlabel("network evaluations per chunk (NFE)")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.03, 1.03)
+    axes[0].legend(fontsize=7)
+    note = " (quick / partial)" if t["notes"] else ""
+    fig.suptitle(f"{task}: {t['demos']} demos, {t['steps']} steps{note}")
+    fig.tight_layout()
+    with tempfile.NamedTemporaryFile(
+        dir=path.parent, prefix=f".{path.name}.", suffix=".png", delete=False
+    ) as tmp:
+        fig.savefig(tmp.name, dpi=100)
+    plt.close(fig)
+    os.replace(tmp.name, path)
+
+
+def report(out: Path, results_dir: Path) -> None:
+    """Write the md, JSON and PNGs to ``results_dir`` from the runs cached under ``out``."""
+    runs = load_runs(out)
+    if not runs:
+        raise SystemExit(f"no runs under {out}")
+    every = [r for ms in runs.values() for rs in ms.values() for r in rs]
+    machines = sorted({r["machine"] for r in every})
+    trained = sorted(r["trained_at"] for r in every)
+    results = {
+        "config": {
+            "out": str(out),
+            "machines": machines,
+            "trained": [trained[0], trained[-1]],
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        },
+        "tasks": summarise(runs),
+    }
+    results_dir.mkdir(parents=True, exist_ok=True)
+    write_json(results_dir / f"{STEM}.json", results)
+    write_markdown(results, results_dir / f"{STEM}.md")
+    for task, t in results["tasks"].items():
+        plot_task(task, t, results_dir / f"{STEM}_{task}.png")
+    print(f"wrote {results_dir / STEM}.md, .json and {len(results['tasks'])} PNGs", flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument(
+        "command",
+        nargs="?",
+        choices=["run", "report"],
+        default="run",
+        help="run: train, evaluate, then report (default); report: tables only",
+    )
+    parser.add_argument("--tasks", nargs="+", choices=list(TASKS), default=None)
+    parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds 0 .. N-1")
+    parser.add_argument("--steps", type=int, default=None, help="gradient steps (all tasks)")
+    parser.add_argument("--episodes", type=int, default=None, help="demos collected (all tasks)")
+    parser.add_argument("--eval-episodes", type=int, default=None)
+    parser.add_argument("--jobs", type=int, default=1, help="runs side by side (one a core)")
+    parser.add_argument("--quick", action="store_true", help="tiny budgets, minutes (CI)")
+    parser.add_argument("--out", default=None, help="runs folder")
+    parser.add_argument("--results", default=None, help="where the md, JSON and PNGs go")
+    args = parser.parse_args(argv)
+    out = Path(args.out or ("runs/success_vs_nfe_quick" if args.quick else "runs/success_vs_nfe"))
+    out = out.resolve()  # train.json records the dataset path: keep it valid from any cwd
+    results = (
+        Path(args.results)
+        if args.results
+        else (out / "results" if args.quick else Path("docs/results"))
+    )
+    torch.set_num_threads(1)
+    if args.command == "run":
+        tasks = args.tasks or (list(QUICK_TASKS) if args.quick else list(TASKS))
+        eval_episodes = args.eval_episodes or (
+            QUICK_EVAL_EPISODES if args.quick else DEFAULT_EVAL_EPISODES
+        )
+        units = []
+        for task in tasks:
+            default = QUICK_BUDGET if args.quick else TASKS[task]
+            budget = Budget(args.episodes or default.demos, args.steps or default.steps)
+            # Collected here, once, before any run of the task needs the demos.
+            demo_dataset(task, get_task(task).default_obs_mode, budget.demos, out / "datasets")
+            units += [
+                (task, method, seed, budget, eval_episodes, out, args.quick)
+                for seed in range(args.seeds)
+                for method in args.methods
+            ]
+        run_all(units, args.jobs)
+    report(out, results)
+
+
+if __name__ == "__main__":
+    main()
