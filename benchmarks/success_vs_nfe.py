@@ -20,9 +20,9 @@ reward), trajectory variance of the executed actions and mean episode length [en
 
 Default budgets (one process, one torch thread, batches built in-process):
 
-- push-T: 1000 demos and 40,000 steps, the recipe of ``docs/results/pusht_recipe.md``,
-  where a step costs 41 ms (CFM) to 48 ms (COT) of one core: 27-32 CPU minutes per method;
-- the other tasks: 200 demos and 30,000 steps, 20-25 CPU minutes per method at the same
+- push-T: 1000 demos and 40,000 steps of the recipe of ``docs/results/pusht_recipe.md``
+  (about half an hour of one core per method at the step cost measured there);
+- the other tasks: 200 demos and 30,000 steps, under half an hour per method at the same
   step cost (the network is the same; their observations and chunks are as small);
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second).
 
@@ -38,9 +38,7 @@ core each; separate invocations for different tasks or methods may share ``--out
 cached runs alone. ``--quick`` runs the whole pipeline on tiny budgets (push-T and
 PointMaze Medium, 3 demos, 20 steps, 2 evaluation episodes) into
 ``runs/success_vs_nfe_quick`` and its ``results/`` folder, never ``docs/results``
-unless ``--results`` names it. On a shared 2-core machine it took 85 CPU seconds in one
-process (``--jobs 2`` splits the runs over two cores), most of it evaluation episodes that
-run to the time limit and the one-off compilation of the trajectory-variance code.
+unless ``--results`` names it (``--jobs 2`` splits the runs over two cores).
 
     python benchmarks/success_vs_nfe.py                        # everything, default budgets
     python benchmarks/success_vs_nfe.py --tasks pusht --methods cot dp --seeds 2

@@ -30,12 +30,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import ot
 import torch
 from _common import describe_machine
 from sklearn.datasets import make_moons
 
 from agents import CotAgent
+from cot_gym.moons import w2_squared
 
 METHODS = {"I-CFM": "independent", "OT-CFM": "ot", "COT": "cot"}
 SOLVERS = [
@@ -76,11 +76,6 @@ class Task:
 
 
 TASKS = [Task("moons", (0.0, 1.0)), Task("fork", (0.1, 0.3, 0.5, 0.7, 0.9))]
-
-
-def w2_squared(a: np.ndarray, b: np.ndarray) -> float:
-    weights_a, weights_b = np.full(len(a), 1 / len(a)), np.full(len(b), 1 / len(b))
-    return float(ot.emd2(weights_a, weights_b, ot.dist(a, b), numItermax=10_000_000))
 
 
 def evaluate(agent: CotAgent, task: Task, solvers, n_eval: int, seed: int) -> dict[str, float]:

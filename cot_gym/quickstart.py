@@ -1,5 +1,7 @@
 """``cot-gym quickstart``: the README's main job, from nothing to COT vs CFM on push-T.
 
+0. Conditioned two moons (`cot_gym.moons`, about a minute): CFM, OT-CFM and COT at Euler
+   NFE 1 and midpoint NFE 2, scored by W2^2: where the coupling decides, shown first.
 1. Collect push-T (keypoints) demos with the scripted expert, once (``OUT/datasets``).
 2. Train COT (``coupling="cot"``) and plain conditional flow matching (CFM,
    ``coupling="independent"``) with the same network, data, seed and number of steps,
@@ -59,6 +61,7 @@ class QuickstartConfig:
     """
 
     out: Path = Path("quickstart")
+    moons_steps: int = 800
     episodes: int = 200
     obs_mode: str = "keypoints"
     train_minutes: float = 7.0
@@ -82,14 +85,26 @@ class QuickstartConfig:
 def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     """Run the quickstart; prints the table and returns what ``quickstart.json`` holds."""
     from cot_gym.evaluate import results_table
+    from cot_gym.moons import moons_table, run_moons
 
     start = time.perf_counter()
     out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    moons = None
+    if config.moons_steps > 0:
+        moons = run_moons(config.moons_steps, seed=config.seed)
+        print(
+            f"conditioned two moons, {config.moons_steps} steps per method (same network and "
+            "data; condition = which moon): W2^2 of the samples to that moon, lower is better\n"
+            + moons_table(moons)
+            + "\n"
+        )
+    moons_s = time.perf_counter() - start
     dataset = ensure_dataset(
         "pusht", config.obs_mode, episodes=config.episodes, root=out / "datasets",
         progress=config.progress,
     )  # fmt: skip
-    collect_s = time.perf_counter() - start
+    collect_s = time.perf_counter() - start - moons_s
 
     base = TrainSettings(
         task="pusht",
@@ -150,18 +165,21 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         "success rate: share of episodes that reach coverage > 0.95."
     )
     print(
-        f"\nwall time {wall_s:.0f} s (collect {collect_s:.0f} s, train {train_s:.0f} s, "
+        f"\nwall time {wall_s:.0f} s (moons {moons_s:.0f} s, collect {collect_s:.0f} s, "
+        f"train {train_s:.0f} s, "
         f"evaluate {eval_s:.0f} s); agents: {', '.join(str(p) for p in model_paths.values())}"
         + (f"; GIF: {out / 'cot_rollouts.gif'}" if config.gif else "")
     )
     record = {
         "config": {**asdict(config), "out": str(config.out)},
         "table": table,
+        "moons": moons,
         "steps": base.steps,
         "step_ms": step_ms,
         "results": {label: result.to_dict() for label, result in results.items()},
         "models": {label: str(path) for label, path in model_paths.items()},
         "wall_s": wall_s,
+        "moons_s": moons_s,
         "collect_s": collect_s,
         "train_s": train_s,
         "eval_s": eval_s,
@@ -290,15 +308,22 @@ def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
         "quickstart",
         help="the README's main job: push-T demos, COT vs CFM trained and evaluated on CPU",
         description=(
-            "Collect push-T (state) expert demos, train COT and plain CFM (coupling "
-            "'independent') with the same network, data, seed and steps (in parallel, one "
-            "core each), evaluate both on the same held-out seeds at the same NFE, print the "
-            "table and save both agents, a GIF of COT rollouts and OUT/quickstart.json. All "
-            "seeds are fixed."
+            "First, CFM, OT-CFM and COT on conditioned two moons at NFE 1 and 2 (about a "
+            "minute). Then collect push-T (keypoints) expert demos, train COT and plain CFM "
+            "(coupling 'independent') with the same network, data, seed and steps (in "
+            "parallel, one core each), evaluate both on the same held-out seeds at the same "
+            "NFE, print the table and save both agents, a GIF of COT rollouts and "
+            "OUT/quickstart.json. All seeds are fixed."
         ),
         formatter_class=HelpFormatter,
     )
     parser.add_argument("--out", type=Path, default=d.out, help="output folder")
+    parser.add_argument(
+        "--moons-steps",
+        type=int,
+        default=d.moons_steps,
+        help="training steps of each method on the two-moons stage (0 skips it)",
+    )
     parser.add_argument(
         "--episodes", type=_positive, default=d.episodes, help="expert demos to collect"
     )

@@ -182,13 +182,16 @@ def test_quickstart_fits_the_steps_to_its_time_budget(trained):
 @pytest.mark.slow
 def test_quickstart_tiny_budget(tmp_path, capsys):
     argv = ["quickstart", "--out", str(tmp_path), "--episodes", "2", "--steps", "6",
-            "--train-minutes", "0",
+            "--train-minutes", "0", "--moons-steps", "5",
             "--batch-size", "16", "--eval-episodes", "2", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "COT midpoint NFE 2" in text and "CFM midpoint NFE 2" in text
     assert "success rate: share of episodes" in text
+    assert "conditioned two moons, 5 steps per method" in text
     record = json.loads((tmp_path / "quickstart.json").read_text())
+    assert list(record["moons"]) == ["CFM", "OT-CFM", "COT"]
+    assert set(record["moons"]["COT"]) == {"euler-1", "midpoint-2"}
     assert list(record["results"]) == [
         "COT midpoint NFE 2", "CFM midpoint NFE 2", "COT euler NFE 1", "CFM euler NFE 1"
     ]  # fmt: skip
