@@ -20,8 +20,8 @@ reward), trajectory variance of the executed actions and mean episode length [en
 
 Default budgets (one process, one torch thread, batches built in-process):
 
-- push-T: 1000 demos and 40,000 steps of the recipe of ``docs/results/pusht_recipe.md``
-  (about half an hour of one core per method at the step cost measured there);
+- push-T: the recipe of ``docs/results/pusht_recipe.md``, 1000 demos and 80,000 steps
+  (45-55 minutes of one core per method there: the task's budget is the recipe's);
 - the other tasks: 200 demos and 30,000 steps, under half an hour per method at the same
   step cost (the network is the same; their observations and chunks are as small);
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second).
@@ -86,7 +86,7 @@ class Budget:
 
 #: Default budget per task (see the module docstring for the CPU minutes they cost).
 TASKS = {
-    "pusht": Budget(demos=1000, steps=40_000),
+    "pusht": Budget(demos=1000, steps=80_000),
     "pointmaze-medium": Budget(demos=200, steps=30_000),
     "fetch-push": Budget(demos=200, steps=30_000),
     "mw-push": Budget(demos=200, steps=30_000),
