@@ -90,8 +90,8 @@ class TrainingMixin:
         schedule's step ``k``. ``learn(d, N)`` followed by
         ``learn(d, M, reset_num_timesteps=False)`` therefore gives the same weights, EMA and
         optimiser state as ``learn(d, N + M)`` when ``lr_schedule_steps = N + M``
-        (bit-for-bit on the CPU), and a run saved at any step and loaded continues as if
-        it had not stopped.
+        (bit-for-bit on the CPU at the same torch thread count), and a run saved at any
+        step and loaded continues as if it had not stopped.
 
         Under an initialised ``torch.distributed`` process group every rank calls `learn`
         with the same arguments: ``batch_size`` is the global batch, split evenly over the

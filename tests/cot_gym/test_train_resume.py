@@ -72,7 +72,9 @@ def test_a_killed_run_resumed_from_its_last_checkpoint_ends_identical(uninterrup
     killed.wait()
     assert not (run / "model.zip").exists(), f"the run finished before the kill ({kill_after})"
     last = checkpoints(run)[-1]
-    assert main(["train", "--resume", str(last), "--eval-episodes", "0", "--no-progress"]) == 0
+    # Resumed in a process like the others: bit-identity holds at the same thread count.
+    resumed = cli(["train", "--resume", str(last), "--eval-episodes", "0", "--no-progress"])
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
     final, reference = weights(run / "model.zip"), weights(root / "whole" / "model.zip")
     assert final.keys() == reference.keys()
     for key in final:
