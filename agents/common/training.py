@@ -159,7 +159,7 @@ class TrainingMixin:
         began, window_loss = time.perf_counter(), []
         # Torch's own draws in a step (random crops) are seeded by (seed, run, step) in a
         # forked generator: a continued run repeats them, and the caller's RNG is untouched.
-        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        cuda = [self._cuda_index()] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda):
             for step, batch in enumerate(loader, start=1):
                 torch.manual_seed(self._step_seed(rank if world > 1 else None))
@@ -185,12 +185,13 @@ class TrainingMixin:
         if world == 1:
             return trainer
         # DDP starts every rank from rank 0's weights and averages gradients in backward.
-        if self.device.type == "cuda":
-            index = self.device.index
-            device_ids = [torch.cuda.current_device() if index is None else index]
-        else:
-            device_ids = None
+        device_ids = [self._cuda_index()] if self.device.type == "cuda" else None
         return DistributedDataParallel(trainer, device_ids=device_ids)
+
+    def _cuda_index(self: BaseAgent) -> int:
+        """The CUDA device index training runs on (``"cuda"`` alone: the current one)."""
+        index = self.device.index
+        return torch.cuda.current_device() if index is None else index
 
     def _step_seed(self: BaseAgent, rank: int | None) -> int:
         entropy = [self.config.seed, self._n_runs, self.num_timesteps]
