@@ -78,21 +78,15 @@ class CurveRecorder(BaseCallback):
 
 
 def evaluate_samplers(agent, samplers, episodes: int, obs_mode: str) -> dict[str, Any]:
-    from cot_gym.evaluate import evaluate
+    from cot_gym.train import evaluate_agent
 
     scores: dict[str, Any] = {}
     for solver, nfe in samplers:
         if solver != "ddim":
             agent.solver = solver
         agent.nfe = nfe
-        result = evaluate(
-            agent,
-            "pusht",
-            seeds=range(EVAL_SEED, EVAL_SEED + episodes),
-            n_envs=10,
-            obs_mode=obs_mode,
-            deterministic=False,
-            vectorization="sync",
+        result = evaluate_agent(
+            agent, "pusht", obs_mode, episodes, n_envs=10, seed=EVAL_SEED, vectorization="sync"
         )
         label = f"{solver}-{nfe}"
         scores[label] = {

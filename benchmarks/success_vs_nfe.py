@@ -70,6 +70,7 @@ from cot_gym.train import (
     EVAL_SEED,
     TrainSettings,
     ensure_dataset,
+    evaluate_agent,
     load_agent,
     resume_training,
     train_agent,
@@ -224,21 +225,13 @@ def evaluate_sampler(
     same chunks within 1e-5): tracing a 100-step DDIM graph takes longer than the few
     chunks a quick evaluation samples.
     """
-    from cot_gym.evaluate import evaluate
-
     agent = load_agent(model, device="cpu")
     agent.fast_predict = trace
     if solver != "ddim":
         agent.solver = solver
     agent.nfe = nfe
-    result = evaluate(
-        agent,
-        task,
-        seeds=range(EVAL_SEED, EVAL_SEED + episodes),
-        n_envs=EVAL_ENVS,
-        obs_mode=obs_mode,
-        deterministic=False,
-        vectorization="sync",
+    result = evaluate_agent(
+        agent, task, obs_mode, episodes, n_envs=EVAL_ENVS, seed=EVAL_SEED, vectorization="sync"
     )
     by_coverage = result.score_name is not None
     scores = [e.score if by_coverage else e.max_reward for e in result.episodes]

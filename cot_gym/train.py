@@ -319,6 +319,7 @@ def evaluate_agent(
     gif: str | Path | None = None,
     n_gif_episodes: int = 3,
     deterministic: bool = False,
+    vectorization: str = "async",
 ) -> EvalResult:
     """``cot_gym.evaluate.evaluate`` on seeds ``seed .. seed + episodes - 1``.
 
@@ -326,7 +327,8 @@ def evaluate_agent(
     every chunk (seeded by the agent, so a run repeats), as Diffusion Policy evaluates:
     ``deterministic=True`` reuses one fixed noise for every chunk, which biases a flow
     policy towards one fixed quantile of its chunk distribution (see
-    ``docs/results/quickstart.md``).
+    ``docs/results/quickstart.md``). ``vectorization="sync"`` steps the envs in this
+    process (one core), ``"async"`` in subprocesses.
     """
     from cot_gym.evaluate import evaluate
 
@@ -339,6 +341,7 @@ def evaluate_agent(
         deterministic=deterministic,
         video_path=gif,
         n_video_episodes=n_gif_episodes if gif is not None else 0,
+        vectorization=vectorization,
     )
 
 
