@@ -11,6 +11,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
@@ -164,3 +165,21 @@ def trained_point_agent(agent_name: str) -> BaseAgent:
         **({"nfe": 8} if agent_cls is DiffusionAgent else {}),
     )
     return agent.learn(expert_episodes(40), n_steps=400, progress_bar=False)
+
+
+def training_state(agent: BaseAgent, optimizer: bool = True) -> dict[str, torch.Tensor]:
+    """The agent's weights and EMA weights (and, with ``optimizer``, AdamW's state) by name."""
+    state = {f"policy.{k}": v for k, v in agent.policy.state_dict().items()}
+    state.update({f"ema.{k}": v for k, v in agent.ema.averaged.state_dict().items()})
+    if optimizer:
+        for i, group in enumerate(agent.optimizer.state_dict()["state"].values()):
+            state.update({f"adam.{i}.{k}": v for k, v in group.items()})
+    return state
+
+
+def assert_identical_training_state(a: BaseAgent, b: BaseAgent, optimizer: bool = True) -> None:
+    """Assert `training_state` of ``a`` and ``b`` equal bit for bit."""
+    sa, sb = training_state(a, optimizer), training_state(b, optimizer)
+    assert sa.keys() == sb.keys()
+    for key in sa:
+        torch.testing.assert_close(sa[key], sb[key], rtol=0, atol=0, msg=key)

@@ -5,25 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from agent_test_utils import make_agent, random_episodes
+from agent_test_utils import (
+    assert_identical_training_state,
+    make_agent,
+    random_episodes,
+    training_state,
+)
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
 from agents.common.batches import batch_loader
 from agents.data import Demonstrations
-
-
-def weights(agent: BaseAgent) -> dict[str, torch.Tensor]:
-    state = {f"policy.{k}": v for k, v in agent.policy.state_dict().items()}
-    state.update({f"ema.{k}": v for k, v in agent.ema.averaged.state_dict().items()})
-    return state
-
-
-def assert_same_weights(a: BaseAgent, b: BaseAgent) -> None:
-    wa, wb = weights(a), weights(b)
-    assert wa.keys() == wb.keys()
-    for key in wa:
-        torch.testing.assert_close(wa[key], wb[key], rtol=0, atol=0, msg=key)
 
 
 def run(agent_cls: type[BaseAgent], policy: str, seed: int, num_workers: int = 0) -> BaseAgent:
@@ -43,9 +35,11 @@ def run(agent_cls: type[BaseAgent], policy: str, seed: int, num_workers: int = 0
 )
 def test_two_seeded_runs_give_identical_weights(agent_cls: type[BaseAgent], policy: str) -> None:
     first = run(agent_cls, policy, seed=3)
-    assert_same_weights(first, run(agent_cls, policy, seed=3))
-    other = weights(run(agent_cls, policy, seed=4))
-    assert any(not torch.equal(v, other[k]) for k, v in weights(first).items())
+    assert_identical_training_state(first, run(agent_cls, policy, seed=3), optimizer=False)
+    other = training_state(run(agent_cls, policy, seed=4), optimizer=False)
+    assert any(
+        not torch.equal(v, other[k]) for k, v in training_state(first, optimizer=False).items()
+    )
 
 
 @pytest.mark.parametrize("agent_cls", [CotAgent, DiffusionAgent])
@@ -69,7 +63,8 @@ def test_worker_and_in_process_batches_are_identical(agent_cls: type[BaseAgent])
 
 @pytest.mark.parametrize("policy", ["UnetPolicy", "CnnUnetPolicy"])
 def test_learn_with_a_worker_gives_the_in_process_weights(policy: str) -> None:
-    assert_same_weights(run(CotAgent, policy, 5, 0), run(CotAgent, policy, 5, 1))
+    in_process, in_worker = run(CotAgent, policy, 5, 0), run(CotAgent, policy, 5, 1)
+    assert_identical_training_state(in_process, in_worker, optimizer=False)
 
 
 def _flatten(batch: dict, prefix: str = "") -> dict[str, torch.Tensor]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from agent_test_utils import make_agent, random_episodes
+from agent_test_utils import assert_identical_training_state, make_agent, random_episodes
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
@@ -27,19 +27,8 @@ def agent_for(case, total: int) -> BaseAgent:
                       lr_schedule_steps=total, **kwargs)  # fmt: skip
 
 
-def trained_state(agent: BaseAgent) -> dict[str, torch.Tensor]:
-    state = {f"policy.{k}": v for k, v in agent.policy.state_dict().items()}
-    state.update({f"ema.{k}": v for k, v in agent.ema.averaged.state_dict().items()})
-    for i, group in enumerate(agent.optimizer.state_dict()["state"].values()):
-        state.update({f"adam.{i}.{k}": v for k, v in group.items()})
-    return state
-
-
 def assert_identical(a: BaseAgent, b: BaseAgent) -> None:
-    sa, sb = trained_state(a), trained_state(b)
-    assert sa.keys() == sb.keys()
-    for key in sa:
-        torch.testing.assert_close(sa[key], sb[key], rtol=0, atol=0, msg=key)
+    assert_identical_training_state(a, b)
     assert a.num_timesteps == b.num_timesteps and a.ema.step == b.ema.step
 
 
