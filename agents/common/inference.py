@@ -14,7 +14,7 @@ import json
 import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
@@ -65,8 +65,10 @@ class ChunkSampler(nn.Module):
         for i, key in enumerate(self.obs_keys):
             value = obs[key]
             if key in self.image_keys:
-                # As `normalize_image`: (..., H, W, C) uint8 -> (..., C, H, W) in [-1, 1].
-                value = value.movedim(-1, -3).float() * (2.0 / 255.0) - 1.0
+                # As `normalize_image`: (..., H, W, C) uint8 -> (..., C, H, W) in [-1, 1];
+                # non-negative dims, which the ONNX exporter's Transpose needs.
+                n = value.ndim
+                value = value.movedim(n - 1, n - 3).float() * (2.0 / 255.0) - 1.0
             else:
                 value = (value.float() - getattr(self, f"obs_offset_{i}")) * getattr(
                     self, f"obs_scale_{i}"
@@ -123,16 +125,8 @@ class ExportedPolicy(nn.Module):
         return self.sampler(obs, noise)
 
 
-def export_policy(agent: BaseAgent, path: str | Path) -> Path:
-    """Write ``agent``'s fixed-NFE policy as a TorchScript file; see `BaseAgent.export`.
-
-    Args:
-        agent: A trained agent, with the solver and NFE to export set.
-        path: The file to write (conventionally ``.pt``).
-
-    Returns:
-        The path written.
-    """
+def check_exportable(agent: BaseAgent) -> None:
+    """Raise unless ``agent`` has a network and a fixed-grid sampler to export."""
     if agent.policy is None:
         raise RuntimeError("nothing to export: the agent has not been trained or loaded")
     if agent._sampler_settings() is None:
@@ -140,7 +134,10 @@ def export_policy(agent: BaseAgent, path: str | Path) -> Path:
             f"solver {getattr(agent, 'solver', None)!r} adapts its steps to each call: "
             "export needs a fixed-grid solver (euler, midpoint, rk4)"
         )
-    cpu = torch.device("cpu")
+
+
+def example_inputs(agent: BaseAgent) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Batch-1 CPU example inputs of ``agent``'s sampler: zero obs windows and zero noise."""
     obs = {
         key: torch.zeros(
             (1, agent.n_obs_steps, *shape),
@@ -148,9 +145,12 @@ def export_policy(agent: BaseAgent, path: str | Path) -> Path:
         )
         for key, shape in agent.obs_shapes.items()
     }
-    noise = torch.zeros((1, agent.horizon, agent.action_dim))
-    traced = trace_sampler(ChunkSampler(agent, cpu), obs, noise)
-    metadata = {
+    return obs, torch.zeros((1, agent.horizon, agent.action_dim))
+
+
+def policy_metadata(agent: BaseAgent) -> dict[str, Any]:
+    """What an exported artifact records about the policy (its ``policy.json``)."""
+    return {
         "agent": type(agent).__name__,
         "obs_shapes": {k: list(v) for k, v in agent.obs_shapes.items()},
         "image_keys": agent.image_keys,
@@ -161,13 +161,39 @@ def export_policy(agent: BaseAgent, path: str | Path) -> Path:
         "solver": getattr(agent, "solver", "ddim"),
         "nfe": agent.nfe,
     }
+
+
+def export_policy(agent: BaseAgent, path: str | Path) -> Path:
+    """Write ``agent``'s fixed-NFE policy as a TorchScript file; see `BaseAgent.export`.
+
+    Args:
+        agent: A trained agent, with the solver and NFE to export set.
+        path: The file to write (conventionally ``.pt``).
+
+    Returns:
+        The path written.
+    """
+    check_exportable(agent)
+    obs, noise = example_inputs(agent)
+    traced = trace_sampler(ChunkSampler(agent, torch.device("cpu")), obs, noise)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         scripted = torch.jit.script(ExportedPolicy(traced, agent.horizon, agent.action_dim))
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.jit.save(scripted, str(path), _extra_files={"policy.json": json.dumps(metadata)})
+        tmp = path.with_name(path.name + ".tmp")
+        extra = {"policy.json": json.dumps(policy_metadata(agent))}
+        torch.jit.save(scripted, str(tmp), _extra_files=extra)
+        tmp.replace(path)
     return path
 
 
-__all__ = ["ChunkSampler", "ExportedPolicy", "export_policy", "trace_sampler"]
+__all__ = [
+    "ChunkSampler",
+    "ExportedPolicy",
+    "check_exportable",
+    "example_inputs",
+    "export_policy",
+    "policy_metadata",
+    "trace_sampler",
+]

@@ -1,13 +1,21 @@
 """``predict``: observations in, actions (or whole chunks) out, Stable-Baselines3 style.
 
-With ``agent.fast_predict`` (the default) a fixed-NFE sampler runs as one traced graph
-(`agents.common.inference`), built on the first `predict` of each (solver, NFE, batch size)
-and kept until one of those, the network or the normalisers change; its results equal the
-eager path's. ``agent.fast_predict = False`` runs the eager path.
+With ``agent.fast_predict`` (the default) a fixed-NFE sampler runs as one graph, built on the
+first `predict` of each (solver, NFE, batch size) and kept until one of those, the network or
+the normalisers change; ``agent.fast_predict = False`` runs the eager path. The graph runs on
+``agent.predict_backend``:
+
+- ``"torchscript"`` (default): the sampler traced to one TorchScript graph
+  (`agents.common.inference`), sharing the live weights; its results equal the eager path's
+  bit for bit.
+- ``"onnxruntime"`` (CPU, the ``onnx`` extra): the same graph exported to ONNX and run by
+  ONNX Runtime (`agents.common.onnx_runtime`), 2-3x faster on the U-Nets at batch 1; equal
+  to the eager path within float rounding (1e-5), rebuilt when the weights change.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -15,7 +23,14 @@ import numpy as np
 import torch
 
 from agents.chunking import executed_rows
-from agents.common.inference import ChunkSampler, export_policy, trace_sampler
+from agents.common.inference import (
+    ChunkSampler,
+    check_exportable,
+    example_inputs,
+    export_policy,
+    policy_metadata,
+    trace_sampler,
+)
 from agents.common.observations import check_obs, normalize_obs
 from agents.common.predict_state import PredictState, check_predict_inputs
 from agents.common.threads import PREDICT_THREADS, torch_threads
@@ -27,11 +42,15 @@ if TYPE_CHECKING:
     from agents.common.base_agent import BaseAgent
 
 
-@dataclass
-class _TracedSampler:
-    """A traced `ChunkSampler`, what it was built from, and the NFE one call spends."""
+#: Where the fast path's graph runs (see the module docstring).
+PREDICT_BACKENDS = ("torchscript", "onnxruntime")
 
-    graph: torch.jit.ScriptModule
+
+@dataclass
+class _FastSampler:
+    """A `ChunkSampler` graph, what it was built from, and the NFE one call spends."""
+
+    graph: Callable[[dict[str, torch.Tensor], torch.Tensor], torch.Tensor]
     built_from: tuple[Any, ...]
     nfe: int | None
 
@@ -41,6 +60,8 @@ class PredictionMixin:
 
     #: Run a fixed-NFE sampler as one traced graph (see the module docstring).
     fast_predict: bool = True
+    #: Where the fast path runs: "torchscript" or "onnxruntime" (see the module docstring).
+    predict_backend: str = "torchscript"
     #: Torch threads `predict` runs with (None: torch's setting); see `agents.common.threads`.
     predict_threads: int | None = PREDICT_THREADS
 
@@ -104,48 +125,80 @@ class PredictionMixin:
         return (actions if batched else actions[0]), state
 
     def export(self: BaseAgent, path: str | Path) -> Path:
-        """Write the policy at the current solver and NFE as a standalone TorchScript file.
+        """Write the policy at the current solver and NFE as a standalone file.
 
-        The file runs with plain torch (``torch.jit.load``), without this package: obs
-        window dict in (raw env units, ``(B, n_obs_steps, *shape)``), chunk
-        ``(B, horizon, A)`` out, normalisation inside; ``policy(obs, noise)`` with given
-        initial noise, or ``policy(obs, seed=s)`` to draw it from a seeded generator. Its
-        ``policy.json`` extra file records the shapes, solver and NFE.
+        ``.onnx``: an ONNX model (needs the ``onnx`` extra to write) that runs with
+        ``onnxruntime`` and numpy alone: inputs ``obs.<key>`` (raw env units,
+        ``(B, n_obs_steps, *shape)``) and ``noise`` ``(B, horizon, A)``, output ``chunks``
+        ``(B, horizon, A)`` in env units, normalisation inside, the ``policy.json`` metadata
+        in the model's metadata (`agents.common.onnx_runtime`).
+
+        Any other suffix (conventionally ``.pt``): a TorchScript file that runs with plain
+        torch (``torch.jit.load``), without this package: obs window dict in, chunk out;
+        ``policy(obs, noise)`` with given initial noise, or ``policy(obs, seed=s)`` to draw it
+        from a seeded generator. Its ``policy.json`` extra file records the shapes, solver
+        and NFE.
 
         Args:
-            path: The file to write (conventionally ``.pt``).
+            path: The file to write (atomically).
 
         Returns:
             The path written.
         """
+        if str(path).endswith(".onnx"):
+            from agents.common.onnx_runtime import export_onnx
+
+            check_exportable(self)
+            sampler = ChunkSampler(self, torch.device("cpu"))
+            return export_onnx(sampler, *example_inputs(self), path, policy_metadata(self))
         return export_policy(self, path)
 
     def _sampler_settings(self: BaseAgent) -> tuple[Any, ...] | None:
         """What fixes the sampler's graph (e.g. solver and NFE); None when there is none."""
         return None
 
-    def _traced_sampler(
+    def _fast_sampler(
         self: BaseAgent, obs: dict[str, torch.Tensor], noise: torch.Tensor
-    ) -> _TracedSampler | None:
-        """The traced sampler for these inputs' batch size, traced now if it must be."""
+    ) -> _FastSampler | None:
+        """The fast path's graph for these inputs' batch size, built now if it must be."""
         settings = self._sampler_settings()
         if not self.fast_predict or settings is None:
             return None
+        backend = self.predict_backend
+        if backend not in PREDICT_BACKENDS:
+            raise ValueError(f"predict_backend must be one of {PREDICT_BACKENDS}, got {backend!r}")
+        if backend == "onnxruntime" and self.device.type != "cpu":
+            raise ValueError(
+                f"predict_backend 'onnxruntime' runs on the CPU; this agent is on {self.device}"
+                " (use 'torchscript', or load the agent with device='cpu')"
+            )
         model = self.inference_model
         # Identity, not equality: a rebuilt network or refitted normaliser is a new object.
-        built_from = (
+        built_from: tuple[Any, ...] = (
             settings,
             noise.shape[0],
+            backend,
             self.device,
             id(model),
             id(self.action_normalizer),
             tuple(id(n) for n in self.obs_normalizers.values()),
         )
-        cached = self._traced_samplers.get(built_from[:2])
+        if backend == "onnxruntime":
+            from agents.common.onnx_runtime import OnnxSampler, onnx_bytes, weights_version
+
+            # The session holds a copy of the weights: a new one after every change.
+            built_from += (weights_version(model), self.predict_threads)
+        cached = self._traced_samplers.get(built_from[:3])
         if cached is None or cached.built_from != built_from:
-            graph = trace_sampler(ChunkSampler(self), obs, noise)
-            cached = _TracedSampler(graph, built_from, getattr(self, "last_nfe", None))
-            self._traced_samplers[built_from[:2]] = cached
+            sampler = ChunkSampler(self)
+            if backend == "onnxruntime":
+                graph = OnnxSampler(
+                    onnx_bytes(sampler, obs, noise), sampler.obs_keys, self.predict_threads
+                )
+            else:
+                graph = trace_sampler(sampler, obs, noise)
+            cached = _FastSampler(graph, built_from, getattr(self, "last_nfe", None))
+            self._traced_samplers[built_from[:3]] = cached
         return cached
 
     def _predict_chunks(
@@ -156,12 +209,12 @@ class PredictionMixin:
         noise = self._initial_noise(n, deterministic)
         with torch_threads(self.predict_threads):
             obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
-            traced = self._traced_sampler(obs, noise)
-            if traced is None:
+            fast = self._fast_sampler(obs, noise)
+            if fast is None:
                 return self._predict_chunks_eager(windows, noise)
             with torch.inference_mode():
-                chunks = traced.graph(obs, noise)
-            self.last_nfe = traced.nfe
+                chunks = fast.graph(obs, noise)
+            self.last_nfe = fast.nfe
             return chunks.cpu().numpy()
 
     def _initial_noise(self: BaseAgent, n: int, deterministic: bool) -> torch.Tensor:

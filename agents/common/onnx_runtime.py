@@ -1,0 +1,171 @@
+"""The fixed-NFE sampler on ONNX Runtime: the fastest CPU path we measured at batch 1.
+
+Optional: the ``onnx`` extra (``pip install "cot-gym[onnx]"``: ``onnx`` to export,
+``onnxruntime`` to run). On the 1-D U-Nets, whose batch-1 forward is a chain of small
+convolutions, ONNX Runtime's kernels run a chunk 2-3x faster than torch's on one CPU thread
+(``docs/results/speed.md``, "Predict latency per chunk").
+
+- `export_onnx` writes a `ChunkSampler` as an ONNX graph: one input per observation key,
+  named ``obs.<key>`` (raw env units, ``(B, n_obs_steps, *shape)``, float32 or uint8 for
+  images), an input ``noise`` ``(B, horizon, A)``, one output ``chunks`` ``(B, horizon, A)``;
+  the batch size is dynamic and the agent's ``policy.json`` metadata is stored in the model's
+  metadata. The file runs with ``onnxruntime`` and numpy alone (no torch).
+- `OnnxSampler` runs such a graph in a session; it is what ``predict`` uses with
+  ``agent.predict_backend = "onnxruntime"``. A session holds a copy of the weights, so the
+  agent rebuilds it whenever they change (`weights_version`).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.common.inference import ChunkSampler
+
+#: The ONNX operator set the graphs are written with (every op used is stable there).
+OPSET = 17
+NOISE, CHUNKS, OBS_PREFIX = "noise", "chunks", "obs."
+
+
+def require_onnx() -> None:
+    """Raise ``ImportError`` naming the extra when ``onnx`` or ``onnxruntime`` is missing."""
+    missing = []
+    for module in ("onnx", "onnxruntime"):
+        try:
+            __import__(module)
+        except ImportError:
+            missing.append(module)
+    if missing:
+        raise ImportError(
+            f"the ONNX path needs {' and '.join(missing)}: pip install 'cot-gym[onnx]'"
+        )
+
+
+class _PositionalSampler(nn.Module):
+    """`ChunkSampler` with positional inputs (obs values in key order, then noise)."""
+
+    def __init__(self, sampler: ChunkSampler) -> None:
+        super().__init__()
+        self.sampler = sampler
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        obs = dict(zip(self.sampler.obs_keys, inputs[:-1], strict=True))
+        return self.sampler(obs, inputs[-1])
+
+
+def input_names(obs_keys: list[str]) -> list[str]:
+    """The graph's input names: ``obs.<key>`` per observation key, then ``noise``."""
+    return [OBS_PREFIX + key for key in obs_keys] + [NOISE]
+
+
+def onnx_bytes(
+    sampler: ChunkSampler,
+    obs: Mapping[str, torch.Tensor],
+    noise: torch.Tensor,
+    metadata: Mapping[str, Any] | None = None,
+) -> bytes:
+    """`sampler` as a serialised ONNX model, traced on example inputs (dynamic batch).
+
+    Args:
+        sampler: The module to export (its solver and NFE are unrolled into the graph).
+        obs: An example raw observation window dict, as `ChunkSampler` takes it.
+        noise: An example initial noise ``(B, horizon, A)``.
+        metadata: Stored as the model's ``policy.json`` metadata entry.
+    """
+    require_onnx()
+    import onnx
+
+    names = input_names(sampler.obs_keys)
+    inputs = (*(obs[key] for key in sampler.obs_keys), noise)
+    buffer = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        # The TorchScript-based exporter: the dynamo one needs onnxscript and re-traces
+        # through torch.export, for the same graph.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        torch.onnx.export(
+            _PositionalSampler(sampler.eval()),
+            inputs,
+            buffer,
+            input_names=names,
+            output_names=[CHUNKS],
+            dynamic_axes={name: {0: "batch"} for name in [*names, CHUNKS]},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+    model = onnx.load_from_string(buffer.getvalue())
+    if metadata is not None:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = "policy.json", json.dumps(dict(metadata))
+    return model.SerializeToString()
+
+
+def export_onnx(
+    sampler: ChunkSampler,
+    obs: Mapping[str, torch.Tensor],
+    noise: torch.Tensor,
+    path: str | Path,
+    metadata: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write `onnx_bytes` to ``path`` (atomically: a temp file, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(onnx_bytes(sampler, obs, noise, metadata))
+    tmp.replace(path)
+    return path
+
+
+def weights_version(module: nn.Module) -> int:
+    """A number that changes whenever a parameter or buffer of ``module`` changes in place.
+
+    torch counts in-place writes per tensor (``Tensor._version``): optimiser steps, EMA
+    updates and ``load_state_dict`` all bump it, so a session built at one version holds
+    the weights of that version.
+    """
+    tensors = [*module.parameters(), *module.buffers()]
+    return sum(t._version for t in tensors) + len(tensors)
+
+
+class OnnxSampler:
+    """``(obs window dict, noise) -> chunks`` on an ONNX Runtime CPU session.
+
+    Args:
+        model: A serialised ONNX model from `onnx_bytes` (or a path to one).
+        obs_keys: The observation keys, in the order the graph's inputs name them.
+        threads: ONNX Runtime's intra-op threads (the agent's ``predict_threads``; None:
+            one per core).
+    """
+
+    def __init__(self, model: bytes | str | Path, obs_keys: list[str], threads: int | None) -> None:
+        require_onnx()
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.inter_op_num_threads = 1
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        source = model if isinstance(model, bytes) else str(model)
+        self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+        self.obs_keys = list(obs_keys)
+        self.names = input_names(self.obs_keys)
+
+    def __call__(self, obs: Mapping[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
+        """Chunks ``(B, horizon, A)`` for raw obs windows and initial noise (CPU tensors)."""
+        arrays = [np.ascontiguousarray(obs[key].numpy()) for key in self.obs_keys]
+        feed = dict(zip(self.names, [*arrays, noise.numpy()], strict=True))
+        (chunks,) = self.session.run([CHUNKS], feed)
+        return torch.from_numpy(chunks)
+
+
+__all__ = ["OPSET", "OnnxSampler", "export_onnx", "onnx_bytes", "require_onnx", "weights_version"]
