@@ -7,12 +7,16 @@ position):
 1. Predict latency per chunk: public ``agent.predict`` on one obs window (batch 1, warm,
    a chunk env's spaces so it returns the whole chunk), median and p95 over ``--calls``
    calls, for COT at NFE 1 (Euler), 2 and 4 (midpoint) and DP-DDIM at NFE 10 / 100, on
-   the MLP and the "cpu" and "dp" U-Net presets (and the image policy), on three paths:
-   eager (``fast_predict=False``), the default traced fast path, and the `agent.export`
-   artifact called directly; with the ratio to issue 12's targets. The per env step
-   figure is the chunk latency amortised over ``n_action_steps = 8`` executed actions.
-   Beside it: the sampler graph under each backend measured (eager module, TorchScript
-   trace, trace + freeze, ``torch.compile``, TorchScript script), AdamW's CPU
+   the MLP and the "cpu" and "dp" U-Net presets (and the image policy), on the paths:
+   eager (``fast_predict=False``), the default traced fast path, the ONNX Runtime fast
+   path (``predict_backend="onnxruntime"``, when onnxruntime is installed), and the
+   `agent.export` artifacts (``.pt`` and ``.onnx``) called directly; with the ratio to
+   issue 12's targets. The per env step figure is the chunk latency amortised over
+   ``n_action_steps = 8`` executed actions. Beside it: this core's memory bandwidth and
+   matmul rate against each network's weight bytes and FLOPs (how far a batch-1 forward is
+   from the hardware's floors), the sampler graph under each backend measured (eager
+   module, TorchScript trace, trace + freeze, ``torch.compile``, TorchScript script, ONNX
+   Runtime), AdamW's CPU
    implementations and the EMA update, and the contention defaults before / after
    (`agents.common.threads`) with and without busy processes on every core.
 2. Training step time: median wall time between consecutive `learn` steps after warm-up
@@ -36,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib.util
 import json
 import os
 import subprocess
@@ -57,6 +62,7 @@ from agents.common.base_agent import BaseAgent
 from agents.common.ema import EMA
 from agents.common.inference import ChunkSampler, trace_sampler
 from agents.common.observations import flatten_obs
+from agents.common.threads import torch_threads
 from agents.data import Demonstrations, WindowDataset
 from agents.diffusion_agent import DiffusionBatchBuilder
 from agents.flow.batches import FlowBatchBuilder
@@ -87,6 +93,11 @@ TARGETS_MS = {
     ("U-Net dp", "COT", 2): 40.0,
 }
 PCA_FRAMES, PCA_LIMIT_BYTES = 25_000, 2 * 1024**3
+HAVE_ORT = importlib.util.find_spec("onnxruntime") is not None
+#: (row key, fast_predict, predict_backend) of each timed predict path.
+PREDICT_PATHS = [("eager", False, "torchscript"), ("fast", True, "torchscript")] + (
+    [("onnxruntime", True, "onnxruntime")] if HAVE_ORT else []
+)
 
 
 # ---------------------------------------------------------------------------- data
@@ -174,6 +185,23 @@ def exported_latency(agent: BaseAgent, window: Any, calls: int, folder: Path) ->
     return call_times(call, calls)
 
 
+def exported_onnx_latency(agent: BaseAgent, window: Any, calls: int, folder: Path) -> list[float]:
+    """Like `exported_latency`, for the ``.onnx`` artifact in an ONNX Runtime session."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    path = agent.export(folder / "policy.onnx")
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    noise = np.random.default_rng(0).normal(size=(1, HORIZON, ACT_DIM)).astype(np.float32)
+
+    def call() -> np.ndarray:
+        feed = {f"obs.{k}": v[None] for k, v in flatten_obs(window).items()}
+        return session.run(["chunks"], {**feed, "noise": noise})[0][0]
+
+    return call_times(call, calls)
+
+
 def summary(times: list[float]) -> dict[str, float]:
     return {
         "median_ms": 1e3 * float(np.median(times)),
@@ -210,16 +238,21 @@ def latency_section(name: str, policy: str, kwargs: dict, dataset: list, calls: 
                 agent.solver = solver
             n_calls = calls.get((name, method, nfe), calls["default"])
             row: dict[str, Any] = {"network": name, "method": method, "solver": solver, "nfe": nfe}
-            for path, fast in (("eager", False), ("fast", True)):
-                agent.fast_predict = fast
+            for path, fast, backend in PREDICT_PATHS:
+                agent.fast_predict, agent.predict_backend = fast, backend
                 row[path] = summary(predict_latency(agent, window, n_calls))
                 assert agent.last_nfe == nfe
-            # The artifact is the fast path's graph: timed for the few-NFE rows only.
+            agent.predict_backend = "torchscript"
+            # The artifacts are the fast paths' graphs: timed for the few-NFE rows only.
             if method == "COT":
                 with tempfile.TemporaryDirectory() as folder:
                     row["exported"] = summary(
                         exported_latency(agent, window, n_calls, Path(folder))
                     )
+                    if HAVE_ORT:
+                        row["exported_onnx"] = summary(
+                            exported_onnx_latency(agent, window, n_calls, Path(folder))
+                        )
             rows.append(row)
             print(f"  latency {name:10s} {method} {solver:8s} NFE {nfe:3d}: {row}", flush=True)
     return rows
@@ -266,6 +299,12 @@ def backend_section(dataset: list, calls: int, compile_: bool) -> list:
             script_note = f"fails: {type(error).__name__}"
         if compile_:
             graphs["torch.compile (inductor)"] = torch.compile(ChunkSampler(agent), dynamic=False)
+        if HAVE_ORT:
+            from agents.common.onnx_runtime import OnnxSampler, onnx_bytes
+
+            graphs["ONNX Runtime (predict_backend='onnxruntime')"] = OnnxSampler(
+                onnx_bytes(ChunkSampler(agent), obs, noise), ["obs"], threads=1
+            )
         for backend, graph in graphs.items():
             start = time.perf_counter()
             with torch.inference_mode():
@@ -330,6 +369,48 @@ def optimizer_section(steps: int) -> list:
             rows.append({"network": name, "update": variant, **summary(t)})
             print(f"  optimiser {name} {variant}: {rows[-1]}", flush=True)
     return rows
+
+
+def hardware_section(repeats: int) -> dict[str, Any]:
+    """This core's memory bandwidth and matmul rate, and each network's bytes and FLOPs.
+
+    Bandwidth: a 256 MiB numpy copy (read + write counted); matmul: a 1024^3 float32
+    ``torch.mm`` on one thread. FLOPs of one batch-1 forward from
+    ``torch.utils.flop_counter`` (a multiply-add counts 2).
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from agents.nets.mlp import MlpNet
+    from agents.nets.unet1d import ConditionalUnet1D
+
+    src = np.ones(256 * 1024**2 // 4, np.float32)
+    dst = np.empty_like(src)
+    copy_s = float(np.median(call_times(lambda: np.copyto(dst, src), repeats)))
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    with torch_threads(1):
+        mm_s = float(np.median(call_times(lambda: torch.mm(a, b), repeats)))
+    out: dict[str, Any] = {
+        "bandwidth_gb_s": 2 * src.nbytes / copy_s / 1e9,
+        "matmul_gflop_s": 2 * 1024**3 / mm_s / 1e9,
+        "networks": {},
+    }
+    nets = {
+        "MLP": MlpNet(ACT_DIM, HORIZON, N_OBS * OBS_DIM),
+        "U-Net cpu": ConditionalUnet1D.from_preset("cpu", ACT_DIM, N_OBS * OBS_DIM),
+        "U-Net dp": ConditionalUnet1D.from_preset("dp", ACT_DIM, N_OBS * OBS_DIM),
+    }
+    for name, net in nets.items():
+        inputs = (torch.zeros(1, HORIZON, ACT_DIM), torch.zeros(1), torch.zeros(1, N_OBS * OBS_DIM))
+        counter = FlopCounterMode(display=False)
+        with counter, torch.no_grad():
+            net(*inputs)
+        out["networks"][name] = {
+            "parameters": sum(p.numel() for p in net.parameters()),
+            "weight_bytes": sum(p.numel() * p.element_size() for p in net.parameters()),
+            "flops": counter.get_total_flops(),
+        }
+    print(f"  hardware {out}", flush=True)
+    return out
 
 
 CONTENTION_MODES = {
@@ -564,10 +645,15 @@ def machine() -> dict[str, Any]:
     }
 
 
+def best_path(row: dict) -> str:
+    """The fastest of the row's fast paths (TorchScript, ONNX Runtime) by median."""
+    paths = [p for p in ("fast", "onnxruntime") if p in row]
+    return min(paths, key=lambda p: row[p]["median_ms"])
+
+
 def ratios(results: dict) -> dict[str, Any]:
-    lat = {
-        (r["network"], r["method"], r["nfe"]): r["fast"]["median_ms"] for r in results["latency"]
-    }
+    rows = {(r["network"], r["method"], r["nfe"]): r for r in results["latency"]}
+    lat = {key: r["fast"]["median_ms"] for key, r in rows.items()}
     out: dict[str, Any] = {
         "dp100_over_cot2": {
             net: lat[(net, "DP", 100)] / lat[(net, "COT", 2)]
@@ -579,10 +665,13 @@ def ratios(results: dict) -> dict[str, Any]:
             / r["fast"]["median_ms"]
             for r in results["latency"]
         },
-        "fast_over_target": {
-            f"{net}, COT NFE {nfe}": lat[(net, method, nfe)] / target
+        "best_over_target": {
+            f"{net}, COT NFE {nfe}": {
+                "path": (path := best_path(rows[(net, method, nfe)])),
+                "ratio": rows[(net, method, nfe)][path]["median_ms"] / target,
+            }
             for (net, method, nfe), target in TARGETS_MS.items()
-            if (net, method, nfe) in lat
+            if (net, method, nfe) in rows
         },
     }
     speedup = min(out["dp100_over_cot2"][net] for net in LOWDIM_NETS)
@@ -590,6 +679,18 @@ def ratios(results: dict) -> dict[str, Any]:
         "COT NFE 2 >= 10x faster per chunk than DP NFE 100 (MLP, U-Net cpu and dp)": speedup >= 10,
         "fast path faster than eager on every row": min(out["eager_over_fast"].values()) > 1,
     }
+    if HAVE_ORT:
+        out["fast_over_onnxruntime"] = {
+            f"{r['network']}, {r['method']} {r['solver']} {r['nfe']}": r["fast"]["median_ms"]
+            / r["onnxruntime"]["median_ms"]
+            for r in results["latency"]
+        }
+        out["checks"]["ONNX Runtime faster than TorchScript on every U-Net row"] = (
+            min(v for k, v in out["fast_over_onnxruntime"].items() if "U-Net" in k) > 1
+        )
+    out["checks"]["every issue-12 target met on the best fast path"] = all(
+        v["ratio"] <= 1 for v in out["best_over_target"].values()
+    )
     if "training" in results:
         train = {(r["network"], r["method"]): r["median_ms"] for r in results["training"]}
         coupling = {k: v["median_ms"] for k, v in results["coupling_overhead"].items()}
@@ -654,43 +755,49 @@ def markdown(results: dict) -> str:
         "",
         *[f"- [{'x' if ok else ' '}] {name}" for name, ok in r["checks"].items()],
         "",
-        "## Issue 12's targets (fast path, median per chunk, batch 1)",
+        "## Issue 12's targets (best fast path, median per chunk, batch 1)",
         "",
-        "| row | target ms | measured / target |",
-        "|---|---:|---:|",
+        "| row | target ms | path | measured / target |",
+        "|---|---:|---|---:|",
         *[
-            f"| {net}, {method} NFE {nfe} | {target:.0f} | {ratio:.2f} |"
+            f"| {net}, {method} NFE {nfe} | {target:.0f} | {PATH_NAMES[best['path']]} | "
+            f"{best['ratio']:.2f} |"
             for (net, method, nfe), target in TARGETS_MS.items()
-            if (ratio := r["fast_over_target"].get(f"{net}, COT NFE {nfe}")) is not None
+            if (best := r["best_over_target"].get(f"{net}, COT NFE {nfe}")) is not None
         ],
         "",
         "## Predict latency per chunk (batch 1, warm, CPU)",
         "",
         "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
-        "unnormalisation) on the eager path (`agent.fast_predict = False`) and the default fast "
+        "unnormalisation) on the eager path (`agent.fast_predict = False`), the default fast "
         "path (the fixed-NFE sampler traced to one TorchScript graph, "
-        "`agents.common.inference`), and the `agent.export` artifact called on the same "
-        "window (numpy to tensors included). Cells: median / p95 ms per chunk. Per env step "
-        "= fast median / 8 executed actions.",
+        "`agents.common.inference`) and the ONNX Runtime fast path "
+        '(`agent.predict_backend = "onnxruntime"`, `agents.common.onnx_runtime`), and the '
+        "`agent.export` artifacts called on the same window (numpy to tensors included): "
+        "`policy.pt` under torch, `policy.onnx` in an ONNX Runtime session (one thread). "
+        "Cells: median / p95 ms per chunk. Per env step = the best fast path's median / 8 "
+        "executed actions.",
         "",
-        "| network | method | sampler | NFE | eager | fast | exported | eager / fast "
-        "| per env step ms | calls |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| network | method | sampler | NFE | eager | fast (TorchScript) | fast (ONNX Runtime) "
+        "| exported .pt | exported .onnx | eager / best | per env step ms | calls |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in results["latency"]:
+        best = row[best_path(row)]["median_ms"]
         lines.append(
             f"| {row['network']} | {row['method']} | {row['solver']} | {row['nfe']} | "
-            f"{_ms(row['eager'])} | {_ms(row['fast'])} | {_ms(row.get('exported'))} | "
-            f"{row['eager']['median_ms'] / row['fast']['median_ms']:.2f}x | "
-            f"{row['fast']['median_ms'] / N_ACT:.3f} | {row['fast']['n']} |"
+            f"{_ms(row['eager'])} | {_ms(row['fast'])} | {_ms(row.get('onnxruntime'))} | "
+            f"{_ms(row.get('exported'))} | {_ms(row.get('exported_onnx'))} | "
+            f"{row['eager']['median_ms'] / best:.2f}x | {best / N_ACT:.3f} | {row['fast']['n']} |"
         )
     lines += [
         "",
-        "DP NFE 100 / COT NFE 2 per chunk (fast path, median): "
+        "DP NFE 100 / COT NFE 2 per chunk (TorchScript fast path, median): "
         + ", ".join(f"{net} **{x:.0f}x**" for net, x in r["dp100_over_cot2"].items())
         + ". With images the ResNet-18 encoder runs once per chunk whatever the NFE, which "
         "bounds the ratio.",
         "",
+        *hardware_markdown(results),
         "## Sampler graph backends (midpoint NFE 2, batch 1)",
         "",
         "The `ChunkSampler` module (normalise, encode, 2 network calls, unnormalise) called "
@@ -701,8 +808,9 @@ def markdown(results: dict) -> str:
         "without a rebuild) and running on plain torch. `freeze` copies the weights into the "
         "graph (a rebuild after every weight change); `torch.compile` needs a C++ toolchain "
         "and its first call is the build; `torch.jit.script` does not compile these "
-        "networks as written. ONNX Runtime was not measured (it would add the `onnx` "
-        "exporter stack as a dependency for a path torch already runs).",
+        "networks as written. ONNX Runtime runs the same graph exported to ONNX (the "
+        "optional `onnx` extra); its session holds a copy of the weights, so `predict` "
+        "rebuilds it after every weight change.",
         "",
         "| network | backend | median ms | p95 ms | first call s | max abs diff |",
         "|---|---|---:|---:|---:|---:|",
@@ -753,6 +861,45 @@ def markdown(results: dict) -> str:
     if "training" in results:
         lines += training_markdown(results)
     return "\n".join(lines)
+
+
+PATH_NAMES = {"fast": "TorchScript", "onnxruntime": "ONNX Runtime"}
+
+
+def hardware_markdown(results: dict) -> list[str]:
+    """How far the best batch-1 forward is from this core's compute and memory floors."""
+    hw = results["hardware"]
+    euler1 = {
+        r["network"]: r[best_path(r)]["median_ms"]
+        for r in results["latency"]
+        if (r["method"], r["nfe"]) == ("COT", 1)
+    }
+    lines = [
+        "## How close to the hardware (one core, batch 1)",
+        "",
+        f"This core: {hw['bandwidth_gb_s']:.1f} GB/s memory bandwidth (a 256 MiB numpy copy, "
+        f"read + write) and {hw['matmul_gflop_s']:.0f} GFLOP/s float32 matmul (1024^3 "
+        "`torch.mm`, one thread). A batch-1 forward must at least do its FLOPs at that rate "
+        "(compute floor) and, when its weights exceed the last-level cache, read every "
+        "weight from memory once (memory floor). The measured column is the whole Euler-1 "
+        "chunk on the best fast path (one forward plus normalisation, encoder and "
+        "unnormalisation).",
+        "",
+        "| network | parameters | weights MB | MFLOP / forward | compute floor ms "
+        "| memory floor ms | measured Euler-1 chunk ms | measured / max floor |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, net in hw["networks"].items():
+        compute_ms = net["flops"] / (hw["matmul_gflop_s"] * 1e9) * 1e3
+        memory_ms = net["weight_bytes"] / (hw["bandwidth_gb_s"] * 1e9) * 1e3
+        measured = euler1.get(name)
+        ratio = "" if measured is None else f"{measured / max(compute_ms, memory_ms):.1f}x"
+        lines.append(
+            f"| {name} | {net['parameters']:,} | {net['weight_bytes'] / 1e6:.1f} | "
+            f"{net['flops'] / 1e6:.1f} | {compute_ms:.3f} | {memory_ms:.3f} | "
+            f"{'' if measured is None else f'{measured:.3f}'} | {ratio} |"
+        )
+    return [*lines, ""]
 
 
 def training_markdown(results: dict) -> list[str]:
@@ -878,6 +1025,8 @@ def main() -> None:
         for row in latency_section(name, policy, kwargs, lowdim, calls)
     ]
     results["latency"] += latency_section("images, U-Net cpu", *IMAGE_NET, images, calls)
+    print("hardware", flush=True)
+    results["hardware"] = hardware_section(3 if smoke else 10)
     print("backends", flush=True)
     results["backends"] = backend_section(lowdim, config["calls"], config["compile"])
     print("optimiser", flush=True)

@@ -125,15 +125,19 @@ def export_onnx(
     return path
 
 
-def weights_version(module: nn.Module) -> int:
-    """A number that changes whenever a parameter or buffer of ``module`` changes in place.
+def weight_tensors(module: nn.Module) -> list[torch.Tensor]:
+    """Every parameter and buffer of ``module``: what `weights_version` watches."""
+    return [*module.parameters(), *module.buffers()]
+
+
+def weights_version(tensors: list[torch.Tensor]) -> int:
+    """A number that changes whenever one of ``tensors`` is written in place.
 
     torch counts in-place writes per tensor (``Tensor._version``): optimiser steps, EMA
     updates and ``load_state_dict`` all bump it, so a session built at one version holds
     the weights of that version.
     """
-    tensors = [*module.parameters(), *module.buffers()]
-    return sum(t._version for t in tensors) + len(tensors)
+    return sum(t._version for t in tensors)
 
 
 class OnnxSampler:
@@ -168,4 +172,12 @@ class OnnxSampler:
         return torch.from_numpy(chunks)
 
 
-__all__ = ["OPSET", "OnnxSampler", "export_onnx", "onnx_bytes", "require_onnx", "weights_version"]
+__all__ = [
+    "OPSET",
+    "OnnxSampler",
+    "export_onnx",
+    "onnx_bytes",
+    "require_onnx",
+    "weight_tensors",
+    "weights_version",
+]

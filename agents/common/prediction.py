@@ -32,6 +32,13 @@ from agents.common.inference import (
     trace_sampler,
 )
 from agents.common.observations import check_obs, normalize_obs
+from agents.common.onnx_runtime import (
+    OnnxSampler,
+    export_onnx,
+    onnx_bytes,
+    weight_tensors,
+    weights_version,
+)
 from agents.common.predict_state import PredictState, check_predict_inputs
 from agents.common.threads import PREDICT_THREADS, torch_threads
 from agents.policies import ChunkPolicy
@@ -53,6 +60,9 @@ class _FastSampler:
     graph: Callable[[dict[str, torch.Tensor], torch.Tensor], torch.Tensor]
     built_from: tuple[Any, ...]
     nfe: int | None
+    #: For a graph holding a copy of the weights: the tensors copied and their version then.
+    weights: list[torch.Tensor] | None = None
+    version: int | None = None
 
 
 class PredictionMixin:
@@ -71,7 +81,8 @@ class PredictionMixin:
         if self.policy is None:
             raise RuntimeError("the agent has no network yet: call learn() or load() first")
         model = self.ema.averaged if self.ema is not None else self.policy
-        return model.eval()
+        # eval() walks every submodule: on a U-Net that costs as much as a forward.
+        return model.eval() if model.training else model
 
     def predict(
         self: BaseAgent,
@@ -146,8 +157,6 @@ class PredictionMixin:
             The path written.
         """
         if str(path).endswith(".onnx"):
-            from agents.common.onnx_runtime import export_onnx
-
             check_exportable(self)
             sampler = ChunkSampler(self, torch.device("cpu"))
             return export_onnx(sampler, *example_inputs(self), path, policy_metadata(self))
@@ -174,31 +183,42 @@ class PredictionMixin:
             )
         model = self.inference_model
         # Identity, not equality: a rebuilt network or refitted normaliser is a new object.
+        # A traced graph is specialised to its batch size; the ONNX graph's batch is dynamic.
         built_from: tuple[Any, ...] = (
             settings,
-            noise.shape[0],
+            noise.shape[0] if backend == "torchscript" else None,
             backend,
             self.device,
             id(model),
             id(self.action_normalizer),
             tuple(id(n) for n in self.obs_normalizers.values()),
+            self.predict_threads,
         )
-        if backend == "onnxruntime":
-            from agents.common.onnx_runtime import OnnxSampler, onnx_bytes, weights_version
-
-            # The session holds a copy of the weights: a new one after every change.
-            built_from += (weights_version(model), self.predict_threads)
         cached = self._traced_samplers.get(built_from[:3])
-        if cached is None or cached.built_from != built_from:
-            sampler = ChunkSampler(self)
-            if backend == "onnxruntime":
-                graph = OnnxSampler(
-                    onnx_bytes(sampler, obs, noise), sampler.obs_keys, self.predict_threads
-                )
-            else:
-                graph = trace_sampler(sampler, obs, noise)
+        if cached is not None and cached.built_from == built_from:
+            if cached.weights is None or cached.version == weights_version(cached.weights):
+                return cached
+        sampler = ChunkSampler(self)
+        if backend == "onnxruntime":
+            # Each session holds a copy of the weights: keep only the newest one, and build
+            # a new one after every in-place change (training, EMA, load_state_dict).
+            for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
+                del self._traced_samplers[key]
+            weights = weight_tensors(model)
+            graph = OnnxSampler(
+                onnx_bytes(sampler, obs, noise), sampler.obs_keys, self.predict_threads
+            )
+            cached = _FastSampler(
+                graph,
+                built_from,
+                getattr(self, "last_nfe", None),
+                weights,
+                weights_version(weights),
+            )
+        else:
+            graph = trace_sampler(sampler, obs, noise)
             cached = _FastSampler(graph, built_from, getattr(self, "last_nfe", None))
-            self._traced_samplers[built_from[:3]] = cached
+        self._traced_samplers[built_from[:3]] = cached
         return cached
 
     def _predict_chunks(

@@ -50,6 +50,19 @@ def test_onnxruntime_path_equals_eager(
     assert agent._traced_samplers and all(key[2] == "onnxruntime" for key in agent._traced_samplers)
 
 
+def test_one_session_serves_every_batch_size_and_sampler_changes_replace_it() -> None:
+    agent = chunked(trained(CotAgent, "UnetPolicy", "midpoint", 2))
+    for n in (1, 3):
+        eager, fast = eager_and_onnx(agent, windows(agent, n, seed=n))
+        np.testing.assert_allclose(fast, eager, atol=1e-5)
+    onnx_keys = [k for k in agent._traced_samplers if k[2] == "onnxruntime"]
+    assert len(onnx_keys) == 1
+    agent.solver, agent.nfe = "euler", 1
+    eager, fast = eager_and_onnx(agent, windows(agent, 2))
+    np.testing.assert_allclose(fast, eager, atol=1e-5)
+    assert [k[0] for k in agent._traced_samplers if k[2] == "onnxruntime"] == [("euler", 1)]
+
+
 def test_random_noise_stream_is_the_same_on_both_paths() -> None:
     first = chunked(trained(CotAgent, "MlpPolicy", "midpoint", 2))
     second = chunked(trained(CotAgent, "MlpPolicy", "midpoint", 2))
