@@ -727,7 +727,8 @@ def _ms(stats: dict | None) -> str:
 
 def markdown(results: dict) -> str:
     m, r, cfg = results["machine"], results["ratios"], results["config"]
-    shared = m["load_average_start"] > 0.5 or m["load_average_end"] > 0.5
+    # The benchmark's own process keeps about one core busy: load beyond that is others'.
+    shared = m["load_average_start"] > 1.5 or m["load_average_end"] > 1.5
     mode = " **(--smoke: tiny counts, not a result)**" if cfg["smoke"] else ""
     mode += " (--quick: inference sections only)" if cfg["quick"] else ""
     lines = [
