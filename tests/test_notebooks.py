@@ -16,7 +16,12 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_notebooks_are_found():
-    assert [p.name for p in NOTEBOOKS] == ["couplings.ipynb", "diversity.ipynb", "quickstart.ipynb"]
+    assert [p.name for p in NOTEBOOKS] == [
+        "couplings.ipynb",
+        "diversity.ipynb",
+        "nfe_sweep.ipynb",
+        "quickstart.ipynb",
+    ]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
