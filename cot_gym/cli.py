@@ -1,4 +1,5 @@
-"""The ``cot-gym`` command line: ``collect``, ``train``, ``eval``, ``bench``, ``quickstart``.
+"""The ``cot-gym`` command line: ``collect``, ``train``, ``eval``, ``export``, ``bench``,
+``quickstart``.
 
 Each subcommand is one ``_add_<name>(subparsers)`` function that declares its arguments
 and sets ``func`` to the function that runs it, ``(args) -> exit status``; listing it in
@@ -41,8 +42,12 @@ from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
 __all__ = ["SUBCOMMANDS", "USER_ERRORS", "build_parser", "main"]
 
 #: What a subcommand raises for bad input: reported in one line with exit status 2.
+#: `cot-gym eval --backend` choices: the fast path's backends
+#: (`agents.common.prediction.PREDICT_BACKENDS`, not imported: it would load torch for --help)
+#: or the step-by-step path.
+BACKENDS = ("torchscript", "onnxruntime", "eager")
 USER_ERRORS = (ValueError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError,
-               IsADirectoryError, PermissionError)  # fmt: skip
+               IsADirectoryError, PermissionError, ImportError)  # fmt: skip
 
 
 class _Parser(argparse.ArgumentParser):
@@ -344,6 +349,13 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
     _add_eval_options(parser, "--episodes")
     _add_sampler_options(parser, saved=True)
     parser.add_argument("--device", default="cpu", help="torch device to load the agent on")
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="torchscript",
+        help="how predict runs the sampler: the traced TorchScript graph (bit-equal to eager), "
+        "ONNX Runtime (CPU, the onnx extra; equal within 1e-5) or step by step",
+    )
     parser.add_argument("--gif", default=None, help="write a GIF of 3 rollouts to this path")
     parser.add_argument(
         "--json", default=None, help="results JSON path (default: <model>.eval.json beside it)"
@@ -359,12 +371,43 @@ def _eval(args: argparse.Namespace) -> int:
     spec = get_task(args.task)
     spec.make_env(args.obs).close()
     agent = load_agent(args.model, device=args.device, **overrides)
+    agent.fast_predict = args.backend != "eager"
+    if agent.fast_predict:
+        agent.predict_backend = args.backend
     result = evaluate_agent(
         agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif,
         deterministic=args.deterministic,
     )  # fmt: skip
     model = Path(args.model)
     _print_eval(result, _label(agent), Path(args.json or model.with_suffix(".eval.json")))
+    return 0
+
+
+def _add_export(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "export",
+        help="write a saved agent's policy as a standalone .onnx or TorchScript file",
+        description=(
+            "Load an agent and write its policy at its (or the given) solver and NFE as a file "
+            "that runs without cot-gym: --out ending in .onnx gives an ONNX model for "
+            "onnxruntime (inputs obs.<key> and noise, output chunks; needs the onnx extra), any "
+            "other suffix a TorchScript file for torch.jit.load. Normalisation is inside both."
+        ),
+        formatter_class=HelpFormatter,
+    )
+    parser.add_argument("--model", required=True, help="path of the saved agent (.zip)")
+    parser.add_argument("--out", required=True, help="file to write: policy.onnx or policy.pt")
+    _add_sampler_options(parser, saved=True)
+    parser.set_defaults(func=_export)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from cot_gym.train import load_agent
+
+    overrides = {k: v for k, v in (("nfe", args.nfe), ("solver", args.solver)) if v is not None}
+    agent = load_agent(args.model, device="cpu", **overrides)
+    path = agent.export(args.out)
+    print(f"wrote {path} ({_label(agent)}, horizon {agent.horizon}, obs {agent.obs_shapes})")
     return 0
 
 
@@ -417,6 +460,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_collect,
     _add_train,
     _add_eval,
+    _add_export,
     _add_bench,
     add_quickstart_command,
 ]

@@ -14,7 +14,7 @@ from cot_gym.cli import HelpFormatter, build_parser, main
 from cot_gym.quickstart import _steps_in_budget
 from cot_gym.train import TrainSettings, load_agent
 
-SUBCOMMAND_NAMES = ["collect", "train", "eval", "bench", "quickstart"]
+SUBCOMMAND_NAMES = ["collect", "train", "eval", "export", "bench", "quickstart"]
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
@@ -85,6 +85,44 @@ def test_eval_prints_the_table_and_writes_json(trained, capsys):
     assert [e["seed"] for e in result["episodes"]] == [100_000]
     # The saved agent keeps its own sampler; the override applied only to this evaluation.
     assert load_agent(model).nfe == 2
+
+
+def test_eval_backends_are_the_agents_and_eager():
+    from agents.common.prediction import PREDICT_BACKENDS
+    from cot_gym.cli import BACKENDS
+
+    assert BACKENDS == (*PREDICT_BACKENDS, "eager")
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "eager"])
+def test_eval_backends_give_the_same_episodes(trained, backend, tmp_path):
+    pytest.importorskip("onnxruntime")
+    model = trained / "run" / "model.zip"
+    results = {}
+    for name in ("torchscript", backend):
+        out = tmp_path / f"{name}.json"
+        argv = ["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1",
+                "--backend", name, "--json", str(out)]  # fmt: skip
+        assert main(argv) == 0
+        results[name] = json.loads(out.read_text())["episodes"][0]
+    # Equal within float rounding: the same seeded episode reaches the same coverage.
+    assert results[backend]["max_reward"] == pytest.approx(results["torchscript"]["max_reward"])
+
+
+@pytest.mark.parametrize("suffix", [".onnx", ".pt"])
+def test_export_writes_a_standalone_policy(trained, suffix, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    out = tmp_path / f"policy{suffix}"
+    argv = ["export", "--model", str(trained / "run" / "model.zip"), "--out", str(out),
+            "--nfe", "1", "--solver", "euler"]  # fmt: skip
+    assert main(argv) == 0
+    assert out.is_file() and "cot euler NFE 1" in capsys.readouterr().out
+    if suffix == ".onnx":
+        import onnxruntime
+
+        session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+        meta = json.loads(session.get_modelmeta().custom_metadata_map["policy.json"])
+        assert (meta["solver"], meta["nfe"]) == ("euler", 1)
 
 
 def test_train_and_eval_diffusion_policy(trained, capsys):
