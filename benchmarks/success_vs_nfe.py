@@ -57,7 +57,7 @@ import shutil
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -68,10 +68,13 @@ from _common import describe_machine
 from cot_gym.tasks import get_task
 from cot_gym.train import (
     EVAL_SEED,
+    RUN_RECORD,
     TrainSettings,
+    _train,
     ensure_dataset,
     evaluate_agent,
     load_agent,
+    make_agent,
     resume_training,
     train_agent,
 )
@@ -181,23 +184,44 @@ def kept_demos(folder: Path) -> int:
     return minari.MinariDataset(folder / "data").total_episodes
 
 
-def train_run(settings: TrainSettings, dataset: Path, run_dir: Path) -> float | None:
+def make_run_agent(settings: TrainSettings, agent_kwargs: dict[str, Any] | None = None):
+    """`cot_gym.train.make_agent`'s agent for ``settings``, with ``agent_kwargs`` (agent
+    settings `TrainSettings` lacks, e.g. COT's ``gamma``) replacing its config's."""
+    agent = make_agent(settings)
+    if not agent_kwargs:
+        return agent
+    config = replace(agent.config, **agent_kwargs)
+    return type(agent)(config=config, device=settings.device)
+
+
+def train_run(
+    settings: TrainSettings,
+    dataset: Path,
+    run_dir: Path,
+    agent_kwargs: dict[str, Any] | None = None,
+) -> float | None:
     """Train ``run_dir/model.zip`` unless it exists; returns this call's training CPU seconds.
 
     A run with checkpoints but no model was killed: it continues from its last checkpoint
     (the CPU seconds returned are then those after the resumption). Returns None when the
-    model was already there (nothing was trained).
+    model was already there (nothing was trained). ``agent_kwargs`` go to
+    `make_run_agent` and are kept in ``train.json`` beside the settings.
 
     Raises:
         SystemExit: If ``run_dir`` holds a run of other settings or another dataset.
     """
-    record_path = run_dir / "train.json"
+    record_path = run_dir / RUN_RECORD
     if record_path.exists():
         record = json.loads(record_path.read_text())
-        if record["settings"] != asdict(settings) or record["dataset"] != str(dataset):
+        if (
+            record["settings"] != asdict(settings)
+            or record["dataset"] != str(dataset)
+            or record.get("agent_kwargs", {}) != (agent_kwargs or {})
+        ):
             raise SystemExit(
                 f"{run_dir} holds a run with other settings or demos than asked for "
-                f"({record['settings']}, {record['dataset']}); delete it or pass another --out"
+                f"({record['settings']}, {record.get('agent_kwargs', {})}, "
+                f"{record['dataset']}); delete it or pass another --out"
             )
     if (run_dir / "model.zip").exists():
         return None
@@ -210,7 +234,17 @@ def train_run(settings: TrainSettings, dataset: Path, run_dir: Path) -> float | 
         resume_training(checkpoints[-1], progress=False)
     else:
         every = CHECKPOINT_EVERY if settings.steps > CHECKPOINT_EVERY else 0
-        train_agent(settings, dataset, run_dir, checkpoint_every=every, progress=False)
+        if agent_kwargs:
+            # train_agent's run, with the agent make_run_agent builds (resume_training
+            # continues it from a checkpoint, whose config holds agent_kwargs).
+            record = {"settings": asdict(settings), "dataset": str(dataset),
+                      "checkpoint_every": every, "resumed_from": [],
+                      "agent_kwargs": agent_kwargs}  # fmt: skip
+            write_json(record_path, record)
+            agent = make_run_agent(settings, agent_kwargs)
+            _train(agent, settings.steps, dataset, run_dir, record, False, None)
+        else:
+            train_agent(settings, dataset, run_dir, checkpoint_every=every, progress=False)
     # The checkpoints served only a resumption; the finished model replaces them.
     shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
     return time.process_time() - start
@@ -320,19 +354,21 @@ def run_one(
         )
 
 
-def run_all(units: list[tuple[Any, ...]], jobs: int) -> None:
-    """`run_one` for every unit, in this process (``jobs=1``) or in ``jobs`` worker processes
-    of one torch thread each. Stopping the workers takes stopping their process group."""
+def run_all(units: list[tuple[Any, ...]], jobs: int, fn: Any = None) -> None:
+    """``fn(*unit)`` (default `run_one`) for every unit, in this process (``jobs=1``) or in
+    ``jobs`` worker processes of one torch thread each (``fn`` must then be a module-level
+    function). Stopping the workers takes stopping their process group."""
+    fn = fn or run_one
     if jobs == 1:
         for unit in units:
-            run_one(*unit)
+            fn(*unit)
         return
     # Spawned, not forked: a forked child inherits torch's OpenMP state and can hang.
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
         jobs, mp_context=context, initializer=torch.set_num_threads, initargs=(1,)
     ) as pool:
-        for future in as_completed([pool.submit(run_one, *unit) for unit in units]):
+        for future in as_completed([pool.submit(fn, *unit) for unit in units]):
             future.result()
 
 

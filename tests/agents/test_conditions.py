@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from agents.flow.conditions import ConditionDiscretizer
+from agents.flow.coupling import ConditionalOTCoupling
 
 
 def test_discrete_conditions_keep_one_centroid_per_value():
@@ -38,3 +39,23 @@ def test_invalid_inputs():
         ConditionDiscretizer(0)
     with pytest.raises(ValueError, match=r"must be \(N, F\) with N >= 1"):
         ConditionDiscretizer(4).fit_predict(np.zeros((0, 3)))
+
+
+def test_as_many_clusters_as_windows_gives_each_window_its_own_condition():
+    # K = |D|: no K-means; each distinct feature row is its own centroid (identical rows,
+    # here the last, necessarily share one).
+    rng = np.random.default_rng(2)
+    features = rng.standard_normal((400, 20)).astype(np.float32)
+    features[-1] = features[0]
+    disc = ConditionDiscretizer(len(features))
+    cond = disc.fit_predict(features)
+    np.testing.assert_array_equal(cond, features)
+    assert len(disc.centroids_) == len(features) - 1
+
+    # COT on such conditions pairs every target with the noise that drew its own condition,
+    # a random permutation of independent noise: CFM's pairing.
+    rows = rng.choice(len(features) - 1, 64, replace=False)
+    x0 = rng.standard_normal((64, 16))
+    x1 = rng.standard_normal((64, 16))
+    index, cond0 = ConditionalOTCoupling().pair_with_conditions(x0, x1, cond[rows], rng)
+    np.testing.assert_array_equal(cond0[index], cond[rows])
