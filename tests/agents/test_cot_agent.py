@@ -29,8 +29,7 @@ def w2(samples, reference):
     )
 
 
-@pytest.mark.parametrize("coupling", ["independent", "cot"])
-def test_cot_at_one_step_is_far_better_than_independent(moons, coupling):
+def test_cot_at_one_step_is_far_better_than_independent(moons):
     """The method's promise on the paper's toy: after the same budget, 1-step COT samples
     match each moon while 1-step I-CFM collapses towards the conditional mean."""
     results = {}
