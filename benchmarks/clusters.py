@@ -75,6 +75,7 @@ import torch
 from _common import describe_machine
 from scipy.spatial.distance import cdist
 from success_vs_nfe import (
+    SHARED_SETTINGS,
     Budget,
     compare,
     demo_dataset,
@@ -466,17 +467,7 @@ def summarise_task(task: str, runs: dict[str, dict[str, Any]]) -> dict[str, Any]
 
 
 def _shared(agent: dict[str, Any]) -> dict[str, Any]:
-    keys = (
-        "policy",
-        "policy_kwargs",
-        "batch_size",
-        "learning_rate",
-        "horizon",
-        "n_obs_steps",
-        "n_action_steps",
-        "ema",
-    )
-    return {k: agent[k] for k in keys}
+    return {k: agent[k] for k in SHARED_SETTINGS}
 
 
 def _k_label(row: dict[str, Any]) -> str:

@@ -31,6 +31,7 @@ from cot_gym.cli_options import (
     _non_negative,
     _positive,
     _print_eval,
+    _sampler_overrides,
     _task_help,
     _task_pieces,
     add_optimiser_options,
@@ -367,7 +368,7 @@ def _eval(args: argparse.Namespace) -> int:
     from cot_gym.tasks import get_task
     from cot_gym.train import evaluate_agent, load_agent
 
-    overrides = {k: v for k, v in (("nfe", args.nfe), ("solver", args.solver)) if v is not None}
+    overrides = _sampler_overrides(args)
     spec = get_task(args.task)
     spec.make_env(args.obs).close()
     agent = load_agent(args.model, device=args.device, **overrides)
@@ -404,7 +405,7 @@ def _add_export(subparsers: argparse._SubParsersAction) -> None:
 def _export(args: argparse.Namespace) -> int:
     from cot_gym.train import load_agent
 
-    overrides = {k: v for k, v in (("nfe", args.nfe), ("solver", args.solver)) if v is not None}
+    overrides = _sampler_overrides(args)
     agent = load_agent(args.model, device="cpu", **overrides)
     path = agent.export(args.out)
     print(f"wrote {path} ({_label(agent)}, horizon {agent.horizon}, obs {agent.obs_shapes})")

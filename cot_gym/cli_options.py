@@ -90,6 +90,11 @@ def _add_sampler_options(parser: argparse.ArgumentParser, saved: bool) -> None:
     )
 
 
+def _sampler_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--nfe`` / ``--solver`` given (by `_add_sampler_options`), as load overrides."""
+    return {k: v for k, v in (("nfe", args.nfe), ("solver", args.solver)) if v is not None}
+
+
 def _add_eval_options(parser: argparse.ArgumentParser, episodes_flag: str) -> None:
     """``episodes_flag`` (``--episodes`` of eval; ``--eval-episodes`` of train, where 0 skips)."""
     skippable = episodes_flag == "--eval-episodes"
