@@ -63,8 +63,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -84,6 +82,7 @@ from success_vs_nfe import (
     label_of,
     make_run_agent,
     run_all,
+    save_figure,
     train_run,
     write_atomic,
     write_json,
@@ -642,12 +641,7 @@ def plot(results: dict[str, Any], path: Path) -> None:
         axes[0, col].set_title(f"{task}: {t['demos']} demos, {t['steps']} steps{note}")
         axes[0, col].legend(fontsize=7)
     fig.tight_layout()
-    with tempfile.NamedTemporaryFile(
-        dir=path.parent, prefix=f".{path.name}.", suffix=".png", delete=False
-    ) as tmp:
-        fig.savefig(tmp.name, dpi=100)
-    plt.close(fig)
-    os.replace(tmp.name, path)
+    save_figure(fig, path)
 
 
 def report(out: Path, results_dir: Path, batches: int) -> None:

@@ -150,6 +150,18 @@ def write_json(path: Path, obj: Any) -> None:
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
+def save_figure(fig: Any, path: Path) -> None:
+    """Save a matplotlib figure as a PNG atomically (a temp file, then a rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    with tempfile.NamedTemporaryFile(
+        dir=path.parent, prefix=f".{path.name}.", suffix=".png", delete=False
+    ) as tmp:
+        fig.savefig(tmp.name, dpi=100)
+    plt.close(fig)
+    os.replace(tmp.name, path)
+
+
 def demo_dataset(task: str, obs_mode: str, demos: int, root: Path) -> Path:
     """The folder of ``demos`` expert episodes of ``task`` under ``root``, collected once.
 
@@ -735,12 +747,7 @@ def plot_task(task: str, t: dict[str, Any], path: Path) -> None:
     note = " (quick / partial)" if t["notes"] else ""
     fig.suptitle(f"{task}: {t['demos']} demos, {t['steps']} steps{note}")
     fig.tight_layout()
-    with tempfile.NamedTemporaryFile(
-        dir=path.parent, prefix=f".{path.name}.", suffix=".png", delete=False
-    ) as tmp:
-        fig.savefig(tmp.name, dpi=100)
-    plt.close(fig)
-    os.replace(tmp.name, path)
+    save_figure(fig, path)
 
 
 def report(out: Path, results_dir: Path) -> None:
