@@ -2,8 +2,8 @@
 
 Optional: the ``onnx`` extra (``pip install "cot-gym[onnx]"``: ``onnx`` to export,
 ``onnxruntime`` to run). On the 1-D U-Nets, whose batch-1 forward is a chain of small
-convolutions, ONNX Runtime's kernels run a chunk 2-3x faster than torch's on one CPU thread
-(``docs/results/speed.md``, "Predict latency per chunk").
+convolutions, ONNX Runtime's kernels run a chunk faster than torch's on one CPU thread
+(measured in ``docs/results/speed.md``, "Predict latency per chunk").
 
 - `export_onnx` writes a `ChunkSampler` as an ONNX graph: one input per observation key,
   named ``obs.<key>`` (raw env units, ``(B, n_obs_steps, *shape)``, float32 or uint8 for

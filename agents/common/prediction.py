@@ -9,7 +9,7 @@ the normalisers change; ``agent.fast_predict = False`` runs the eager path. The 
   (`agents.common.inference`), sharing the live weights; its results equal the eager path's
   bit for bit.
 - ``"onnxruntime"`` (CPU, the ``onnx`` extra): the same graph exported to ONNX and run by
-  ONNX Runtime (`agents.common.onnx_runtime`), 2-3x faster on the U-Nets at batch 1; equal
+  ONNX Runtime (`agents.common.onnx_runtime`), faster on the U-Nets at batch 1; equal
   to the eager path within float rounding (1e-5), rebuilt when the weights change.
 """
 
