@@ -4,6 +4,7 @@ EMA, SB3 callbacks and logging."""
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -11,7 +12,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.logger import Logger, configure
+from stable_baselines3.common.logger import HumanOutputFormat, Logger, configure
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
@@ -68,7 +69,11 @@ class TrainingMixin:
             formats = ["stdout"] if self.config.verbose >= 1 else []
             if self.config.tensorboard_log is not None:
                 formats += ["csv", "tensorboard"]
-            self._logger = configure(self.config.tensorboard_log, formats)
+                self._logger = configure(self.config.tensorboard_log, formats)
+            else:
+                # SB3's `configure(None, ...)` makes an empty /tmp/SB3-<time> folder per call.
+                outputs = [HumanOutputFormat(sys.stdout)] if formats else []
+                self._logger = Logger(folder=None, output_formats=outputs)
         return self._logger
 
     def set_logger(self: BaseAgent, logger: Logger) -> None:

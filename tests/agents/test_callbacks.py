@@ -151,3 +151,14 @@ def test_evaluation_does_not_leave_a_non_ema_network_in_eval_mode(
     eval_cb = EvalCallback(two_point_envs(), n_eval_episodes=2, eval_freq=2, verbose=0, warn=False)
     agent.learn(DEMOS, 5, callback=eval_cb, progress_bar=False)
     assert modes == [True] * 5
+
+
+def test_training_without_a_log_folder_writes_nothing_to_the_temp_dir(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    for verbose in (0, 1):
+        make_agent(CotAgent, verbose=verbose).learn(expert_episodes(2), 2)
+    assert list(tmp_path.iterdir()) == []
