@@ -53,5 +53,7 @@ def test_notebook_runs_at_ci_budget(path, tmp_path, monkeypatch):
     if path.stem == "couplings":
         assert sum("image/png" in o.data for o in images) == 2, "pairings and transport figures"
         assert all((run / f"moons-{c}.zip").is_file() for c in ("independent", "ot", "cot"))
-    if path.stem == "diversity":  # a fresh quick run of benchmarks/maze_routes.py
-        assert json.loads((run / "maze_routes_quick.json").read_text())["config"]["quick"]
+    if path.stem == "diversity":  # a fresh quick run of benchmarks/diversity.py
+        results = json.loads((run / "diversity_quick.json").read_text())
+        assert results["config"]["quick"] and "rows" in results["pusht"]
+        assert sum("image/png" in o.data for o in images) == 3, "maze and push-T bars, paths"
