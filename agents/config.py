@@ -33,12 +33,14 @@ EVALS_PER_STEP = {"euler": 1, "midpoint": 2, "rk4": 4}
 #: ODE solvers of flow agents; ``"dopri5"`` is the adaptive Dormand-Prince reference.
 SOLVERS = (*EVALS_PER_STEP, "dopri5")
 #: ConditionalUnet1D sizes by name (``policy_kwargs={"preset": name}``): ``"dp"`` and
-#: ``"dp-image"`` are Diffusion Policy's low-dim and image networks, ``"cpu"`` a small one
-#: for CPU training, ``"tiny"`` one for tests.
+#: ``"dp-image"`` are Diffusion Policy's low-dim and image networks, ``"cpu"`` and
+#: ``"small"`` smaller ones for CPU training (``"small"``: push-T's recipe), ``"tiny"`` one
+#: for tests.
 UNET_PRESETS: dict[str, dict[str, Any]] = {
     "dp": dict(down_dims=(256, 512, 1024), kernel_size=5, diffusion_step_embed_dim=256),
     "dp-image": dict(down_dims=(512, 1024, 2048), kernel_size=5, diffusion_step_embed_dim=128),
     "cpu": dict(down_dims=(64, 128, 256), kernel_size=5, diffusion_step_embed_dim=64),
+    "small": dict(down_dims=(32, 64, 128), kernel_size=5, diffusion_step_embed_dim=32),
     "tiny": dict(down_dims=(16, 32, 64), kernel_size=3, diffusion_step_embed_dim=16),
 }
 
@@ -203,6 +205,9 @@ class CotConfig(TrainConfig):
         nfe: Network evaluations per chunk, a multiple of the solver's per step.
         pca_components: PCA features per image frame for the COT conditions.
         assignment: Assignment solver, ``"scipy"`` or ``"pot"``.
+        time_beta: ``(a, b)``: train on flow times ``t ~ Beta(a, b)`` (t = 0 is noise,
+            t = 1 data), e.g. ``(1.0, 1.5)`` to weight the noisy end, where a one- or
+            two-step sampler evaluates the network; None: uniform times.
     """
 
     coupling: str = "cot"
@@ -212,9 +217,20 @@ class CotConfig(TrainConfig):
     nfe: int | None = 2
     pca_components: int = 50
     assignment: str = "scipy"
+    time_beta: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.time_beta is not None:
+            # A list too: a saved config comes back from JSON with lists.
+            if not isinstance(self.time_beta, (tuple, list)) or len(self.time_beta) != 2:
+                raise ValueError(
+                    f"time_beta must be a pair (a, b) or None, got {_described(self.time_beta)}"
+                )
+            self.time_beta = tuple(
+                _check_real(f"time_beta[{i}]", v, positive=True)
+                for i, v in enumerate(self.time_beta)
+            )
         if self.coupling not in COUPLINGS:
             raise ValueError(
                 f"unknown coupling {self.coupling!r}; expected one of {list(COUPLINGS)}"

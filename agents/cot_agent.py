@@ -125,7 +125,10 @@ class CotAgent(BaseAgent):
         if self.coupling_name == "cot":
             # Later learn() calls assign their windows to the clusters fitted on the first.
             conditions = fitted if fitted is not None else self._conditions_for(windows)
-        return FlowBatchBuilder(windows, self.coupling, conditions, self.config.batch_size, shard)
+        return FlowBatchBuilder(
+            windows, self.coupling, conditions, self.config.batch_size, shard,
+            self.config.time_beta,
+        )  # fmt: skip
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:
         features = self.condition_features(windows)

@@ -23,6 +23,7 @@ class FlowBatchBuilder:
         batch_size: B; a batch never repeats a sample unless the set is smaller than B.
         shard: ``(rank, world_size)``: build only this rank's rows of the B-row batch
             (`agents.common.distributed`); the coupling pairs within them.
+        time_beta: ``(a, b)`` of the flow times' Beta distribution, or None for uniform.
     """
 
     windows: WindowDataset
@@ -30,6 +31,7 @@ class FlowBatchBuilder:
     conditions: np.ndarray | None
     batch_size: int
     shard: Shard = (0, 1)
+    time_beta: tuple[float, float] | None = None
 
     def __call__(self, rng: np.random.Generator) -> dict[str, Any]:
         n, rows = len(self.windows), shard_rows(self.batch_size, self.shard)
@@ -38,7 +40,11 @@ class FlowBatchBuilder:
         batch = self.windows.batch(samples)
         x1 = batch["actions"]
         x0 = rng.standard_normal((self.batch_size, *x1.shape[1:]), dtype=np.float32)[rows]
-        batch["t"] = rng.random(self.batch_size, dtype=np.float32)[rows]
+        if self.time_beta is None:
+            t = rng.random(self.batch_size, dtype=np.float32)
+        else:
+            t = rng.beta(*self.time_beta, size=self.batch_size).astype(np.float32)
+        batch["t"] = t[rows]
         # The coupling draws from rng last, so every coupling sees the same x0, x1 and t.
         cond = None if self.conditions is None else self.conditions[samples]
         batch["noise"] = self.coupling.couple(x0, x1, cond, rng)

@@ -137,3 +137,46 @@ def test_bad_inputs_raise_clear_errors(moons):
         trained_agent.predict(np.array([np.nan], np.float32))
     with pytest.raises(RuntimeError, match="call learn"):
         CotAgent("MlpPolicy", **TOY).predict(np.zeros(1, np.float32))
+
+
+def test_time_beta_draws_the_flow_times_from_that_beta_and_survives_save(
+    moons, tmp_path, monkeypatch
+):
+    from agents.flow.batches import FlowBatchBuilder
+
+    seen: list[np.ndarray] = []
+    build = FlowBatchBuilder.__call__
+
+    def recording(self, rng):
+        batch = build(self, rng)
+        seen.append(batch["t"])
+        return batch
+
+    monkeypatch.setattr(FlowBatchBuilder, "__call__", recording)
+    for time_beta in ((1, 3), None):
+        agent = CotAgent(
+            "MlpPolicy", coupling="independent", seed=0, batch_size=2000, time_beta=time_beta,
+            **TOY,
+        )  # fmt: skip
+        agent.learn([moons], n_steps=1, progress_bar=False)
+    t_beta, t_uniform = seen
+    # Beta(1, 3) has mean 1/4 and puts 58 % of its mass below 0.25; uniform 1/2 and 25 %.
+    assert abs(t_beta.mean() - 0.25) < 0.03 and abs(t_uniform.mean() - 0.5) < 0.03
+    assert (t_beta < 0.25).mean() > 0.5 > (t_uniform < 0.25).mean()
+    saved = CotAgent("MlpPolicy", seed=0, time_beta=[1, 3], **TOY).learn(
+        [moons], n_steps=1, progress_bar=False
+    )
+    loaded = CotAgent.load(saved.save(tmp_path / "agent"), device="cpu")
+    assert loaded.config.time_beta == (1.0, 3.0)
+
+
+@pytest.mark.parametrize(
+    ("time_beta", "message"),
+    [((0, 1), r"time_beta\[0\] must be a finite number > 0, got 0"),
+     ((1, float("nan")), r"time_beta\[1\] must be a finite number > 0, got nan"),
+     ((1, 2, 3), r"time_beta must be a pair \(a, b\) or None, got \(1, 2, 3\)"),
+     ("beta", r"time_beta must be a pair \(a, b\) or None, got 'beta' \(a str\)")],
+)  # fmt: skip
+def test_time_beta_out_of_range_is_refused_by_name(time_beta, message):
+    with pytest.raises(ValueError, match=message):
+        CotAgent("MlpPolicy", time_beta=time_beta)
