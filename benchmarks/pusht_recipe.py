@@ -283,8 +283,26 @@ def _headline(point: dict[str, Any]) -> tuple[str, str]:
 NOTES_MARKER = "<!-- notes: kept by `report` -->"
 
 
+def _run_key(run: dict[str, Any]) -> tuple[str, str, int]:
+    c = run["config"]
+    return c["name"], c["method"], c["seed"]
+
+
+def merge_committed(runs: list[dict[str, Any]], committed: Path) -> list[dict[str, Any]]:
+    """``runs`` plus the runs of ``committed`` (an earlier report's JSON) not among them.
+
+    ``runs/`` does not travel between machines, so a report keeps the committed runs whose
+    folders are gone; a run present locally replaces its committed record.
+    """
+    if not committed.exists():
+        return runs
+    local = {_run_key(r) for r in runs}
+    kept = [r for r in json.loads(committed.read_text())["runs"] if _run_key(r) not in local]
+    return sorted(kept + runs, key=_run_key)
+
+
 def report(args: argparse.Namespace) -> None:
-    runs = load_runs(Path(args.out))
+    runs = merge_committed(load_runs(Path(args.out)), RESULTS / "pusht_recipe.json")
     if not runs:
         sys.exit(f"no runs with results under {args.out}")
     RESULTS.mkdir(parents=True, exist_ok=True)

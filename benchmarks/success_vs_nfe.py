@@ -3,8 +3,9 @@
 For each task (push-T with keypoint observations, PointMaze Medium, Fetch push, Meta-World
 push, pick-place and assembly, each in its default low-dim observation mode), every method
 trains on the same demos with the same network, batch, learning rate and number of steps:
-the task's own agent settings (`cot_gym.tasks.TaskSpec.agent_settings`: ``MlpPolicy``,
-width 256, 3 blocks, lr 1e-3, batch 256), built by `cot_gym.train.make_agent`. CFM is
+the task's own recipe (`cot_gym.tasks.TaskSpec.agent_settings`: on push-T the ``"small"``
+``UnetPolicy``, lr 5e-4, batch 64; elsewhere ``MlpPolicy``, width 256, 3 blocks, lr 1e-3,
+batch 256), built by `cot_gym.train.make_agent`. CFM is
 `CotAgent` with coupling ``"independent"``, OT-CFM ``"ot"``, COT ``"cot"``; DP is
 `DiffusionAgent`. Each trained agent is then evaluated, without retraining, at
 
@@ -20,10 +21,9 @@ reward), trajectory variance of the executed actions and mean episode length [en
 
 Default budgets (one process, one torch thread, batches built in-process):
 
-- push-T: the recipe of ``docs/results/pusht_recipe.md``, 1000 demos and 80,000 steps
-  (45-55 minutes of one core per method there: the task's budget is the recipe's);
-- the other tasks: 200 demos and 30,000 steps, under half an hour per method at the same
-  step cost (the network is the same; their observations and chunks are as small);
+- push-T: the recipe of ``docs/results/pusht_recipe.md``, 1000 demos and 30,000 steps
+  (about an hour of one core per method there: the task's budget is the recipe's);
+- the other tasks: 200 demos and 30,000 steps of the MLP, under half an hour per method;
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second).
 
 Runs are cached under ``--out`` as ``<task>/<method>-s<seed>/`` (``model.zip``, the
@@ -90,7 +90,7 @@ class Budget:
 
 #: Default budget per task (see the module docstring for the CPU minutes they cost).
 TASKS = {
-    "pusht": Budget(demos=1000, steps=80_000),
+    "pusht": Budget(demos=1000, steps=30_000),
     "pointmaze-medium": Budget(demos=200, steps=30_000),
     "fetch-push": Budget(demos=200, steps=30_000),
     "mw-push": Budget(demos=200, steps=30_000),

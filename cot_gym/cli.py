@@ -192,7 +192,8 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         "--preset",
         choices=list(UNET_PRESETS),
         default=d.preset,
-        help="U-Net size preset (UnetPolicy / CnnUnetPolicy only)",
+        help="U-Net size preset (UnetPolicy / CnnUnetPolicy only; default: the task's "
+        "recipe, else cpu)",
     )
     _add_sampler_options(parser, saved=False)
     add_optimiser_options(parser, d)

@@ -155,7 +155,10 @@ def add_optimiser_options(parser: argparse.ArgumentParser, defaults: Any) -> Non
         help="network keyword arguments as JSON, e.g. '{\"hidden_dim\": 512}' for MlpPolicy",
     )
     parser.add_argument(
-        "--batch-size", type=_positive, default=defaults.batch_size, help="minibatch size"
+        "--batch-size",
+        type=_positive,
+        default=defaults.batch_size,
+        help="minibatch size (None: the task's recipe, else 256)",
     )
     parser.add_argument(
         "--lr",
@@ -163,7 +166,7 @@ def add_optimiser_options(parser: argparse.ArgumentParser, defaults: Any) -> Non
         metavar="LR",
         type=float,
         default=defaults.learning_rate,
-        help="peak AdamW learning rate (None: the task's recipe, 1e-3 for low-dim MLPs)",
+        help="peak AdamW learning rate (None: the task's recipe, else the agents' 1e-4)",
     )
 
 

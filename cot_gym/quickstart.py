@@ -28,15 +28,15 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from agents.config import EVALS_PER_STEP, CotConfig, TrainConfig
+from agents.config import EVALS_PER_STEP, UNET_PRESETS, CotConfig
 from cot_gym.cli_options import HelpFormatter, _positive, add_optimiser_options, fields_from_args
-from cot_gym.tasks import STATE_LEARNING_RATE, STATE_POLICY
 from cot_gym.train import (
     EVAL_SEED,
     TrainSettings,
     ensure_dataset,
     evaluate_agent,
     load_agent,
+    make_agent,
     train_agent,
 )
 
@@ -54,8 +54,9 @@ class QuickstartConfig:
     """The quickstart's budget; the defaults are the README's run (its time and table:
     ``docs/results/quickstart.md``).
 
-    Network and learning rate are the low-dim recipe of ``cot-gym train`` (`cot_gym.tasks`);
-    every other training default is the agents' own (`agents.config`). ``train_minutes``
+    Network, batch and learning rate left None are push-T's recipe, as for ``cot-gym train``
+    (`cot_gym.tasks.PUSHT_RECIPE`); every other training default is the agents' own
+    (`agents.config`). ``train_minutes``
     is the wall-clock budget of the training phase: the steps of both methods are set to
     what fits it at the measured step time (at most ``steps``); 0 trains exactly ``steps``.
     """
@@ -66,11 +67,11 @@ class QuickstartConfig:
     obs_mode: str = "keypoints"
     train_minutes: float = 7.0
     steps: int = 36000
-    policy: str = STATE_POLICY
-    preset: str | None = "cpu"
+    policy: str | None = None
+    preset: str | None = None
     policy_kwargs: dict[str, Any] | None = None
-    batch_size: int = TrainConfig.batch_size
-    learning_rate: float = STATE_LEARNING_RATE
+    batch_size: int | None = None
+    learning_rate: float | None = None
     eval_episodes: int = 50
     nfe: int = CotConfig.nfe
     solver: str = CotConfig.solver
@@ -130,6 +131,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
             print(f"training step {step_ms:.1f} ms here: {steps} steps per method fit "
                   f"{config.train_minutes:g} min")  # fmt: skip
     runs = {label: replace(base, method=method) for label, method in METHODS.items()}
+    trained = make_agent(base).config  # the recipe's network and batch, for the record
+    network = trained.policy + (f" {trained.policy_kwargs}" if trained.policy_kwargs else "")
     model_paths = _train_all(runs, dataset, out, config.jobs, config.progress)
     train_s = time.perf_counter() - train_start
 
@@ -154,8 +157,9 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     wall_s = time.perf_counter() - start
     budget = f", fitted to {config.train_minutes:g} min at {step_ms:.1f} ms/step" if step_ms else ""
     print(
-        f"\npush-T ({config.obs_mode}), {config.episodes} expert demos, {config.policy}, "
-        f"{base.steps} training steps each (batch {config.batch_size}{budget}), "
+        f"\npush-T ({config.obs_mode}), {config.episodes} expert demos, {network}, "
+        f"{base.steps} training steps each (batch {trained.batch_size}, lr "
+        f"{trained.learning_rate:g}{budget}), "
         f"{config.eval_episodes} held-out seeds from {EVAL_SEED}:\n"
     )
     print(table)
@@ -175,6 +179,9 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         "table": table,
         "moons": moons,
         "steps": base.steps,
+        "network": network,
+        "batch_size": trained.batch_size,
+        "learning_rate": trained.learning_rate,
         "step_ms": step_ms,
         "results": {label: result.to_dict() for label, result in results.items()},
         "models": {label: str(path) for label, path in model_paths.items()},
@@ -348,13 +355,13 @@ def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
         "--policy",
         choices=("MlpPolicy", "UnetPolicy"),
         default=d.policy,
-        help="network of both methods",
+        help="network of both methods (default: push-T's recipe, UnetPolicy preset small)",
     )
     parser.add_argument(
         "--preset",
-        choices=("dp", "cpu", "tiny"),
+        choices=list(UNET_PRESETS),
         default=d.preset,
-        help="U-Net size preset (with --policy UnetPolicy)",
+        help="U-Net size preset (default: the recipe's)",
     )
     add_optimiser_options(parser, d)
     parser.add_argument(

@@ -13,6 +13,7 @@ Besides the tasks listed by :func:`list_tasks`, ``mw-<name>`` is any Meta-World 
 
 from __future__ import annotations
 
+import copy
 import functools
 import importlib
 from collections.abc import Callable, Mapping
@@ -25,11 +26,21 @@ import gymnasium as gym
 from cot_gym.experts.base import Expert
 
 PIXEL_POLICY = "CnnUnetPolicy"
-#: The low-dim recipe (measured in ``docs/results/pusht_recipe.md``): on a CPU core the
-#: residual MLP trains many times more steps per minute than the U-Net, which decides the
-#: score at CPU budgets; it takes a larger learning rate than the agents' U-Net default.
+#: The low-dim recipe of the tasks without one of their own: the residual MLP, which on a
+#: CPU core trains many steps per minute, at a larger learning rate than the agents'
+#: U-Net default.
 STATE_POLICY = "MlpPolicy"
 STATE_LEARNING_RATE = 1e-3
+#: push-T's recipe (measured against the MLP's in ``docs/results/pusht_recipe.md``): the
+#: ``"small"`` ConditionalUnet1D reaches a higher coverage per CPU minute than the MLP
+#: although each of its steps costs several times more.
+PUSHT_RECIPE: Mapping[str, Any] = MappingProxyType(
+    {"policy": "UnetPolicy", "policy_kwargs": {"preset": "small"}, "batch_size": 64,
+     "learning_rate": 5e-4}
+)  # fmt: skip
+#: The entries of a task's recipe that belong to its network: an agent built with another
+#: network keeps the agents' own defaults for them (see `cot_gym.train.make_agent`).
+RECIPE_KEYS = ("learning_rate", "batch_size", "policy_kwargs")
 
 _SUITE_IDS = {
     "cot_gym/PointMaze-v0": "cot_gym.suites.pointmaze:make_pointmaze_env",
@@ -143,26 +154,28 @@ class TaskSpec:
         return getattr(importlib.import_module(module), cls)(env, seed=seed)
 
     def agent_settings(self, obs_mode: str | None = None) -> dict[str, Any]:
-        """``CotAgent`` kwargs for ``obs_mode``: the low-dim recipe (:data:`STATE_POLICY`,
-        :data:`STATE_LEARNING_RATE`), or for image modes :data:`PIXEL_POLICY` with the
-        agents' own learning rate."""
-        settings = dict(self.agent_kwargs)
+        """``CotAgent`` kwargs for ``obs_mode``: the task's low-dim recipe (``policy`` and
+        the :data:`RECIPE_KEYS` it sets, :data:`STATE_POLICY` at
+        :data:`STATE_LEARNING_RATE` unless the task has its own), or for image modes
+        :data:`PIXEL_POLICY` with the agents' own defaults; the chunk layout either way."""
+        settings = copy.deepcopy(dict(self.agent_kwargs))  # callers may edit policy_kwargs
         if (obs_mode or self.default_obs_mode).startswith("pixels"):
             settings["policy"] = PIXEL_POLICY
-            settings.pop("learning_rate")
+            for key in RECIPE_KEYS:
+                settings.pop(key, None)
         return settings
 
 
-def _agent(horizon: int, n_obs_steps: int, n_action_steps: int) -> Mapping[str, Any]:
-    return _frozen(
-        {
-            "policy": STATE_POLICY,
-            "learning_rate": STATE_LEARNING_RATE,
-            "horizon": horizon,
-            "n_obs_steps": n_obs_steps,
-            "n_action_steps": n_action_steps,
-        }
-    )
+def _agent(
+    horizon: int,
+    n_obs_steps: int,
+    n_action_steps: int,
+    recipe: Mapping[str, Any] | None = None,
+) -> Mapping[str, Any]:
+    """A task's agent kwargs: its chunk layout and its low-dim recipe (default the MLP's)."""
+    recipe = recipe or {"policy": STATE_POLICY, "learning_rate": STATE_LEARNING_RATE}
+    layout = {"horizon": horizon, "n_obs_steps": n_obs_steps, "n_action_steps": n_action_steps}
+    return _frozen({**recipe, **layout})
 
 
 _MUJOCO_GOAL_MODES = ("state", "dict", "pixels", "pixels_agent_pos")
@@ -170,6 +183,7 @@ _METAWORLD_MODES = ("state", "pixels", "pixels_agent_pos")
 # Diffusion Policy's push-T / low-dim setting; Fetch episodes are 50 steps, so shorter chunks.
 _DP_AGENT = _agent(horizon=16, n_obs_steps=2, n_action_steps=8)
 _FETCH_AGENT = _agent(horizon=8, n_obs_steps=2, n_action_steps=4)
+_PUSHT_AGENT = _agent(horizon=16, n_obs_steps=2, n_action_steps=8, recipe=PUSHT_RECIPE)
 
 
 def _pointmaze(maze: str, steps: int) -> TaskSpec:
@@ -225,7 +239,7 @@ _PUSHT = TaskSpec(
     max_episode_steps=300,
     expert="cot_gym.experts.pusht:PushTExpert",
     success_key="is_success",
-    agent_kwargs=_DP_AGENT,
+    agent_kwargs=_PUSHT_AGENT,
     score_key="coverage",
     description="push-T (Diffusion Policy dynamics), success at coverage > 0.95",
 )

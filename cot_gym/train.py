@@ -47,13 +47,16 @@ RUN_RECORD = "train.json"
 #: Reset seeds of evaluation episodes start here, far from the demo seeds (0, 1, ...).
 EVAL_SEED = 100_000
 _UNET_POLICIES = ("UnetPolicy", "CnnUnetPolicy")
+#: The U-Net preset of a run that names none and whose task's recipe sets none.
+DEFAULT_PRESET = "cpu"
 
 
 @dataclass(frozen=True)
 class TrainSettings:
     """What defines a training run; saved as ``train.json`` beside the model.
 
-    The agent settings' defaults are those of `agents.config` (`TrainConfig`, `CotConfig`).
+    A setting left None is the task's recipe (`cot_gym.tasks.TaskSpec.agent_settings`) when
+    the run uses the task's network, else the agents' default (`agents.config`).
 
     Args:
         task: A task name (`cot_gym.tasks`).
@@ -61,12 +64,13 @@ class TrainSettings:
         method: One of :data:`METHODS` (``"coupling"`` names like ``"independent"`` work too).
         steps: Gradient steps.
         policy: The network (None: the task's, `TaskSpec.agent_settings`).
-        preset: The U-Net size preset (ignored by ``MlpPolicy``).
+        preset: The U-Net size preset (ignored by ``MlpPolicy``; None: the recipe's, else
+            :data:`DEFAULT_PRESET`).
         policy_kwargs: More network keyword arguments.
         nfe: Network evaluations per chunk (None: `CotConfig.nfe` for flows,
             :data:`DEFAULT_DP_NFE` for Diffusion Policy).
         solver: The flows' ODE solver (None: `CotConfig.solver`); not for ``"dp"``.
-        batch_size: Minibatch size.
+        batch_size: Minibatch size (None: the recipe's, else `TrainConfig.batch_size`).
         learning_rate: Peak learning rate (None: the task's, `TaskSpec.agent_settings`).
         n_clusters: K-means clusters of the COT conditions.
         seed: Seed of weights, batches and noise.
@@ -79,11 +83,11 @@ class TrainSettings:
     method: str = "cot"
     steps: int = 5000
     policy: str | None = None
-    preset: str | None = "cpu"
+    preset: str | None = None
     policy_kwargs: dict[str, Any] | None = None
     nfe: int | None = None
     solver: str | None = None
-    batch_size: int = TrainConfig.batch_size
+    batch_size: int | None = None
     learning_rate: float | None = None
     n_clusters: int = CotConfig.n_clusters
     seed: int = 0
@@ -97,7 +101,7 @@ class TrainSettings:
         if self.method == "dp" and self.solver is not None:
             raise ValueError("Diffusion Policy samples with DDIM: solver applies to flows only")
         for name in ("steps", "batch_size", "n_clusters"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
@@ -149,21 +153,29 @@ def ensure_dataset(
 def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
     """A fresh `CotAgent` (or `DiffusionAgent` for ``method="dp"``) for the task."""
     from agents import CotAgent, DiffusionAgent
-    from cot_gym.tasks import get_task
+    from cot_gym.tasks import RECIPE_KEYS, get_task
 
     task_kwargs = get_task(settings.task).agent_settings(settings.obs_mode)
-    policy = settings.policy or task_kwargs.pop("policy")
-    task_kwargs.pop("policy", None)
-    learning_rate = task_kwargs.pop("learning_rate", TrainConfig.learning_rate)
-    if settings.learning_rate is not None:
-        learning_rate = settings.learning_rate
-    policy_kwargs = dict(settings.policy_kwargs or {})
-    if policy in _UNET_POLICIES and settings.preset is not None:
-        policy_kwargs.setdefault("preset", settings.preset)
+    task_policy = task_kwargs.pop("policy")
+    policy = settings.policy or task_policy
+    if policy != task_policy:
+        # The recipe's learning rate, batch and sizes were tuned for the task's network.
+        for key in RECIPE_KEYS:
+            task_kwargs.pop(key, None)
+    recipe = {
+        "learning_rate": task_kwargs.pop("learning_rate", TrainConfig.learning_rate),
+        "batch_size": task_kwargs.pop("batch_size", TrainConfig.batch_size),
+    }
+    given = {"learning_rate": settings.learning_rate, "batch_size": settings.batch_size}
+    recipe.update({k: v for k, v in given.items() if v is not None})
+    policy_kwargs = {**task_kwargs.pop("policy_kwargs", {}), **(settings.policy_kwargs or {})}
+    if policy in _UNET_POLICIES:
+        if settings.preset is not None and "preset" not in (settings.policy_kwargs or {}):
+            policy_kwargs["preset"] = settings.preset
+        policy_kwargs.setdefault("preset", DEFAULT_PRESET)
     common: dict[str, Any] = dict(
         **task_kwargs,
-        batch_size=settings.batch_size,
-        learning_rate=learning_rate,
+        **recipe,
         policy_kwargs=policy_kwargs,
         device=settings.device,
         seed=settings.seed,

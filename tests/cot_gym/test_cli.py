@@ -228,6 +228,8 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
     assert "success rate: share of episodes" in text
     assert "conditioned two moons, 5 steps per method" in text
     record = json.loads((tmp_path / "quickstart.json").read_text())
+    # push-T's recipe network, at the batch given on the command line.
+    assert (record["network"], record["batch_size"]) == ("UnetPolicy {'preset': 'small'}", 16)
     assert list(record["moons"]) == ["CFM", "OT-CFM", "COT"]
     assert set(record["moons"]["COT"]) == {"euler-1", "midpoint-2"}
     assert list(record["results"]) == [

@@ -125,3 +125,39 @@ def test_agent_settings_pick_an_image_policy_for_pixels():
     assert spec.agent_settings("state")["policy"] == "MlpPolicy"
     assert spec.agent_settings("pixels")["policy"] == "CnnUnetPolicy"
     assert {"horizon", "n_obs_steps", "n_action_steps"} <= set(spec.agent_settings())
+
+
+def test_pusht_trains_with_its_recipe_and_another_network_with_the_agents_defaults():
+    from agents.config import TrainConfig
+    from cot_gym.tasks import PUSHT_RECIPE
+    from cot_gym.train import TrainSettings, make_agent
+
+    recipe = make_agent(TrainSettings(task="pusht")).config
+    assert (recipe.policy, recipe.policy_kwargs) == ("UnetPolicy", {"preset": "small"})
+    assert recipe.batch_size == PUSHT_RECIPE["batch_size"]
+    assert recipe.learning_rate == PUSHT_RECIPE["learning_rate"]
+    mlp = make_agent(TrainSettings(task="pusht", policy="MlpPolicy")).config
+    assert (mlp.policy_kwargs, mlp.batch_size, mlp.learning_rate) == (
+        {}, TrainConfig.batch_size, TrainConfig.learning_rate,
+    )  # fmt: skip
+    # Explicit settings win over the recipe; a preset inside policy_kwargs over --preset.
+    given = make_agent(TrainSettings(task="pusht", preset="tiny", batch_size=8, learning_rate=0.01))
+    assert (given.config.policy_kwargs, given.config.batch_size) == ({"preset": "tiny"}, 8)
+    assert given.config.learning_rate == 0.01
+    both = TrainSettings(task="pusht", preset="cpu", policy_kwargs={"preset": "tiny"})
+    assert make_agent(both).config.policy_kwargs == {"preset": "tiny"}
+    # The recipe belongs to the low-dim network: image modes keep the agents' defaults.
+    pixels = get_task("pusht").agent_settings("pixels")
+    assert pixels["policy"] == "CnnUnetPolicy" and not {"batch_size", "policy_kwargs"} & set(pixels)
+    pixels["policy_kwargs"] = {"edited": True}
+    assert get_task("pusht").agent_settings()["policy_kwargs"] == {"preset": "small"}
+
+
+def test_tasks_without_a_recipe_train_the_mlp_at_its_learning_rate():
+    from cot_gym.tasks import STATE_LEARNING_RATE
+    from cot_gym.train import TrainSettings, make_agent
+
+    config = make_agent(TrainSettings(task="pointmaze-medium")).config
+    assert (config.policy, config.learning_rate) == ("MlpPolicy", STATE_LEARNING_RATE)
+    unet = make_agent(TrainSettings(task="pointmaze-medium", policy="UnetPolicy")).config
+    assert unet.policy_kwargs == {"preset": "cpu"}
