@@ -138,11 +138,15 @@ def run(args: argparse.Namespace) -> None:
     )
     if args.lr_warmup_steps is not None:
         common["lr_warmup_steps"] = args.lr_warmup_steps
+    if args.method == "dp" and args.time_beta is not None:
+        sys.exit("--time-beta applies to flows; Diffusion Policy trains on its DDPM steps")
     if args.method == "dp":
         agent = DiffusionAgent(args.policy, nfe=20, **common)
         samplers = DP_SAMPLERS
     else:
         extra = {} if args.n_clusters is None else {"n_clusters": args.n_clusters}
+        if args.time_beta is not None:
+            extra["time_beta"] = tuple(args.time_beta)
         agent = CotAgent(args.policy, coupling=METHODS[args.method], **extra, **common)
         samplers = FLOW_SAMPLERS
     config = {
@@ -445,6 +449,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--lr-warmup-steps", type=int, default=None)
     p.add_argument("--n-clusters", type=int, default=None)
+    p.add_argument(
+        "--time-beta",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("A", "B"),
+        help="flow times t ~ Beta(A, B) (flows only; default uniform)",
+    )
     p.add_argument("--steps", type=int, default=30_000)
     p.add_argument("--eval-every", type=int, default=5_000)
     p.add_argument("--eval-episodes", type=int, default=50)
