@@ -38,11 +38,11 @@ Default budgets, reduced to fit the 22 runs into about 75 minutes of one core (a
 training costs 3-4.5 CPU minutes on pointmaze, about half that on push-T; evaluation
 about half a minute):
 
-- pointmaze-medium: 100 demos, 8,000 steps (CFM solves it there, ``maze_routes.md``; at 4,000
+- pointmaze-medium: 100 demos, 8,000 steps (CFM solves it there, ``diversity.md``; at 4,000
   steps CFM reached 76 % / 88 % success at Euler 1 / midpoint 2);
-- push-T (keypoints): 200 demos, 4,000 steps: **far below** the push-T recipe
-  (``docs/results/pusht_recipe.md``: 1000 demos, 80,000 steps); these policies are
-  undertrained and the comparison is between couplings at that budget only.
+- push-T (keypoints): 200 demos, 4,000 steps of the MLP (``MlpPolicy``, lr 1e-3, batch 256
+  on both tasks): **far below** the push-T recipes (``docs/results/pusht_recipe.md``); these
+  policies are undertrained and the comparison is between couplings at that budget only.
 
 Runs are cached as ``<out>/<task>/<run>-s<seed>/`` (``model.zip``, ``train.json``,
 ``coupling.json`` and ``evals.json``, all written atomically, via `success_vs_nfe.train_run`
@@ -89,7 +89,7 @@ from success_vs_nfe import (
 )
 
 from agents.flow.coupling import ConditionalOTCoupling, Coupling, OTCoupling
-from cot_gym.tasks import get_task
+from cot_gym.tasks import STATE_LEARNING_RATE, STATE_POLICY, get_task
 from cot_gym.train import EVAL_SEED, TrainSettings, load_agent
 
 #: Default budget per task, in the order the sweep runs them (see the module docstring).
@@ -233,10 +233,14 @@ def coupling_stats(agent: Any, windows: Any, batches: int, seed: int) -> dict[st
 
 # ----------------------------------------------------------------------------- planning
 def base_settings(task: str, budget: Budget, seed: int) -> TrainSettings:
+    # The MLP on both tasks (push-T's recipe is now the U-Net): the sweep's budgets and
+    # committed numbers are the MLP's.
     return TrainSettings(
         task=task,
         obs_mode=get_task(task).default_obs_mode,
         method="cot",
+        policy=STATE_POLICY,
+        learning_rate=STATE_LEARNING_RATE,
         steps=budget.steps,
         seed=seed,
         device="cpu",

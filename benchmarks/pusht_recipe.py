@@ -249,7 +249,7 @@ def sampler_grid(args: argparse.Namespace) -> None:
     import agents
 
     torch.set_num_threads(1)
-    for model in sorted(Path(args.out).glob("*/*/model.zip")):
+    for model in sorted(Path(args.out).glob(f"{args.runs}/model.zip")):
         target = model.parent / "samplers.json"
         agent = agents.load(model, device="cpu")
         if target.exists() and json.loads(target.read_text())["step"] == agent.num_timesteps:
@@ -475,6 +475,7 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--out", default=str(RUNS))
     g = sub.add_parser("samplers", help="each run's latest model on the whole sampler grid")
     g.add_argument("--eval-episodes", type=int, default=50)
+    g.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     g.add_argument("--out", default=str(RUNS))
     args = parser.parse_args(argv)
     commands = {"run": run, "report": report, "couplings": coupling_costs,
