@@ -9,6 +9,10 @@ Each point records the training steps and the CPU seconds the training itself us
 shared the machine compare on CPU time; wall time is recorded too. A run is one process
 with one torch thread and batches built in-process, so "60 CPU minutes" means one core.
 
+A run longer than one sitting is split with ``--stop-at STEP`` and continued with
+``--resume`` (same settings): the checkpoint carries the optimiser, EMA and learning-rate
+schedule, so the continued run trains exactly as one uninterrupted call would.
+
 ``report`` gathers every run under ``--out`` into ``docs/results/pusht_recipe.md``, a JSON
 twin and a PNG of the curves (coverage vs steps and vs CPU minutes).
 
@@ -53,12 +57,19 @@ COUPLING_GRID = [
 class CurveRecorder(BaseCallback):
     """Every ``every`` steps (and at the end), evaluate and append a point to ``path``."""
 
-    def __init__(self, every: int, n_steps: int, evaluate_fn, path: Path) -> None:
+    def __init__(
+        self, every: int, n_steps: int, evaluate_fn, path: Path, resumed_from: dict | None = None
+    ) -> None:
         super().__init__()
         self.every, self.n_steps, self.evaluate_fn, self.path = every, n_steps, evaluate_fn, path
         self.eval_cpu = 0.0
-        self.start_cpu = time.process_time()
-        self.start_wall = time.perf_counter()
+        # A resumed run's clocks continue from its last recorded point.
+        done_cpu, done_wall = (
+            (0.0, 0.0) if resumed_from is None
+            else (resumed_from["train_cpu_s"], resumed_from["wall_s"])
+        )  # fmt: skip
+        self.start_cpu = time.process_time() - done_cpu
+        self.start_wall = time.perf_counter() - done_wall
 
     def _on_step(self) -> bool:
         step = self.model.num_timesteps
@@ -123,8 +134,11 @@ def run(args: argparse.Namespace) -> None:
     out = Path(args.out) / args.name / f"{args.method}-s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
     curve = out / "curve.jsonl"
-    curve.unlink(missing_ok=True)
     dataset = demo_episodes(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
+    if args.resume:
+        resume(args, out, dataset)
+        return
+    curve.unlink(missing_ok=True)
     common = dict(
         horizon=args.horizon,
         n_obs_steps=args.n_obs_steps,
@@ -138,6 +152,11 @@ def run(args: argparse.Namespace) -> None:
     )
     if args.lr_warmup_steps is not None:
         common["lr_warmup_steps"] = args.lr_warmup_steps
+    # The schedule spans --steps even when --stop-at ends this call early.
+    common["lr_schedule_steps"] = args.steps
+    stop = args.steps if args.stop_at is None else args.stop_at
+    if not 0 < stop <= args.steps:
+        sys.exit(f"--stop-at must be in 1..--steps ({args.steps}), got {stop}")
     if args.method == "dp" and args.time_beta is not None:
         sys.exit("--time-beta applies to flows; Diffusion Policy trains on its DDPM steps")
     if args.method == "dp":
@@ -158,12 +177,66 @@ def run(args: argparse.Namespace) -> None:
     (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     recorder = CurveRecorder(
         args.eval_every,
-        args.steps,
+        stop,
         lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs),
         curve,
     )
-    agent.learn(dataset, args.steps, callback=recorder, progress_bar=False)
+    agent.learn(dataset, stop, callback=recorder, progress_bar=False)
     agent.save(out / "model.zip")
+
+
+#: Run arguments that do not change what a run trains (a resumed run may differ in them).
+UNTRAINED_ARGS = {"command", "resume", "stop_at", "out", "threads", "eval_episodes"}
+
+
+def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -> None:
+    """Continue the run in ``out`` from its latest checkpoint to ``args.steps``.
+
+    The checkpoint holds the optimiser, EMA and learning-rate schedule, so the continued run
+    is the run that was stopped (`agents.common.training`); curve points after the
+    checkpoint (evaluated but not saved) are dropped and re-evaluated.
+    """
+    import agents
+
+    config_path, model_path, curve = out / "config.json", out / "model.zip", out / "curve.jsonl"
+    if not (config_path.exists() and model_path.exists() and curve.exists()):
+        sys.exit(f"--resume: no stopped run in {out} (config.json, model.zip, curve.jsonl)")
+    saved = json.loads(config_path.read_text())
+    differ = {
+        key: (saved.get(key), value)
+        for key, value in vars(args).items()
+        if key not in UNTRAINED_ARGS and saved.get(key) != value
+    }
+    if differ:
+        sys.exit(f"--resume: the run in {out} was trained with other settings (saved, given): "
+                 f"{differ}")  # fmt: skip
+    agent = agents.load(model_path, device="cpu")
+    points = [json.loads(line) for line in curve.read_text().splitlines() if line]
+    points = [p for p in points if p["step"] <= agent.num_timesteps]
+    if not points or points[-1]["step"] != agent.num_timesteps:
+        sys.exit(f"--resume: {curve} has no point at the checkpoint's step {agent.num_timesteps}")
+    stop = args.steps if args.stop_at is None else args.stop_at
+    if not agent.num_timesteps < stop <= args.steps:
+        sys.exit(f"--resume: the run in {out} is at step {agent.num_timesteps}; nothing to "
+                 f"train up to step {stop} of {args.steps}")  # fmt: skip
+    curve.write_text("".join(json.dumps(p) + "\n" for p in points))
+    saved.setdefault("resumed", []).append(
+        {"step": agent.num_timesteps, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    )
+    config_path.write_text(json.dumps(saved, indent=2) + "\n")
+    samplers = DP_SAMPLERS if args.method == "dp" else FLOW_SAMPLERS
+    recorder = CurveRecorder(
+        args.eval_every,
+        stop,
+        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs),
+        curve,
+        resumed_from=points[-1],
+    )
+    agent.learn(
+        dataset, stop - agent.num_timesteps, callback=recorder, progress_bar=False,
+        reset_num_timesteps=False,
+    )  # fmt: skip
+    agent.save(model_path)
 
 
 def coupling_costs(args: argparse.Namespace) -> None:
@@ -462,6 +535,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue this run from its latest checkpoint (same settings) to --steps",
+    )
+    p.add_argument(
+        "--stop-at",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="stop at STEP of the --steps schedule (checkpointed; continue with --resume)",
+    )
     p.add_argument("--out", default=str(RUNS))
     r = sub.add_parser("report", help="tables and plot from every run under --out")
     r.add_argument("--out", default=str(RUNS))

@@ -1,0 +1,55 @@
+"""A push-T recipe run stopped with ``--stop-at`` and continued with ``--resume`` is the
+uninterrupted run: same curve points (same weights, EMA and schedule) and the same model."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "benchmarks" / "pusht_recipe.py"
+TINY = [
+    "--name", "tiny", "--method", "cot", "--episodes", "6", "--pool", "6", "--steps", "60",
+    "--eval-every", "30", "--eval-episodes", "2", "--batch-size", "16",
+    "--policy-kwargs", '{"hidden_dim": 32, "n_blocks": 1}', "--n-clusters", "4",
+]  # fmt: skip
+
+
+def recipe(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [sys.executable, str(SCRIPT), "run", *TINY, "--out", str(out), *extra],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    if check:
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def scores(out: Path) -> list[dict]:
+    curve = (out / "tiny" / "cot-s0" / "curve.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if "_s" not in k} for line in curve]
+
+
+def test_a_stopped_run_resumes_to_the_uninterrupted_run(tmp_path):
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    recipe(whole)
+    split.mkdir()
+    (split / "datasets").symlink_to(whole / "datasets")  # the same demos, collected once
+    recipe(split, "--stop-at", "30")
+    assert [p["step"] for p in scores(split)] == [30]
+
+    refused = recipe(split, "--resume", "--lr", "0.01", check=False)
+    assert refused.returncode != 0 and "other settings" in refused.stderr
+
+    recipe(split, "--resume")
+    assert scores(split) == scores(whole)
+    config = json.loads((split / "tiny" / "cot-s0" / "config.json").read_text())
+    assert [r["step"] for r in config["resumed"]] == [30]
+
+    finished = recipe(split, "--resume", check=False)
+    assert finished.returncode != 0 and "nothing to train" in finished.stderr
