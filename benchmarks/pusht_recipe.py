@@ -48,6 +48,7 @@ FLOW_GRID = [("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("mid
 DP_GRID = [("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100)]
 #: (coupling, K, batch size) rows of the ``couplings`` diagnostic.
 COUPLING_GRID = [
+    ("independent", 64, 64), ("ot", 64, 64), ("cot", 8, 64), ("cot", 16, 64), ("cot", 64, 64),
     ("independent", 64, 256), ("ot", 64, 256), ("cot", 1, 256), ("cot", 8, 256),
     ("cot", 64, 256), ("cot", 256, 256), ("independent", 64, 1024), ("cot", 16, 1024),
     ("cot", 64, 1024),

@@ -8,30 +8,18 @@ independent ones; a rerun must redo nothing.
 """
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from benchmark_test_utils import ROOT, run_script
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "clusters.py"
+SCRIPT = "clusters.py"
 RUNS = ["cfm", "ot", "cot-k1", "cot-k8", "cot-k16", "cot-k64", "cot-k256", "cot-kD",
         "cot-k64-g0.01x", "cot-k64-g0.03x", "cot-k64-g0.1x"]  # fmt: skip
 
 
 def quick(out: Path) -> str:
-    result = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--tasks", "pusht", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result.stdout
+    return run_script(SCRIPT, "--quick", "--tasks", "pusht", "--out", str(out), timeout=600).stdout
 
 
 def test_quick_mode_runs_the_sweep_and_its_end_points_are_ot_and_cfm(tmp_path):

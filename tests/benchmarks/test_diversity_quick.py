@@ -6,30 +6,18 @@ and writes ``diversity_quick.{md,json,png}``; a rerun must train and evaluate no
 """
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from benchmark_test_utils import ROOT, run_script
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "diversity.py"
+SCRIPT = "diversity.py"
 FLOWS = ("euler-1", "midpoint-2", "midpoint-4")
 DP = ("ddim-2", "ddim-4", "ddim-10")
 
 
 def quick(out: Path, results: Path) -> str:
-    result = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--results", str(results)],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result.stdout
+    return run_script(SCRIPT, "--quick", "--out", str(out), "--results", str(results)).stdout
 
 
 def test_quick_mode_writes_every_row_and_a_rerun_reuses_the_cache(tmp_path):

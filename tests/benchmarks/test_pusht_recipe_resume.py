@@ -2,13 +2,12 @@
 uninterrupted run: same curve points (same weights, EMA and schedule) and the same model."""
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "pusht_recipe.py"
+from benchmark_test_utils import run_script
+
+SCRIPT = "pusht_recipe.py"
 TINY = [
     "--name", "tiny", "--method", "cot", "--episodes", "6", "--pool", "6", "--steps", "60",
     "--eval-every", "30", "--eval-episodes", "2", "--batch-size", "16",
@@ -17,17 +16,7 @@ TINY = [
 
 
 def recipe(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess:
-    result = subprocess.run(
-        [sys.executable, str(SCRIPT), "run", *TINY, "--out", str(out), *extra],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    if check:
-        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result
+    return run_script(SCRIPT, "run", *TINY, "--out", str(out), *extra, timeout=600, check=check)
 
 
 def scores(out: Path) -> list[dict]:

@@ -6,13 +6,11 @@ evaluation only, with the same numbers, and retrain nothing.
 """
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "success_vs_nfe.py"
+from benchmark_test_utils import ROOT, run_script
+
+SCRIPT = "success_vs_nfe.py"
 TASKS = ("pusht", "pointmaze-medium")
 FLOW_GRID = {("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10)}
 DP_GRID = {("ddim", n) for n in (2, 4, 10, 20, 100)}
@@ -20,16 +18,7 @@ NAMES = {"cfm": "CFM", "ot": "OT-CFM", "cot": "COT", "dp": "DP"}
 
 
 def quick(out: Path, *extra: str) -> str:
-    result = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--out", str(out), *extra],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result.stdout
+    return run_script(SCRIPT, "--quick", "--out", str(out), *extra).stdout
 
 
 def test_quick_mode_fills_every_cell_and_reruns_only_what_is_missing(tmp_path):

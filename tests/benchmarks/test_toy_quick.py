@@ -1,22 +1,12 @@
 """The toy benchmark's quick mode reproduces the paper's ordering (it exits 1 otherwise)."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from benchmark_test_utils import run_script
 
 
 def test_toy_quick_mode_shows_cot_below_ot_and_independent(tmp_path):
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "toy.py"), "--quick", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        cwd=ROOT,
-    )
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    run_script("toy.py", "--quick", "--out", str(tmp_path), one_thread=False)
     results = json.loads((tmp_path / "toy_quick.json").read_text())
     assert results["ordering_failures"] == []
     for task in ("moons", "fork"):
