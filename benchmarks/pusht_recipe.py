@@ -481,7 +481,9 @@ def _plot(runs: list[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(13, 9), sharey=True)
-    for r in runs:
+    # One colour per run: the default 10-colour cycle repeats once there are more runs.
+    colours = plt.get_cmap("tab20")(np.linspace(0, 1, max(len(runs), 1)))
+    for r, colour in zip(runs, colours, strict=False):
         c, points = r["config"], r["points"]
         label = f"{c['name']} {c['method']} s{c['seed']}"
         first, second = _headline(points[0])
@@ -490,8 +492,8 @@ def _plot(runs: list[dict[str, Any]], path: Path) -> None:
         for col, key in enumerate((first, second)):
             cov = [p[key]["coverage"] for p in points]
             style = "--" if c["method"] == "cfm" else (":" if c["method"] == "dp" else "-")
-            axes[col, 0].plot(steps, cov, style, marker="o", ms=3, label=label)
-            axes[col, 1].plot(cpu, cov, style, marker="o", ms=3, label=label)
+            axes[col, 0].plot(steps, cov, style, color=colour, marker="o", ms=3, label=label)
+            axes[col, 1].plot(cpu, cov, style, color=colour, marker="o", ms=3, label=label)
     for col, name in enumerate(("NFE 2 (midpoint; DP: DDIM 20)", "NFE 1 (Euler; DP: DDIM 100)")):
         axes[col, 0].set_ylabel(f"mean max coverage, {name}")
         axes[col, 0].set_xlabel("training steps")
