@@ -208,6 +208,11 @@ class CotConfig(TrainConfig):
         time_beta: ``(a, b)``: train on flow times ``t ~ Beta(a, b)`` (t = 0 is noise,
             t = 1 data), e.g. ``(1.0, 1.5)`` to weight the noisy end, where a one- or
             two-step sampler evaluates the network; None: uniform times.
+        coupling_batch_size: Rows the coupling pairs together, a multiple of
+            ``batch_size`` (None: one gradient batch). They are drawn at once, coupled, and
+            trained as ``coupling_batch_size / batch_size`` consecutive gradient batches, so
+            OT and COT pair within more rows (more samples per cluster) at the same
+            gradient batch and number of steps.
     """
 
     coupling: str = "cot"
@@ -218,9 +223,17 @@ class CotConfig(TrainConfig):
     pca_components: int = 50
     assignment: str = "scipy"
     time_beta: tuple[float, float] | None = None
+    coupling_batch_size: int | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.coupling_batch_size is not None:
+            _check_int("coupling_batch_size", self.coupling_batch_size, self.batch_size)
+            if self.coupling_batch_size % self.batch_size:
+                raise ValueError(
+                    f"coupling_batch_size must be a multiple of batch_size "
+                    f"{self.batch_size}, got {self.coupling_batch_size}"
+                )
         if self.time_beta is not None:
             # A list too: a saved config comes back from JSON with lists.
             if not isinstance(self.time_beta, (tuple, list)) or len(self.time_beta) != 2:

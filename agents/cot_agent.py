@@ -127,7 +127,7 @@ class CotAgent(BaseAgent):
             conditions = fitted if fitted is not None else self._conditions_for(windows)
         return FlowBatchBuilder(
             windows, self.coupling, conditions, self.config.batch_size, shard,
-            self.config.time_beta,
+            self.config.time_beta, self.config.coupling_batch_size,
         )  # fmt: skip
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:

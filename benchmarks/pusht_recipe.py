@@ -158,8 +158,8 @@ def run(args: argparse.Namespace) -> None:
     stop = args.steps if args.stop_at is None else args.stop_at
     if not 0 < stop <= args.steps:
         sys.exit(f"--stop-at must be in 1..--steps ({args.steps}), got {stop}")
-    if args.method == "dp" and args.time_beta is not None:
-        sys.exit("--time-beta applies to flows; Diffusion Policy trains on its DDPM steps")
+    if args.method == "dp" and (args.time_beta, args.coupling_batch) != (None, None):
+        sys.exit("--time-beta and --coupling-batch apply to flows, not Diffusion Policy")
     if args.method == "dp":
         agent = DiffusionAgent(args.policy, nfe=20, **common)
         samplers = DP_SAMPLERS
@@ -167,6 +167,8 @@ def run(args: argparse.Namespace) -> None:
         extra = {} if args.n_clusters is None else {"n_clusters": args.n_clusters}
         if args.time_beta is not None:
             extra["time_beta"] = tuple(args.time_beta)
+        if args.coupling_batch is not None:
+            extra["coupling_batch_size"] = args.coupling_batch
         agent = CotAgent(args.policy, coupling=METHODS[args.method], **extra, **common)
         samplers = FLOW_SAMPLERS
     config = {
@@ -532,6 +534,12 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         metavar=("A", "B"),
         help="flow times t ~ Beta(A, B) (flows only; default uniform)",
+    )
+    p.add_argument(
+        "--coupling-batch",
+        type=int,
+        default=None,
+        help="rows the coupling pairs together, a multiple of --batch-size (flows only)",
     )
     p.add_argument("--steps", type=int, default=30_000)
     p.add_argument("--eval-every", type=int, default=5_000)

@@ -20,10 +20,15 @@ class FlowBatchBuilder:
         windows: the training samples.
         coupling: how noise rows are paired with targets.
         conditions: ``(n_samples, C)`` condition vector of each sample (COT only, else None).
-        batch_size: B; a batch never repeats a sample unless the set is smaller than B.
-        shard: ``(rank, world_size)``: build only this rank's rows of the B-row batch
+        batch_size: B, the gradient batch.
+        shard: ``(rank, world_size)``: build only this rank's rows of each B-row batch
             (`agents.common.distributed`); the coupling pairs within them.
         time_beta: ``(a, b)`` of the flow times' Beta distribution, or None for uniform.
+        coupling_batch_size: C, a multiple of B (None: B). One call draws C rows, couples
+            them all together and returns them as ``C / B`` consecutive gradient batches
+            (`batches_per_build`), so the assignment pairs within C rows while every row is
+            still trained once. A build never repeats a sample unless the set has fewer
+            than C.
     """
 
     windows: WindowDataset
@@ -32,18 +37,36 @@ class FlowBatchBuilder:
     batch_size: int
     shard: Shard = (0, 1)
     time_beta: tuple[float, float] | None = None
+    coupling_batch_size: int | None = None
+
+    def __post_init__(self) -> None:
+        size = self.coupling_batch_size
+        if size is not None and (size < self.batch_size or size % self.batch_size):
+            raise ValueError(
+                f"coupling_batch_size must be a multiple of batch_size {self.batch_size}, "
+                f"got {size}"
+            )
+
+    @property
+    def batches_per_build(self) -> int:
+        """Gradient batches in one build, ``C / B`` (see `agents.common.batches`)."""
+        return (self.coupling_batch_size or self.batch_size) // self.batch_size
 
     def __call__(self, rng: np.random.Generator) -> dict[str, Any]:
-        n, rows = len(self.windows), shard_rows(self.batch_size, self.shard)
-        # Every rank draws the whole batch's randomness and keeps its rows of it.
-        samples = rng.choice(n, self.batch_size, replace=n < self.batch_size)[rows]
+        n, draw = len(self.windows), self.batch_size * self.batches_per_build
+        # Every rank draws the whole build's randomness and keeps its rows of each batch.
+        local = shard_rows(self.batch_size, self.shard)
+        rows = (
+            np.arange(0, draw, self.batch_size)[:, None] + np.arange(local.start, local.stop)
+        ).reshape(-1)
+        samples = rng.choice(n, draw, replace=n < draw)[rows]
         batch = self.windows.batch(samples)
         x1 = batch["actions"]
-        x0 = rng.standard_normal((self.batch_size, *x1.shape[1:]), dtype=np.float32)[rows]
+        x0 = rng.standard_normal((draw, *x1.shape[1:]), dtype=np.float32)[rows]
         if self.time_beta is None:
-            t = rng.random(self.batch_size, dtype=np.float32)
+            t = rng.random(draw, dtype=np.float32)
         else:
-            t = rng.beta(*self.time_beta, size=self.batch_size).astype(np.float32)
+            t = rng.beta(*self.time_beta, size=draw).astype(np.float32)
         batch["t"] = t[rows]
         # The coupling draws from rng last, so every coupling sees the same x0, x1 and t.
         cond = None if self.conditions is None else self.conditions[samples]
