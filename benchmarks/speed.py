@@ -302,6 +302,8 @@ def backend_section(dataset: list, calls: int, compile_: bool) -> list:
         if HAVE_ORT:
             from agents.common.onnx_runtime import OnnxSampler, onnx_bytes
 
+            plain = onnx_bytes(ChunkSampler(agent), obs, noise, optimize=False)
+            graphs["ONNX Runtime, the exporter's graph"] = OnnxSampler(plain, ["obs"], threads=1)
             graphs["ONNX Runtime (predict_backend='onnxruntime')"] = OnnxSampler(
                 onnx_bytes(ChunkSampler(agent), obs, noise), ["obs"], threads=1
             )
@@ -810,8 +812,11 @@ def markdown(results: dict) -> str:
         "graph (a rebuild after every weight change); `torch.compile` needs a C++ toolchain "
         "and its first call is the build; `torch.jit.script` does not compile these "
         "networks as written. ONNX Runtime runs the same graph exported to ONNX (the "
-        "optional `onnx` extra); its session holds a copy of the weights, so `predict` "
-        "rebuilds it after every weight change.",
+        "optional `onnx` extra), after `agents.common.onnx_graph.optimize_for_cpu` "
+        "rewrites its 1-D convolutions as 1 x k 2-D ones (ONNX Runtime's blocked kernels) "
+        "and Mish's Softplus as one Exp; the exporter's graph unrewritten is its own row. "
+        "Its session holds a copy of the weights, so `predict` rebuilds it after every "
+        "weight change.",
         "",
         "| network | backend | median ms | p95 ms | first call s | max abs diff |",
         "|---|---|---:|---:|---:|---:|",

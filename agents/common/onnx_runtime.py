@@ -71,6 +71,7 @@ def onnx_bytes(
     obs: Mapping[str, torch.Tensor],
     noise: torch.Tensor,
     metadata: Mapping[str, Any] | None = None,
+    optimize: bool = True,
 ) -> bytes:
     """`sampler` as a serialised ONNX model, traced on example inputs (dynamic batch).
 
@@ -79,9 +80,14 @@ def onnx_bytes(
         obs: An example raw observation window dict, as `ChunkSampler` takes it.
         noise: An example initial noise ``(B, horizon, A)``.
         metadata: Stored as the model's ``policy.json`` metadata entry.
+        optimize: Rewrite the exported graph for the CPU kernels
+            (`agents.common.onnx_graph.optimize_for_cpu`: the same function in standard
+            ops); False keeps the exporter's graph as written.
     """
     require_onnx()
     import onnx
+
+    from agents.common.onnx_graph import optimize_for_cpu
 
     names = input_names(sampler.obs_keys)
     inputs = (*(obs[key] for key in sampler.obs_keys), noise)
@@ -103,6 +109,8 @@ def onnx_bytes(
             dynamo=False,
         )
     model = onnx.load_from_string(buffer.getvalue())
+    if optimize:
+        model = optimize_for_cpu(model)
     if metadata is not None:
         entry = model.metadata_props.add()
         entry.key, entry.value = "policy.json", json.dumps(dict(metadata))
