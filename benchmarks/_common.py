@@ -1,10 +1,12 @@
-"""What the benchmarks share: the machine line every table states, and step timing."""
+"""What the benchmarks share: the machine line every table states, atomic writes, step timing."""
 
 from __future__ import annotations
 
 import os
 import platform
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,6 +28,17 @@ def describe_machine() -> str:
         f"{os.cpu_count()} cores ({cpu}), torch {torch.__version__} with {threads} "
         f"thread{'s' if threads != 1 else ''}, Python {platform.python_version()}"
     )
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a unique temp file renamed into place, so a killed
+    write (or a second process writing the same file) never leaves a torn file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(
+        "w", dir=path.parent, prefix=f".{path.name}.", delete=False
+    ) as tmp:
+        tmp.write(text)
+    os.replace(tmp.name, path)
 
 
 class StepTimer(BaseCallback):

@@ -70,7 +70,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine
+from _common import describe_machine, write_atomic
 from scipy.spatial.distance import cdist
 from success_vs_nfe import (
     SHARED_SETTINGS,
@@ -84,7 +84,6 @@ from success_vs_nfe import (
     run_all,
     save_figure,
     train_run,
-    write_atomic,
     write_json,
 )
 

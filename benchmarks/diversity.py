@@ -56,7 +56,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from _common import describe_machine
+from _common import describe_machine, write_atomic
 from pusht_recipe import demo_episodes
 from pusht_recipe import main as pusht_recipe_main
 from success_vs_nfe import (
@@ -66,7 +66,6 @@ from success_vs_nfe import (
     label_of,
     save_figure,
     train_run,
-    write_atomic,
     write_json,
 )
 

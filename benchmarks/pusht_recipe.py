@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine
+from _common import describe_machine, write_atomic
 from stable_baselines3.common.callbacks import BaseCallback
 
 RUNS = Path("runs/pusht_recipe")
@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> None:
         "machine": describe_machine(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
-    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    write_atomic(out / "config.json", json.dumps(config, indent=2) + "\n")
     recorder = CurveRecorder(
         args.eval_every,
         stop,
@@ -222,11 +222,11 @@ def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -
     if not agent.num_timesteps < stop <= args.steps:
         sys.exit(f"--resume: the run in {out} is at step {agent.num_timesteps}; nothing to "
                  f"train up to step {stop} of {args.steps}")  # fmt: skip
-    curve.write_text("".join(json.dumps(p) + "\n" for p in points))
+    write_atomic(curve, "".join(json.dumps(p) + "\n" for p in points))
     saved.setdefault("resumed", []).append(
         {"step": agent.num_timesteps, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     )
-    config_path.write_text(json.dumps(saved, indent=2) + "\n")
+    write_atomic(config_path, json.dumps(saved, indent=2) + "\n")
     samplers = DP_SAMPLERS if args.method == "dp" else FLOW_SAMPLERS
     recorder = CurveRecorder(
         args.eval_every,
@@ -310,8 +310,8 @@ def coupling_costs(args: argparse.Namespace) -> None:
             f"{r['pair_cost']:.2f} | {ratio:.3f} | {share} | {left} |"
         )
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "pusht_recipe_couplings.md").write_text("\n".join(lines) + "\n")
-    (RESULTS / "pusht_recipe_couplings.json").write_text(json.dumps(rows, indent=2) + "\n")
+    write_atomic(RESULTS / "pusht_recipe_couplings.md", "\n".join(lines) + "\n")
+    write_atomic(RESULTS / "pusht_recipe_couplings.json", json.dumps(rows, indent=2) + "\n")
     print("\n".join(lines))
 
 
@@ -334,9 +334,7 @@ def sampler_grid(args: argparse.Namespace) -> None:
         grid = DP_GRID if config["method"] == "dp" else FLOW_GRID
         scores = evaluate_samplers(agent, grid, args.eval_episodes, config["obs"])
         record = {"step": agent.num_timesteps, "scores": scores}
-        tmp = target.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record, indent=2) + "\n")
-        tmp.replace(target)
+        write_atomic(target, json.dumps(record, indent=2) + "\n")
         print(model, json.dumps(record), flush=True)
 
 
@@ -386,7 +384,7 @@ def report(args: argparse.Namespace) -> None:
     if not runs:
         sys.exit(f"no runs with results under {args.out}")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "pusht_recipe.json").write_text(json.dumps({"runs": runs}, indent=2) + "\n")
+    write_atomic(RESULTS / "pusht_recipe.json", json.dumps({"runs": runs}, indent=2) + "\n")
     _plot(runs, RESULTS / "pusht_recipe.png")
     md = RESULTS / "pusht_recipe.md"
     notes = ""
@@ -446,7 +444,7 @@ def report(args: argparse.Namespace) -> None:
         lines += ["", "## How much each coupling shortens the pairs", "",
                   "From `python benchmarks/pusht_recipe.py couplings`.", "",
                   couplings.read_text().rstrip()]  # fmt: skip
-    md.write_text("\n".join(lines) + "\n\n" + NOTES_MARKER + (notes or "\n"))
+    write_atomic(md, "\n".join(lines) + "\n\n" + NOTES_MARKER + (notes or "\n"))
     print(md.read_text())
 
 

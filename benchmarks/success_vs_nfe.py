@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine
+from _common import describe_machine, write_atomic
 
 from cot_gym.tasks import get_task
 from cot_gym.train import (
@@ -132,17 +132,6 @@ def samplers_of(method: str) -> tuple[tuple[str, int], ...]:
 def label_of(solver: str, nfe: int) -> str:
     """A sampler's name in records and tables, e.g. ``"midpoint-2"``."""
     return f"{solver}-{nfe}"
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a unique temp file renamed into place, so a killed
-    write (or a second process writing the same file) never leaves a torn file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(
-        "w", dir=path.parent, prefix=f".{path.name}.", delete=False
-    ) as tmp:
-        tmp.write(text)
-    os.replace(tmp.name, path)
 
 
 def write_json(path: Path, obj: Any) -> None:
