@@ -102,3 +102,15 @@ def test_a_builder_declaring_no_batches_is_refused():
 
     with pytest.raises(ValueError, match="batches_per_build must be >= 1, got 0"):
         BatchStream(Empty(), seed=0, start=0, stop=1)
+
+
+def test_each_rank_builds_its_rows_of_every_batch_in_the_build():
+    windows, agent = windows_and_agent(coupling_batch_size=32)
+    whole = agent._batch_builder(windows)(np.random.default_rng(2))
+    shards = [agent._batch_builder(windows, shard=(r, 2))(np.random.default_rng(2)) for r in (0, 1)]
+    assert [len(s["actions"]) for s in shards] == [16, 16]
+    for part in range(4):  # gradient batch `part` = rank 0's 4 rows, then rank 1's
+        rows = [s["actions"][4 * part : 4 * part + 4] for s in shards]
+        np.testing.assert_array_equal(
+            np.concatenate(rows), whole["actions"][8 * part : 8 * part + 8]
+        )
