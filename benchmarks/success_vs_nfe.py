@@ -35,14 +35,19 @@ steps) to the weights an uninterrupted run ends with (`cot_gym.train.resume_trai
 core each; separate invocations for different tasks or methods may share ``--out`` too.
 
 ``report`` rebuilds ``success_vs_nfe.md``, its JSON twin and one PNG per task from the
-cached runs alone. ``--quick`` runs the whole pipeline on tiny budgets (push-T and
-PointMaze Medium, 3 demos, 20 steps, 2 evaluation episodes) into
-``runs/success_vs_nfe_quick`` and its ``results/`` folder, never ``docs/results``
-unless ``--results`` names it (``--jobs 2`` splits the runs over two cores).
+cached runs alone. ``import-recipe`` takes the finished runs of ``pusht_recipe.py`` (same
+demos, network, batch, lr and steps as this script's push-T runs; refused otherwise) as
+this script's push-T runs, so an hour of training per method is not spent twice; their
+records name where they came from, and a ``run`` evaluates them like any other.
+``--quick`` runs the whole pipeline on tiny budgets (push-T and PointMaze Medium, 3 demos,
+20 steps, 2 evaluation episodes) into ``runs/success_vs_nfe_quick`` and its ``results/``
+folder, never ``docs/results`` unless ``--results`` names it (``--jobs 2`` splits the runs
+over two cores).
 
     python benchmarks/success_vs_nfe.py                        # everything, default budgets
     python benchmarks/success_vs_nfe.py --tasks pusht --methods cot dp --seeds 2
     python benchmarks/success_vs_nfe.py report                 # tables and plots only
+    python benchmarks/success_vs_nfe.py import-recipe          # pusht_recipe.py's push-T runs
     python benchmarks/success_vs_nfe.py --quick --out /tmp/q   # minutes, for CI
 """
 
@@ -355,6 +360,81 @@ def run_one(
         )
 
 
+def import_recipe(recipe: Path, out: Path) -> list[Path]:
+    """Take `pusht_recipe.py`'s finished push-T runs under ``recipe`` as this script's.
+
+    A recipe run trained with this script's push-T settings (`recipe_settings`: the task's
+    demos, network, batch, lr, chunking and steps; no time or coupling-batch options; all
+    its steps done) *is* the run this script would train: its ``model.zip`` is copied to
+    ``out/pusht/<method>-s<seed>/`` with an ``evals.json`` header that names where it came
+    from (``imported_from``) and its training CPU time from the recipe's curve; the
+    evaluations are then this script's own.
+    A method already under ``out`` is left alone; a run of other settings is refused.
+    """
+    import agents
+
+    budget, needed = TASKS["pusht"], recipe_settings()
+    network = resolved_network(get_task("pusht").agent_settings()["policy_kwargs"])
+    imported = []
+    for config_path in sorted(recipe.glob("*-s*/config.json")):
+        run_dir = config_path.parent
+        config = json.loads(config_path.read_text())
+        differ = {k: (config.get(k), v) for k, v in needed.items() if config.get(k) != v}
+        if resolved_network(json.loads(config["policy_kwargs"])) != network:
+            differ["policy_kwargs"] = config["policy_kwargs"]
+        for key in ("time_beta", "coupling_batch"):
+            if config.get(key) is not None:
+                differ[key] = config[key]
+        if differ:
+            raise SystemExit(f"{run_dir} is not this script's push-T run: (saved, needed) {differ}")
+        target = out / "pusht" / run_dir.name
+        if (target / "model.zip").exists():
+            continue
+        agent = agents.load(run_dir / "model.zip", device="cpu")
+        if agent.num_timesteps != budget.steps:
+            raise SystemExit(f"{run_dir} stopped at step {agent.num_timesteps} of {budget.steps}")
+        curve = [json.loads(line) for line in (run_dir / "curve.jsonl").read_text().splitlines()]
+        target.mkdir(parents=True, exist_ok=True)
+        # The header first: a model.zip without it would be taken for an unrecorded run.
+        write_json(target / RUN_FILE, {
+            "task": "pusht", "method": config["method"], "seed": config["seed"],
+            "obs_mode": "keypoints", "demos_collected": config["pool"],
+            "demos": config["episodes"], "steps": budget.steps, "quick": False,
+            "train_cpu_s": curve[-1]["train_cpu_s"], "machine": config["machine"],
+            "trained_at": config["date"], "imported_from": str(run_dir),
+            "agent": asdict(agent.config), "evals": {},
+        })  # fmt: skip
+        tmp = target / ".model.zip.importing"
+        shutil.copyfile(run_dir / "model.zip", tmp)
+        os.replace(tmp, target / "model.zip")
+        imported.append(target)
+        print(f"imported {run_dir} -> {target}", flush=True)
+    return imported
+
+
+def recipe_settings() -> dict[str, Any]:
+    """The `pusht_recipe.py run` arguments of this script's push-T run (all but the network)."""
+    task, budget = get_task("pusht"), TASKS["pusht"]
+    agent = task.agent_settings()
+    return {
+        "obs": task.default_obs_mode, "episodes": budget.demos, "pool": budget.demos,
+        "steps": budget.steps, "policy": agent["policy"], "batch_size": agent["batch_size"],
+        "lr": agent["learning_rate"], "horizon": agent["horizon"],
+        "n_obs_steps": agent["n_obs_steps"], "n_action_steps": agent["n_action_steps"],
+        "lr_warmup_steps": None, "n_clusters": None,
+    }  # fmt: skip
+
+
+def resolved_network(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``policy_kwargs`` with a ``preset`` expanded into its settings (lists for tuples)."""
+    from agents.config import UNET_PRESETS
+
+    kwargs = dict(policy_kwargs or {})
+    preset = kwargs.pop("preset", None)
+    merged = {**(UNET_PRESETS[preset] if preset is not None else {}), **kwargs}
+    return json.loads(json.dumps(merged))
+
+
 def run_all(units: list[tuple[Any, ...]], jobs: int, fn: Any = None) -> None:
     """``fn(*unit)`` (default `run_one`) for every unit, in this process (``jobs=1``) or in
     ``jobs`` worker processes of one torch thread each (``fn`` must then be a module-level
@@ -468,13 +548,20 @@ SHARED_SETTINGS = (
 )
 
 
+def shared_settings(agent: dict[str, Any]) -> dict[str, Any]:
+    """A run's :data:`SHARED_SETTINGS`, its network's preset expanded (`resolved_network`)."""
+    shared = {k: agent[k] for k in SHARED_SETTINGS}
+    shared["policy_kwargs"] = resolved_network(shared["policy_kwargs"])
+    return shared
+
+
 def task_notes(task: str, methods: dict[str, list[dict[str, Any]]]) -> list[str]:
     """What keeps a task's runs from being the full, like-for-like benchmark."""
     every = [r for rs in methods.values() for r in rs]
     budgets = sorted({(r["demos"], r["demos_collected"], r["steps"]) for r in every})
     eval_episodes = {e["n_episodes"] for r in every for e in r["evals"].values()}
     seeds = {METHODS[m]: [r["seed"] for r in rs] for m, rs in methods.items()}
-    agents = {json.dumps({k: r["agent"][k] for k in SHARED_SETTINGS}) for r in every}
+    agents = {json.dumps(shared_settings(r["agent"])) for r in every}
     default = TASKS.get(task)
     notes = []
     if any(r["quick"] for r in every):
@@ -769,10 +856,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "command",
         nargs="?",
-        choices=["run", "report"],
+        choices=["run", "report", "import-recipe"],
         default="run",
-        help="run: train, evaluate, then report (default); report: tables only",
+        help="run: train, evaluate, then report (default); report: tables only; "
+        "import-recipe: take pusht_recipe.py's finished push-T runs (--recipe) as this "
+        "script's (then `run --tasks pusht` evaluates them)",
     )
+    parser.add_argument("--recipe", default="runs/pusht_recipe/unet1m-d1000")
     parser.add_argument("--tasks", nargs="+", choices=list(TASKS), default=None)
     parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     parser.add_argument("--seeds", type=int, default=1, help="training seeds 0 .. N-1")
@@ -792,6 +882,9 @@ def main(argv: list[str] | None = None) -> None:
         else (out / "results" if args.quick else Path("docs/results"))
     )
     torch.set_num_threads(1)
+    if args.command == "import-recipe":
+        import_recipe(Path(args.recipe), out)
+        return
     if args.command == "run":
         tasks = args.tasks or (list(QUICK_TASKS) if args.quick else list(TASKS))
         eval_episodes = args.eval_episodes or (
