@@ -637,6 +637,12 @@ def summarise(runs: dict[str, dict[str, list[dict[str, Any]]]]) -> dict[str, Any
                 "score",
             ),
             "notes": task_notes(task, methods),
+            "imported": {
+                f"{METHODS[m]} s{r['seed']}": r["imported_from"]
+                for m, rs in methods.items()
+                for r in rs
+                if r.get("imported_from")
+            },
             "methods": {m: method_summary(m, rs) for m, rs in methods.items()},
             "verdicts": task_verdicts(methods),
         }
@@ -749,7 +755,15 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
             f"{a['learning_rate']:g}, chunks of {a['horizon']} actions from "
             f"{a['n_obs_steps']} observations ({a['n_action_steps']} executed); training "
             f"seeds {all_seeds}; "
-            f"{', '.join(map(str, t['eval_episodes']))} evaluation episodes per sampler.",
+            f"{', '.join(map(str, t['eval_episodes']))} evaluation episodes per sampler."
+            + (
+                " Trained by `benchmarks/pusht_recipe.py` and taken over with `import-recipe`"
+                " (the same settings; evaluated here): "
+                + ", ".join(f"{run} from `{src}`" for run, src in t["imported"].items())
+                + "."
+                if t["imported"]
+                else ""
+            ),
             "",
             f"![{task}]({STEM}_{task}.png)",
             "",
