@@ -242,6 +242,25 @@ def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -
     agent.save(model_path)
 
 
+def record_crossing_pairs(coupling: Any) -> list[float]:
+    """Per batch from now on, the share of COT's pairs whose noise row was drawn with another
+    cluster's condition than its target's (the adaptive gamma makes the condition term a
+    soft cost); an empty list for the other couplings."""
+    shares: list[float] = []
+    if not hasattr(coupling, "pair_with_conditions"):
+        return shares
+    pair_with_conditions = coupling.pair_with_conditions
+
+    def recording(x0, x1, cond, rng=None):
+        index, cond0 = pair_with_conditions(x0, x1, cond, rng)
+        target = np.asarray(cond, dtype=np.float64).reshape(len(cond), -1)
+        shares.append(float(np.mean(np.any(cond0[index] != target, axis=1))))
+        return index, cond0
+
+    coupling.pair_with_conditions = recording
+    return shares
+
+
 def coupling_costs(args: argparse.Namespace) -> None:
     """Mean ``||x0 - x1||^2`` of the pairs each coupling builds on the recipe's demos.
 
@@ -261,6 +280,7 @@ def coupling_costs(args: argparse.Namespace) -> None:
                          device="cpu", seed=0, verbose=0)  # fmt: skip
         windows = agent._setup(demos)
         builder = agent._batch_builder(windows, agent._prepare_training(windows))
+        crossing = record_crossing_pairs(builder.coupling)
         costs = []
         for b in range(args.batches):
             batch = builder(np.random.default_rng([args.seed, b]))
@@ -286,6 +306,7 @@ def coupling_costs(args: argparse.Namespace) -> None:
                 "pair_cost": float(np.mean(costs)),
                 "batch_per_cluster": sharing,
                 "within_cluster_variance": residual,
+                "cross_cluster_pairs": float(np.mean(crossing)) if crossing else None,
             }
         )
         print(rows[-1], flush=True)
@@ -297,17 +318,20 @@ def coupling_costs(args: argparse.Namespace) -> None:
         f"mean over {args.batches} training batches:",
         "",
         "| coupling | K | batch | mean squared pair distance | vs independent "
-        "| batch rows per cluster | condition variance left within clusters |",
-        "|---|---|---|---|---|---|---|",
+        "| batch rows per cluster | condition variance left within clusters "
+        "| pairs across clusters |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = r["pair_cost"] / independent[r["batch_size"]]
         share = "" if r["batch_per_cluster"] is None else f"{r['batch_per_cluster']:.1f}"
         left = r["within_cluster_variance"]
         left = "" if left is None else f"{left:.3f}"
+        cross = r["cross_cluster_pairs"]
+        cross = "" if cross is None else f"{100 * cross:.1f} %"
         lines.append(
             f"| {r['coupling']} | {r['n_clusters'] or ''} | {r['batch_size']} | "
-            f"{r['pair_cost']:.2f} | {ratio:.3f} | {share} | {left} |"
+            f"{r['pair_cost']:.2f} | {ratio:.3f} | {share} | {left} | {cross} |"
         )
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_atomic(RESULTS / "pusht_recipe_couplings.md", "\n".join(lines) + "\n")
