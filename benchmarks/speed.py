@@ -730,7 +730,12 @@ def _ms(stats: dict | None) -> str:
 def markdown(results: dict) -> str:
     m, r, cfg = results["machine"], results["ratios"], results["config"]
     # The benchmark's own process keeps about one core busy: load beyond that is others'.
-    shared = m["load_average_start"] > 1.5 or m["load_average_end"] > 1.5
+    # The contention section's busy loops load the machine for a minute after it; with
+    # --quick it is the last section, so the reading before it is the end's.
+    end = m["load_average_end"]
+    if cfg["quick"] and "load_average_before_contention" in m:
+        end = m["load_average_before_contention"]
+    shared = m["load_average_start"] > 1.5 or end > 1.5
     mode = " **(--smoke: tiny counts, not a result)**" if cfg["smoke"] else ""
     mode += " (--quick: inference sections only)" if cfg["quick"] else ""
     lines = [
@@ -738,7 +743,8 @@ def markdown(results: dict) -> str:
         "",
         f"Machine: {m['description']}; {m['date_utc']}. "
         f"1-min load average {m['load_average_start']:.1f} at the start, "
-        f"{m['load_average_end']:.1f} at the end"
+        f"{end:.1f} at the end"
+        + (" of the sections before the contention one" if end != m["load_average_end"] else "")
         + (
             ": **the machine was shared with other jobs during the run**, so absolute times "
             "are inflated and noisy; read the ratios between rows of this run."
@@ -1038,6 +1044,7 @@ def main() -> None:
     print("optimiser", flush=True)
     results["optimizer"] = optimizer_section(config["optimizer_steps"])
     print("contention", flush=True)
+    results["machine"]["load_average_before_contention"] = os.getloadavg()[0]
     results["contention"] = contention_section(
         config["contention_calls"], config["contention_steps"]
     )
