@@ -35,10 +35,13 @@ steps) to the weights an uninterrupted run ends with (`cot_gym.train.resume_trai
 core each; separate invocations for different tasks or methods may share ``--out`` too.
 
 ``report`` rebuilds ``success_vs_nfe.md``, its JSON twin and one PNG per task from the
-cached runs alone. ``import-recipe`` takes the finished runs of ``pusht_recipe.py`` (same
-demos, network, batch, lr and steps as this script's push-T runs; refused otherwise) as
-this script's push-T runs, so an hour of training per method is not spent twice; their
-records name where they came from, and a ``run`` evaluates them like any other.
+cached runs and the run records the previous JSON twin kept (key ``runs``: every record a
+report shows, episodes included), so a table survives a deleted cache or runs trained on
+another machine; a cached run replaces the kept record of its (task, method, seed).
+``import-recipe`` takes the finished runs of ``pusht_recipe.py`` (same demos, network,
+batch, lr and steps as this script's push-T runs; refused otherwise) as this script's
+push-T runs, so an hour of training per method is not spent twice; their records name
+where they came from, and a ``run`` evaluates them like any other.
 ``--quick`` runs the whole pipeline on tiny budgets (push-T and PointMaze Medium, 3 demos,
 20 steps, 2 evaluation episodes) into ``runs/success_vs_nfe_quick`` and its ``results/``
 folder, never ``docs/results`` unless ``--results`` names it (``--jobs 2`` splits the runs
@@ -126,6 +129,8 @@ VERDICT_TASKS = ("pusht", "pointmaze-medium")
 EVAL_ENVS = 10
 CHECKPOINT_EVERY = 5000
 RUN_FILE = "evals.json"
+#: The key under which the report's JSON keeps the run records it was built from.
+RECORDS_KEY = "runs"
 STEM = "success_vs_nfe"
 
 
@@ -708,7 +713,8 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
         "# Success vs NFE: CFM, OT-CFM, COT and Diffusion Policy",
         "",
         f"Written by `python benchmarks/success_vs_nfe.py report` on {c['date']} from the runs "
-        f"cached under `{c['out']}` (trained {c['trained'][0]} to {c['trained'][1]}). "
+        f"cached under `{c['out']}` and the run records kept in this report's JSON twin (key "
+        f"`{RECORDS_KEY}`; trained {c['trained'][0]} to {c['trained'][1]}). "
         f"Machine: {'; '.join(c['machines'])}. Each run: one "
         "process, one torch thread, batches built in-process. Every method of a task trains "
         "on the same demos with the same network, batch, learning rate and steps (the task's "
@@ -762,6 +768,12 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
                 + ", ".join(f"{run} from `{src}`" for run, src in t["imported"].items())
                 + "."
                 if t["imported"]
+                else ""
+            )
+            + (
+                f" **Carried over from the report of {t['carried_from']}**: its run records"
+                " were not kept, so these are that report's numbers, not recomputed."
+                if "carried_from" in t
                 else ""
             ),
             "",
@@ -840,14 +852,63 @@ def plot_task(task: str, t: dict[str, Any], path: Path) -> None:
     save_figure(fig, path)
 
 
+def kept_runs(previous: dict[str, Any]) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """The run records an earlier report's JSON kept, as `load_runs` returns cached ones."""
+    return previous.get(RECORDS_KEY, {})
+
+
+def merged_runs(
+    cached: dict[str, dict[str, list[dict[str, Any]]]],
+    kept: dict[str, dict[str, list[dict[str, Any]]]],
+) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """``cached`` plus the ``kept`` runs whose (task, method, seed) is not cached.
+
+    A cached run wins: it is the one on disk, with whatever was evaluated since.
+    """
+    runs = {task: {m: list(rs) for m, rs in ms.items()} for task, ms in cached.items()}
+    for task, methods in kept.items():
+        for method, records in methods.items():
+            seeds = runs.setdefault(task, {}).setdefault(method, [])
+            have = {r["seed"] for r in seeds}
+            seeds += [r for r in records if r["seed"] not in have]
+            seeds.sort(key=lambda r: r["seed"])
+    return runs
+
+
+def carried_tasks(previous: dict[str, Any], runs: dict[str, Any]) -> dict[str, Any]:
+    """Tasks of an earlier report that no run record backs: their summaries, as they were.
+
+    Reports before run records were kept in the JSON (key :data:`RECORDS_KEY`) held only the
+    summaries; a task whose cached runs are gone keeps those numbers, marked with the date
+    of the report they come from, until runs of that task are cached again.
+    """
+    date = previous.get("config", {}).get("date")
+    return {
+        task: {**t, "carried_from": t.get("carried_from", date)}
+        for task, t in previous.get("tasks", {}).items()
+        if task not in runs
+    }
+
+
 def report(out: Path, results_dir: Path) -> None:
-    """Write the md, JSON and PNGs to ``results_dir`` from the runs cached under ``out``."""
-    runs = load_runs(out)
-    if not runs:
-        raise SystemExit(f"no runs under {out}")
+    """Write the md, JSON and PNGs to ``results_dir`` from the runs cached under ``out``.
+
+    The JSON keeps every run record it reports on (key :data:`RECORDS_KEY`), and the next
+    report reads them back: runs trained on another machine, or whose cache was deleted,
+    stay in the tables until a cached run of the same (task, method, seed) replaces them.
+    Delete the JSON to report on the cache alone.
+    """
+    json_path = results_dir / f"{STEM}.json"
+    previous = json.loads(json_path.read_text()) if json_path.exists() else {}
+    runs = merged_runs(load_runs(out), kept_runs(previous))
+    carried = carried_tasks(previous, runs)
+    if not runs and not carried:
+        raise SystemExit(f"no runs under {out} and no earlier report in {results_dir}")
     every = [r for ms in runs.values() for rs in ms.values() for r in rs]
-    machines = sorted({r["machine"] for r in every})
-    trained = sorted(r["trained_at"] for r in every)
+    old = previous.get("config", {}) if carried else {}
+    machines = sorted({r["machine"] for r in every} | set(old.get("machines", [])))
+    trained = sorted([r["trained_at"] for r in every] + old.get("trained", []))
+    tasks = {**summarise(runs), **carried}
     results = {
         "config": {
             "out": str(out),
@@ -855,13 +916,16 @@ def report(out: Path, results_dir: Path) -> None:
             "trained": [trained[0], trained[-1]],
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         },
-        "tasks": summarise(runs),
+        "tasks": {t: tasks[t] for t in [*TASKS, *sorted(set(tasks) - set(TASKS))] if t in tasks},
+        RECORDS_KEY: runs,
     }
     results_dir.mkdir(parents=True, exist_ok=True)
-    write_json(results_dir / f"{STEM}.json", results)
+    write_json(json_path, results)
     write_markdown(results, results_dir / f"{STEM}.md")
     for task, t in results["tasks"].items():
-        plot_task(task, t, results_dir / f"{STEM}_{task}.png")
+        png = results_dir / f"{STEM}_{task}.png"
+        if "carried_from" not in t or not png.exists():
+            plot_task(task, t, png)
     print(f"wrote {results_dir / STEM}.md, .json and {len(results['tasks'])} PNGs", flush=True)
 
 
