@@ -62,7 +62,7 @@ from agents.common.base_agent import BaseAgent
 from agents.common.ema import EMA
 from agents.common.inference import ChunkSampler, trace_sampler
 from agents.common.observations import flatten_obs
-from agents.common.threads import torch_threads
+from agents.common.threads import predict_threads_for, torch_threads
 from agents.data import Demonstrations, WindowDataset
 from agents.diffusion_agent import DiffusionBatchBuilder
 from agents.flow.batches import FlowBatchBuilder
@@ -417,7 +417,9 @@ def hardware_section(repeats: int) -> dict[str, Any]:
 
 CONTENTION_MODES = {
     "before: torch defaults": "all cores' threads for both, OpenMP's default wait policy",
-    "after: library defaults": "predict on 1 thread, OMP_WAIT_POLICY=PASSIVE, learn warns",
+    "after: library defaults": (
+        "predict_threads='auto' (1 thread for this network), OMP_WAIT_POLICY=PASSIVE, learn warns"
+    ),
     "after + torch.set_num_threads(1)": "what the oversubscription warning advises",
 }
 
@@ -497,6 +499,94 @@ def contention_section(calls: int, steps: int) -> list:
             for spinner in spinners:
                 spinner.kill()
                 spinner.wait()
+    return rows
+
+
+#: (backend, threads, spinning) rows of the predict-threads table; spinning applies to
+#: ONNX Runtime only (None: the library's session, which spins only with one thread).
+THREAD_ROWS = [
+    ("torchscript", 1, None),
+    ("torchscript", 2, None),
+    ("onnxruntime", 1, None),
+    ("onnxruntime", 2, None),
+    ("onnxruntime", 2, True),
+]
+
+
+def spinning_session_latency(agent: BaseAgent, window: Any, calls: int, threads: int) -> list:
+    """Wall seconds of the agent's ONNX graph in a session with ONNX Runtime's default
+    spin-waiting threads (what `agents.common.onnx_runtime` turns off), numpy in and out."""
+    import onnxruntime as ort
+
+    from agents.common.inference import example_inputs
+    from agents.common.onnx_runtime import onnx_bytes
+
+    sampler = ChunkSampler(agent, torch.device("cpu"))
+    obs, noise = example_inputs(agent)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    session = ort.InferenceSession(onnx_bytes(sampler, obs, noise), options)
+    key = sampler.obs_keys[0]
+    feed = {f"obs.{key}": window[None].astype(np.float32), "noise": noise.numpy()}
+    return call_times(lambda: session.run(None, feed), calls)
+
+
+def threads_section(calls: int) -> list:
+    """Batch-1 midpoint-2 chunks of both U-Nets per backend and thread count, on an idle
+    machine and beside one busy loop per core; which count ``predict_threads="auto"`` picks."""
+    obs_space, act_space = chunk_spaces(False)
+    window = np.zeros(obs_space.shape, np.float32)
+    agents = {}
+    for name in ("U-Net cpu", "U-Net dp"):
+        policy, kwargs = LOWDIM_NETS[name]
+        agent = make_agent(
+            "COT", policy, kwargs, observation_space=obs_space, action_space=act_space,
+            batch_size=8, n_clusters=8,
+        )  # fmt: skip
+        agent.learn(lowdim_episodes(4, 64), 1, progress_bar=False)
+        agent.solver, agent.nfe = "midpoint", 2
+        agents[name] = agent
+    previous = torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or 1)  # predict_threads can only lower it
+    rows = []
+    try:
+        for busy in (False, True):
+            spinners = []
+            if busy:
+                spinners = [
+                    subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                    for _ in range(os.cpu_count() or 1)
+                ]
+                time.sleep(1.0)
+            try:
+                for name, agent in agents.items():
+                    auto = {
+                        b: predict_threads_for("auto", agent.inference_model, b == "onnxruntime")
+                        for b in ("torchscript", "onnxruntime")
+                    }
+                    n = max(5, calls // 3) if name == "U-Net dp" else calls
+                    for backend, threads, spinning in THREAD_ROWS:
+                        if backend == "onnxruntime" and not HAVE_ORT:
+                            continue
+                        if spinning:
+                            times = spinning_session_latency(agent, window, n, threads)
+                        else:
+                            agent.predict_backend, agent.predict_threads = backend, threads
+                            times = predict_latency(agent, window, n)
+                        row = {
+                            "network": name, "backend": backend, "threads": threads,
+                            "spinning": bool(spinning), "busy_loops": len(spinners),
+                            "auto": threads == auto[backend] and not spinning, **summary(times),
+                        }  # fmt: skip
+                        rows.append(row)
+                        print(f"  threads {row}", flush=True)
+                    agent.predict_backend, agent.predict_threads = "torchscript", "auto"
+            finally:
+                for spinner in spinners:
+                    spinner.kill()
+                    spinner.wait()
+    finally:
+        torch.set_num_threads(previous)
     return rows
 
 
@@ -758,7 +848,9 @@ def markdown(results: dict) -> str:
         + mode
         + f"; wall time {results['wall_s'] / 60:.1f} min. The process runs "
         f"{m['torch_threads']} torch thread(s) (`--threads`); `predict` runs with the "
-        "library default `predict_threads=1` (`agents.common.threads`).",
+        'library default `predict_threads="auto"` (`agents.common.threads`: one thread '
+        "below 20M parameters, every core above, ONNX Runtime's threads not spinning; torch's "
+        "threads are only lowered to it, so the TorchScript rows run the process's count).",
         "",
         "## Checks",
         "",
@@ -870,9 +962,44 @@ def markdown(results: dict) -> str:
         ],
         "",
     ]
+    if "threads" in results:
+        lines += threads_markdown(results["threads"])
     if "training" in results:
         lines += training_markdown(results)
     return "\n".join(lines)
+
+
+def threads_markdown(rows: list[dict]) -> list[str]:
+    """The predict-threads table: idle and busy cells side by side per configuration."""
+    cells: dict[tuple, dict[int, dict]] = {}
+    for row in rows:
+        key = (row["network"], row["backend"], row["threads"], row["spinning"], row["auto"])
+        cells.setdefault(key, {})[row["busy_loops"]] = row
+    busy = max((row["busy_loops"] for row in rows), default=0)
+    lines = [
+        "## Predict threads per network",
+        "",
+        "Batch-1 `predict` at midpoint NFE 2 (the process's torch threads raised to the core "
+        "count for this section, so `predict_threads` is what limits them), on the idle "
+        f"machine and beside {busy} busy-loop processes (one per core). *auto*: the count "
+        '`predict_threads="auto"` picks for that network. ONNX Runtime rows are the '
+        "library's session (spin-waiting off when it has several threads) unless marked "
+        "*spinning* (ONNX Runtime's default, timed on the session directly). Cells: median / "
+        "p95 ms per chunk.",
+        "",
+        f"| network | backend | threads | idle | {busy} busy loops |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for (network, backend, threads, spinning, auto), by_busy in cells.items():
+        name = {"torchscript": "TorchScript", "onnxruntime": "ONNX Runtime"}[backend]
+        name += ", spinning" if spinning else ""
+        mark = " (auto)" if auto else ""
+        idle, loaded = by_busy.get(0), by_busy.get(busy)
+        lines.append(
+            f"| {network} | {name} | {threads}{mark} | {_ms(idle)} | "
+            f"{_ms(loaded) if busy else '-'} |"
+        )
+    return [*lines, ""]
 
 
 PATH_NAMES = {"fast": "TorchScript", "onnxruntime": "ONNX Runtime"}
@@ -1043,8 +1170,10 @@ def main() -> None:
     results["backends"] = backend_section(lowdim, config["calls"], config["compile"])
     print("optimiser", flush=True)
     results["optimizer"] = optimizer_section(config["optimizer_steps"])
-    print("contention", flush=True)
+    print("threads", flush=True)
     results["machine"]["load_average_before_contention"] = os.getloadavg()[0]
+    results["threads"] = threads_section(config["contention_calls"])
+    print("contention", flush=True)
     results["contention"] = contention_section(
         config["contention_calls"], config["contention_steps"]
     )

@@ -40,7 +40,7 @@ from agents.common.onnx_runtime import (
     weights_version,
 )
 from agents.common.predict_state import PredictState, check_predict_inputs
-from agents.common.threads import PREDICT_THREADS, torch_threads
+from agents.common.threads import PREDICT_THREADS, predict_threads_for, torch_threads
 from agents.policies import ChunkPolicy
 
 if TYPE_CHECKING:
@@ -72,8 +72,9 @@ class PredictionMixin:
     fast_predict: bool = True
     #: Where the fast path runs: "torchscript" or "onnxruntime" (see the module docstring).
     predict_backend: str = "torchscript"
-    #: Torch threads `predict` runs with (None: torch's setting); see `agents.common.threads`.
-    predict_threads: int | None = PREDICT_THREADS
+    #: Threads `predict` runs with: ``"auto"`` (per network), a count, or None (torch's
+    #: setting); see `agents.common.threads`. Torch's threads are only ever lowered to it.
+    predict_threads: int | str | None = PREDICT_THREADS
 
     @property
     def inference_model(self: BaseAgent) -> ChunkPolicy:
@@ -182,6 +183,9 @@ class PredictionMixin:
                 " (use 'torchscript', or load the agent with device='cpu')"
             )
         model = self.inference_model
+        threads = predict_threads_for(
+            self.predict_threads, model, onnxruntime=backend == "onnxruntime"
+        )
         # Identity, not equality: a rebuilt network or refitted normaliser is a new object.
         # A traced graph is specialised to its batch size; the ONNX graph's batch is dynamic.
         built_from: tuple[Any, ...] = (
@@ -192,7 +196,7 @@ class PredictionMixin:
             id(model),
             id(self.action_normalizer),
             tuple(id(n) for n in self.obs_normalizers.values()),
-            self.predict_threads,
+            threads,
         )
         cached = self._traced_samplers.get(built_from[:3])
         if cached is not None and cached.built_from == built_from:
@@ -205,9 +209,7 @@ class PredictionMixin:
             for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
                 del self._traced_samplers[key]
             weights = weight_tensors(model)
-            graph = OnnxSampler(
-                onnx_bytes(sampler, obs, noise), sampler.obs_keys, self.predict_threads
-            )
+            graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
             cached = _FastSampler(
                 graph,
                 built_from,
@@ -227,7 +229,7 @@ class PredictionMixin:
         """Obs windows ``(B, n_obs_steps, ...)`` -> chunks ``(B, horizon, A)`` in env units."""
         n = next(iter(windows.values())).shape[0]
         noise = self._initial_noise(n, deterministic)
-        with torch_threads(self.predict_threads):
+        with torch_threads(predict_threads_for(self.predict_threads, self.inference_model)):
             obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
             fast = self._fast_sampler(obs, noise)
             if fast is None:

@@ -5,9 +5,13 @@ than there are idle cores, a spinning thread holds a core that the thread it wai
 needs, and a batch-1 forward can slow down by two orders of magnitude
 (``docs/results/speed.md``, contention table). Hence:
 
-- `predict` runs with :data:`PREDICT_THREADS` torch threads (an agent's ``predict_threads``):
-  a batch-1 chunk of these networks is a chain of small kernels that one core runs about as
-  fast as two, and one thread has nobody to wait for.
+- `predict` runs with an agent's ``predict_threads`` (default ``"auto"``,
+  `predict_threads_for`): torch gets one thread, since a batch-1 chunk of these networks is
+  a chain of small kernels that one core runs about as fast as two, one thread has nobody
+  to wait for, and torch's threads collapse when other processes share the cores. ONNX
+  Runtime, whose session threads are set not to spin-wait (`agents.common.onnx_runtime`),
+  gets every core for networks of :data:`LARGE_NETWORK_PARAMS` parameters or more: their
+  batch-1 forward streams weights beyond the caches, and each core adds bandwidth.
 - `warn_if_oversubscribed` warns once per process when torch's threads plus the load of
   other processes exceed the cores; `learn` calls it before training.
 - ``agents`` sets ``OMP_WAIT_POLICY=PASSIVE`` when it is imported before torch and the
@@ -24,8 +28,10 @@ from contextlib import contextmanager
 
 import torch
 
-#: Torch threads `predict` uses by default (None: whatever torch is set to).
-PREDICT_THREADS: int | None = 1
+#: Threads `predict` uses by default: "auto" picks them per network (`predict_threads_for`).
+PREDICT_THREADS: int | str | None = "auto"
+#: From this many parameters on, "auto" gives ONNX Runtime every core (module docstring).
+LARGE_NETWORK_PARAMS = 20_000_000
 
 # The process's CPU time and wall clock at import, to tell its own load from others'.
 _START_WALL, _START_CPU = time.monotonic(), time.process_time()
@@ -76,6 +82,34 @@ def warn_if_oversubscribed(threads: int | None = None) -> bool:
     return oversubscribed
 
 
+def predict_threads_for(
+    setting: int | str | None, model: torch.nn.Module, onnxruntime: bool = False
+) -> int | None:
+    """The threads ``setting`` (an agent's ``predict_threads``) gives ``model``'s predict.
+
+    Args:
+        setting: A positive thread count, None (the runtime's own setting) or ``"auto"``:
+            one thread, except `available_cores` for ONNX Runtime on a network of
+            :data:`LARGE_NETWORK_PARAMS` parameters or more.
+        model: The network `predict` runs.
+        onnxruntime: For an ONNX Runtime session's intra-op threads; False: for torch's
+            threads around every predict.
+
+    Raises:
+        ValueError: ``setting`` is none of those.
+    """
+    if setting == "auto":
+        if onnxruntime:
+            n_params = sum(p.numel() for p in model.parameters())
+            return available_cores() if n_params >= LARGE_NETWORK_PARAMS else 1
+        return 1
+    if setting is None or (
+        isinstance(setting, int) and not isinstance(setting, bool) and setting > 0
+    ):
+        return setting
+    raise ValueError(f"predict_threads must be 'auto', None or a positive int, got {setting!r}")
+
+
 @contextmanager
 def torch_threads(n: int | None) -> Iterator[None]:
     """Run the block with at most ``n`` torch threads (None: unchanged), then restore."""
@@ -91,9 +125,11 @@ def torch_threads(n: int | None) -> Iterator[None]:
 
 
 __all__ = [
+    "LARGE_NETWORK_PARAMS",
     "PREDICT_THREADS",
     "available_cores",
     "other_load",
+    "predict_threads_for",
     "torch_threads",
     "warn_if_oversubscribed",
 ]

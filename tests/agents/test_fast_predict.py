@@ -17,7 +17,7 @@ from agent_test_utils import IMAGE_SIZE, make_agent, random_episodes
 
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
-from agents.common.threads import torch_threads, warn_if_oversubscribed
+from agents.common.threads import predict_threads_for, torch_threads, warn_if_oversubscribed
 
 OBS_DIM, ACT_DIM = 3, 2
 #: Deployment loads the artifact with torch.jit, which torch marks deprecated.
@@ -217,3 +217,47 @@ def test_oversubscription_warns_once(monkeypatch: pytest.MonkeyPatch) -> None:
     assert not warn_if_oversubscribed(threads=1)
     monkeypatch.setattr(threads, "other_load", lambda: 0.0)
     assert not warn_if_oversubscribed(threads=2)
+
+
+def test_auto_predict_threads_keep_torch_on_one_thread_and_scale_onnx_with_size(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import agents.common.threads as threads
+
+    monkeypatch.setattr(threads, "available_cores", lambda: 4)
+    monkeypatch.setattr(threads, "LARGE_NETWORK_PARAMS", 110)
+    small, large = torch.nn.Linear(10, 9), torch.nn.Linear(10, 10)  # 99 and 110 parameters
+    assert predict_threads_for("auto", large) == 1  # torch: one thread whatever the size
+    assert predict_threads_for("auto", large, onnxruntime=True) == 4
+    assert predict_threads_for("auto", small, onnxruntime=True) == 1
+    assert predict_threads_for(3, large, onnxruntime=True) == 3
+    assert predict_threads_for(None, small) is None
+    for bad in (0, -1, 1.5, True, "fast"):
+        with pytest.raises(ValueError, match=f"predict_threads must be .* got {bad!r}"):
+            predict_threads_for(bad, small)
+
+
+def test_predict_runs_torch_with_its_predict_threads_and_refuses_bad_ones() -> None:
+    agent = chunked(trained(CotAgent, "MlpPolicy", "euler", 1))
+    obs = windows(agent, 2)
+    seen = []
+    forward = agent.inference_model.forward
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return forward(*args, **kwargs)
+
+    agent.fast_predict = False
+    agent.inference_model.forward = spy
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        agent.predict(obs)  # the default, "auto": one torch thread
+        agent.predict_threads = None
+        agent.predict(obs)
+        assert seen == [1, 2]
+        agent.predict_threads = "all"
+        with pytest.raises(ValueError, match="predict_threads must be 'auto', None or a"):
+            agent.predict(obs)
+    finally:
+        torch.set_num_threads(previous)

@@ -154,3 +154,26 @@ def test_onnx_export_runs_with_onnxruntime_alone(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     subprocess.run([sys.executable, "-I", "-c", script], check=True, cwd=tmp_path, env=env)
     np.testing.assert_allclose(np.load(tmp_path / "chunk.npy"), expected, atol=1e-5)
+
+
+def test_auto_threads_give_a_large_network_every_core_without_spinning(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import agents.common.threads as threads
+
+    agent = chunked(trained(CotAgent, "MlpPolicy", "euler", 1))
+    agent.predict_backend = "onnxruntime"
+    obs = windows(agent, 1)
+
+    def session_options():
+        agent.predict(obs)
+        (fast,) = agent._traced_samplers.values()
+        return fast.graph.session.get_session_options()
+
+    monkeypatch.setattr(threads, "available_cores", lambda: 3)
+    small = session_options()
+    assert small.intra_op_num_threads == 1
+    monkeypatch.setattr(threads, "LARGE_NETWORK_PARAMS", 1)  # now the MLP counts as large
+    large = session_options()  # a new thread count rebuilds the session
+    assert large.intra_op_num_threads == 3
+    assert large.get_session_config_entry("session.intra_op.allow_spinning") == "0"
