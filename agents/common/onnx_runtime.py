@@ -168,8 +168,8 @@ class OnnxSampler:
         if threads is not None:
             options.intra_op_num_threads = threads
         if threads != 1:
-            # Spinning threads hold cores the others need when the machine is shared, and
-            # even on idle cores the batch-1 U-Nets ran no faster with it (speed.md).
+            # A spinning thread holds a core that the others need when the machine is shared
+            # (speed.md, "Predict threads per network").
             options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         source = model if isinstance(model, bytes) else str(model)
         self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])

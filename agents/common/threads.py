@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -36,6 +37,7 @@ LARGE_NETWORK_PARAMS = 20_000_000
 # The process's CPU time and wall clock at import, to tell its own load from others'.
 _START_WALL, _START_CPU = time.monotonic(), time.process_time()
 _warned = False
+_PARAMETER_COUNTS: weakref.WeakKeyDictionary[torch.nn.Module, int] = weakref.WeakKeyDictionary()
 
 
 def available_cores() -> int:
@@ -82,6 +84,14 @@ def warn_if_oversubscribed(threads: int | None = None) -> bool:
     return oversubscribed
 
 
+def parameter_count(model: torch.nn.Module) -> int:
+    """``model``'s number of parameters, counted once per module (predict asks every call)."""
+    count = _PARAMETER_COUNTS.get(model)
+    if count is None:
+        count = _PARAMETER_COUNTS[model] = sum(p.numel() for p in model.parameters())
+    return count
+
+
 def predict_threads_for(
     setting: int | str | None, model: torch.nn.Module, onnxruntime: bool = False
 ) -> int | None:
@@ -100,8 +110,7 @@ def predict_threads_for(
     """
     if setting == "auto":
         if onnxruntime:
-            n_params = sum(p.numel() for p in model.parameters())
-            return available_cores() if n_params >= LARGE_NETWORK_PARAMS else 1
+            return available_cores() if parameter_count(model) >= LARGE_NETWORK_PARAMS else 1
         return 1
     if setting is None or (
         isinstance(setting, int) and not isinstance(setting, bool) and setting > 0
