@@ -138,6 +138,7 @@ __all__ = [
     "PREDICT_THREADS",
     "available_cores",
     "other_load",
+    "parameter_count",
     "predict_threads_for",
     "torch_threads",
     "warn_if_oversubscribed",
