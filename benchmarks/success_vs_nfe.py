@@ -727,17 +727,13 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
         "actions normalised to [-1, 1]; episode length in env steps.",
         "",
     ]
-    if any(t["notes"] for t in results["tasks"].values()):
-        lines += [
-            "**Not the full benchmark:** "
-            + "; ".join(
-                f"{task}: {', '.join(t['notes'])}"
-                for task, t in results["tasks"].items()
-                if t["notes"]
-            )
-            + ".",
-            "",
-        ]
+    not_run = [task for task in TASKS if task not in results["tasks"]]
+    gaps = [f"not run: {', '.join(not_run)}"] if not_run else []
+    gaps += [
+        f"{task}: {', '.join(t['notes'])}" for task, t in results["tasks"].items() if t["notes"]
+    ]
+    if gaps:
+        lines += ["**Not the full benchmark:** " + "; ".join(gaps) + ".", ""]
     lines += [
         "## Headline comparisons",
         "",
