@@ -30,15 +30,24 @@ def describe_machine() -> str:
     )
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a unique temp file renamed into place, so a killed
-    write (or a second process writing the same file) never leaves a torn file."""
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` via a unique temp file renamed into place, so a killed
+    write (or a second process writing the same file) never leaves a torn file. The file
+    gets the permissions a plain ``open`` would give it (the umask's), not the temp file's."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(
-        "w", dir=path.parent, prefix=f".{path.name}.", delete=False
-    ) as tmp:
-        tmp.write(text)
-    os.replace(tmp.name, path)
+        "w" if isinstance(data, str) else "wb", dir=path.parent, prefix=f".{path.name}.",
+        delete=False,
+    ) as tmp:  # fmt: skip
+        tmp.write(data)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp.name, 0o666 & ~umask)
+        os.replace(tmp.name, path)
+    except BaseException:
+        Path(tmp.name).unlink(missing_ok=True)
+        raise
 
 
 class StepTimer(BaseCallback):

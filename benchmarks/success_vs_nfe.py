@@ -57,6 +57,7 @@ over two cores).
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import multiprocessing
 import os
@@ -153,12 +154,10 @@ def save_figure(fig: Any, path: Path) -> None:
     """Save a matplotlib figure as a PNG atomically (a temp file, then a rename) and close it."""
     import matplotlib.pyplot as plt
 
-    with tempfile.NamedTemporaryFile(
-        dir=path.parent, prefix=f".{path.name}.", suffix=".png", delete=False
-    ) as tmp:
-        fig.savefig(tmp.name, dpi=100)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
     plt.close(fig)
-    os.replace(tmp.name, path)
+    write_atomic(path, buffer.getvalue())
 
 
 def demo_dataset(task: str, obs_mode: str, demos: int, root: Path) -> Path:
