@@ -848,9 +848,8 @@ def markdown(results: dict) -> str:
         + mode
         + f"; wall time {results['wall_s'] / 60:.1f} min. The process runs "
         f"{m['torch_threads']} torch thread(s) (`--threads`); `predict` runs with the "
-        'library default `predict_threads="auto"` (`agents.common.threads`: one thread '
-        "below 20M parameters, every core above, ONNX Runtime's threads not spinning; torch's "
-        "threads are only lowered to it, so the TorchScript rows run the process's count).",
+        'library default `predict_threads="auto"` (`agents.common.threads`: one torch '
+        "thread; ONNX Runtime every core from 20M parameters, its threads not spinning).",
         "",
         "## Checks",
         "",
