@@ -49,6 +49,8 @@ import tempfile
 import time
 import tracemalloc
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -424,6 +426,20 @@ CONTENTION_MODES = {
 }
 
 
+@contextmanager
+def busy_loops(n: int) -> Iterator[int]:
+    """Run the block beside ``n`` busy-loop processes (one core each); yields ``n``."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    if spinners:
+        time.sleep(1.0)  # let them take their cores
+    try:
+        yield n
+    finally:
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
+
+
 def contention_child(mode: str, calls: int, steps: int) -> None:
     """Predict and train in this fresh process under ``mode``'s defaults; print JSON.
 
@@ -469,14 +485,7 @@ def contention_section(calls: int, steps: int) -> list:
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
     rows = []
     for busy in (False, True):
-        spinners = []
-        if busy:
-            spinners = [
-                subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                for _ in range(os.cpu_count() or 1)
-            ]
-            time.sleep(1.0)
-        try:
+        with busy_loops((os.cpu_count() or 1) if busy else 0) as n_busy:
             for mode in CONTENTION_MODES:
                 first = "torch" if mode.startswith("before") else "agents"
                 code = (
@@ -493,12 +502,8 @@ def contention_section(calls: int, steps: int) -> list:
                     timeout=900,
                 )
                 stats = json.loads(out.stdout.strip().splitlines()[-1])
-                rows.append({"busy_loops": len(spinners), "mode": mode, **stats})
+                rows.append({"busy_loops": n_busy, "mode": mode, **stats})
                 print(f"  contention {rows[-1]}", flush=True)
-        finally:
-            for spinner in spinners:
-                spinner.kill()
-                spinner.wait()
     return rows
 
 
@@ -551,14 +556,7 @@ def threads_section(calls: int) -> list:
     rows = []
     try:
         for busy in (False, True):
-            spinners = []
-            if busy:
-                spinners = [
-                    subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                    for _ in range(os.cpu_count() or 1)
-                ]
-                time.sleep(1.0)
-            try:
+            with busy_loops((os.cpu_count() or 1) if busy else 0) as n_busy:
                 for name, agent in agents.items():
                     auto = {
                         b: predict_threads_for("auto", agent.inference_model, b == "onnxruntime")
@@ -575,16 +573,12 @@ def threads_section(calls: int) -> list:
                             times = predict_latency(agent, window, n)
                         row = {
                             "network": name, "backend": backend, "threads": threads,
-                            "spinning": bool(spinning), "busy_loops": len(spinners),
+                            "spinning": bool(spinning), "busy_loops": n_busy,
                             "auto": threads == auto[backend] and not spinning, **summary(times),
                         }  # fmt: skip
                         rows.append(row)
                         print(f"  threads {row}", flush=True)
                     agent.predict_backend, agent.predict_threads = "torchscript", "auto"
-            finally:
-                for spinner in spinners:
-                    spinner.kill()
-                    spinner.wait()
     finally:
         torch.set_num_threads(previous)
     return rows
