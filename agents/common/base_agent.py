@@ -10,6 +10,7 @@ differs: what they fit before training (``_prepare_training``), how a training b
 from __future__ import annotations
 
 import dataclasses
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -40,6 +41,13 @@ def _fused_adamw(device: torch.device) -> bool | None:
     ):
         return True
     return None
+
+
+@functools.cache
+def setting_names(config_class: type) -> frozenset[str]:
+    """The field names of a config dataclass, computed once per class (``predict`` reads
+    settings as agent attributes on every call)."""
+    return frozenset(f.name for f in dataclasses.fields(config_class))
 
 
 class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
@@ -113,7 +121,7 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
             raise TypeError(
                 f"{cls.__name__} takes a {cls.config_class.__name__}, got {type(base).__name__}"
             )
-        names = {f.name for f in dataclasses.fields(base)}
+        names = setting_names(type(base))
         unknown = [key for key in settings if key not in names]
         if unknown:
             hints = "; ".join(cls.setting_hints[k] for k in unknown if k in cls.setting_hints)
@@ -127,7 +135,7 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         # Settings read as attributes (``agent.horizon``, ``agent.batch_size``) come from the
         # config, their one home; the network and EMA (``policy``, ``ema``) are attributes.
         config = self.__dict__.get("config")
-        if config is not None and name in {f.name for f in dataclasses.fields(config)}:
+        if config is not None and name in setting_names(type(config)):
             return getattr(config, name)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import operator
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -138,6 +139,9 @@ def weight_tensors(module: nn.Module) -> list[torch.Tensor]:
     return [*module.parameters(), *module.buffers()]
 
 
+_VERSION = operator.attrgetter("_version")
+
+
 def weights_version(tensors: list[torch.Tensor]) -> int:
     """A number that changes whenever one of ``tensors`` is written in place.
 
@@ -145,7 +149,7 @@ def weights_version(tensors: list[torch.Tensor]) -> int:
     updates and ``load_state_dict`` all bump it, so a session built at one version holds
     the weights of that version.
     """
-    return sum(t._version for t in tensors)
+    return sum(map(_VERSION, tensors))
 
 
 class OnnxSampler:
