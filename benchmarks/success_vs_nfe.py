@@ -1,7 +1,8 @@
-"""Success vs NFE: CFM, OT-CFM, COT and Diffusion Policy on six tasks, one sampler grid.
+"""Success vs NFE: CFM, OT-CFM, COT and Diffusion Policy on seven tasks, one sampler grid.
 
 For each task (push-T with keypoint observations, PointMaze Medium, Fetch push, Meta-World
-push, pick-place and assembly, each in its default low-dim observation mode), every method
+push, pick-place and assembly, each in its default low-dim observation mode, and push-T on
+pixels at a reduced budget), every method
 trains on the same demos with the same network, batch, learning rate and number of steps:
 the task's own recipe (`cot_gym.tasks.TaskSpec.agent_settings`: on push-T the ``"small"``
 ``UnetPolicy``, lr 5e-4, batch 64; elsewhere ``MlpPolicy``, width 256, 3 blocks, lr 1e-3,
@@ -24,6 +25,11 @@ Default budgets (one process, one torch thread, batches built in-process):
 - push-T: the recipe of ``docs/results/pusht_recipe.md``, 1000 demos and 30,000 steps
   (about an hour of one core per method there: the task's budget is the recipe's);
 - the other tasks: 200 demos and 30,000 steps of the MLP, under half an hour per method;
+- ``pusht-pixels``: push-T on camera frames plus the agent's position (``pixels_agent_pos``)
+  through the task's pixel network (``CnnUnetPolicy``: ResNet-18 encoder per frame, the
+  "cpu" U-Net) with COT's conditions from the image PCA, at a reduced, stated budget of
+  100 demos and 500 steps of batch 32 (a step costs about 2 s of one core; the report
+  marks these numbers as a pipeline check, not a comparison);
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second).
 
 Runs are cached under ``--out`` as ``<task>/<method>-s<seed>/`` (``model.zip``, the
@@ -91,13 +97,15 @@ from cot_gym.train import (
 
 @dataclass(frozen=True)
 class Budget:
-    """Demos collected (expert episodes, seeds 0 ..) and gradient steps of one run."""
+    """Demos collected (expert episodes, seeds 0 ..), gradient steps and, where the task's
+    own would not fit the CPU, the batch size (None: the task's) of one run."""
 
     demos: int
     steps: int
+    batch_size: int | None = None
 
 
-#: Default budget per task (see the module docstring for the CPU minutes they cost).
+#: Default budget per benchmark task (see the module docstring for the CPU minutes).
 TASKS = {
     "pusht": Budget(demos=1000, steps=30_000),
     "pointmaze-medium": Budget(demos=200, steps=30_000),
@@ -105,9 +113,20 @@ TASKS = {
     "mw-push": Budget(demos=200, steps=30_000),
     "mw-pick-place": Budget(demos=200, steps=30_000),
     "mw-assembly": Budget(demos=200, steps=30_000),
+    "pusht-pixels": Budget(demos=100, steps=500, batch_size=32),
+}
+#: Benchmark tasks that are a registry task in another observation mode than its first.
+OBS_VARIANTS = {"pusht-pixels": ("pusht", "pixels_agent_pos")}
+#: Tasks whose default budget is far below what the method needs, and why.
+REDUCED_BUDGETS = {
+    "pusht-pixels": "a reduced budget: a pixel training step (ResNet-18 encoder, batch 32) "
+    "costs about 2 s of one CPU core, so these runs show that the pixel pipeline works "
+    "end to end, not how the methods compare once trained",
 }
 QUICK_TASKS = ("pusht", "pointmaze-medium")
 QUICK_BUDGET = Budget(demos=3, steps=20)
+#: Quick budgets of tasks whose step would make `QUICK_BUDGET` take minutes.
+QUICK_BUDGETS = {"pusht-pixels": Budget(demos=3, steps=4, batch_size=4)}
 QUICK_EVAL_EPISODES = 2
 DEFAULT_EVAL_EPISODES = 50
 #: ``--methods`` keys (those of `cot_gym.train.METHODS`) -> the names the tables use.
@@ -133,6 +152,12 @@ RUN_FILE = "evals.json"
 #: The key under which the report's JSON keeps the run records it was built from.
 RECORDS_KEY = "runs"
 STEM = "success_vs_nfe"
+
+
+def task_and_mode(task: str) -> tuple[str, str]:
+    """The registry task and observation mode a benchmark task trains and evaluates on."""
+    name, obs_mode = OBS_VARIANTS.get(task, (task, None))
+    return name, obs_mode or get_task(name).default_obs_mode
 
 
 def samplers_of(method: str) -> tuple[tuple[str, int], ...]:
@@ -311,14 +336,15 @@ def run_one(
     A model trained by this call starts a new ``evals.json``: records of an earlier model
     are not kept for it.
     """
-    obs_mode = get_task(task).default_obs_mode
-    dataset = demo_dataset(task, obs_mode, budget.demos, out / "datasets")
+    name, obs_mode = task_and_mode(task)
+    dataset = demo_dataset(name, obs_mode, budget.demos, out / "datasets")
     run_dir = out / task / f"{method}-s{seed}"
     settings = TrainSettings(
-        task=task,
+        task=name,
         obs_mode=obs_mode,
         method=method,
         steps=budget.steps,
+        batch_size=budget.batch_size,
         seed=seed,
         device="cpu",
         num_workers=0,
@@ -353,7 +379,7 @@ def run_one(
         if old is not None and (old["n_episodes"], old["first_seed"]) == (eval_episodes, EVAL_SEED):
             continue
         run["evals"][label] = evaluate_sampler(
-            run_dir / "model.zip", task, obs_mode, solver, nfe, eval_episodes, trace=not quick
+            run_dir / "model.zip", name, obs_mode, solver, nfe, eval_episodes, trace=not quick
         )
         write_json(path, run)
         r = run["evals"][label]
@@ -570,6 +596,8 @@ def task_notes(task: str, methods: dict[str, list[dict[str, Any]]]) -> list[str]
     notes = []
     if any(r["quick"] for r in every):
         notes.append("quick mode (tiny budgets): these numbers say nothing about the methods")
+    elif task in REDUCED_BUDGETS:
+        notes.append(REDUCED_BUDGETS[task])
     elif (
         default is not None
         and any(demos < default.demos or steps < default.steps for _, demos, steps in budgets)
@@ -965,10 +993,12 @@ def main(argv: list[str] | None = None) -> None:
         )
         units = []
         for task in tasks:
-            default = QUICK_BUDGET if args.quick else TASKS[task]
-            budget = Budget(args.episodes or default.demos, args.steps or default.steps)
+            default = QUICK_BUDGETS.get(task, QUICK_BUDGET) if args.quick else TASKS[task]
+            budget = replace(
+                default, demos=args.episodes or default.demos, steps=args.steps or default.steps
+            )
             # Collected here, once, before any run of the task needs the demos.
-            demo_dataset(task, get_task(task).default_obs_mode, budget.demos, out / "datasets")
+            demo_dataset(*task_and_mode(task), budget.demos, out / "datasets")
             units += [
                 (task, method, seed, budget, eval_episodes, out, args.quick)
                 for seed in range(args.seeds)

@@ -73,3 +73,22 @@ def test_quick_mode_fills_every_cell_and_reruns_only_what_is_missing(tmp_path):
     for key in ("episode_success", "episode_score", "episode_length"):
         assert redone[key] == dropped[key]  # the saved agent and its noise stream repeat
     assert (docs_md.stat().st_mtime_ns if docs_md.exists() else None) == docs_before
+
+
+def test_pixel_push_t_trains_the_image_network_and_fills_its_grid(tmp_path):
+    """push-T on pixels runs the same pipeline: camera frames plus the agent position into
+    `CnnUnetPolicy` (COT's conditions from the image PCA), every sampler recorded. (DP on
+    pixels is the same code path but for the agent class; it is left out for CI time.)"""
+    runs = tmp_path / "runs"
+    quick(runs, "--tasks", "pusht-pixels", "--methods", "cot", "--eval-episodes", "1")
+
+    results = json.loads((runs / "results" / "success_vs_nfe.json").read_text())
+    t = results["tasks"]["pusht-pixels"]
+    assert t["obs_mode"] == "pixels_agent_pos" and list(t["methods"]) == ["cot"]
+    assert t["agent"]["policy"] == "CnnUnetPolicy" and t["agent"]["batch_size"] == 4
+    record = json.loads((runs / "pusht-pixels" / "cot-s0" / "evals.json").read_text())
+    assert {(e["solver"], e["nfe"]) for e in record["evals"].values()} == FLOW_GRID
+    assert record["steps"] == 4 and record["task"] == "pusht-pixels"
+    assert all(e["score_name"] == "mean max coverage" for e in record["evals"].values())
+    md = (runs / "results" / "success_vs_nfe.md").read_text()
+    assert "## pusht-pixels (pixels_agent_pos observations)" in md
