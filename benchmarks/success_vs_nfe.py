@@ -585,12 +585,23 @@ def shared_settings(agent: dict[str, Any]) -> dict[str, Any]:
     return shared
 
 
-def task_notes(task: str, methods: dict[str, list[dict[str, Any]]]) -> list[str]:
-    """What keeps a task's runs from being the full, like-for-like benchmark."""
+def task_notes(
+    task: str,
+    methods: dict[str, list[dict[str, Any]]],
+    carried_seeds: dict[str, list[int]] | None = None,
+) -> list[str]:
+    """What keeps a task's runs from being the full, like-for-like benchmark.
+
+    ``carried_seeds``: the training seeds of the methods whose rows an earlier report
+    carries (`with_carried_methods`); they are not missing.
+    """
+    carried_seeds = carried_seeds or {}
     every = [r for rs in methods.values() for r in rs]
     budgets = sorted({(r["demos"], r["demos_collected"], r["steps"]) for r in every})
     eval_episodes = {e["n_episodes"] for r in every for e in r["evals"].values()}
     seeds = {METHODS[m]: [r["seed"] for r in rs] for m, rs in methods.items()}
+    seeds |= {METHODS[m]: list(s) for m, s in carried_seeds.items()}
+    seeds = {METHODS[m]: seeds[METHODS[m]] for m in METHODS if METHODS[m] in seeds}
     agents = {json.dumps(shared_settings(r["agent"])) for r in every}
     default = TASKS.get(task)
     notes = []
@@ -609,7 +620,7 @@ def task_notes(task: str, methods: dict[str, list[dict[str, Any]]]) -> list[str]
         notes.append(f"methods trained with different agent settings {sorted(agents)}")
     if len({tuple(s) for s in seeds.values()}) > 1:
         notes.append(f"methods have different training seeds {seeds}")
-    missing = [METHODS[m] for m in METHODS if m not in methods]
+    missing = [METHODS[m] for m in METHODS if m not in methods and m not in carried_seeds]
     missing += [
         f"{METHODS[m]} s{r['seed']} {label_of(*s)}"
         for m, rs in methods.items()
@@ -709,17 +720,29 @@ def verdict_lines(task: str, t: dict[str, Any] | None) -> list[str]:
     lines = [f"### {task}", ""]
     if t["notes"]:
         lines += ["Caveat: " + "; ".join(t["notes"]) + ".", ""]
-    for key, name in (
-        ("cot_nfe2_vs_dp_ddim20", "COT at NFE 2 (midpoint) matches DP at DDIM 20"),
-        ("cot_nfe2_vs_cfm_nfe4", "COT at NFE 2 (midpoint) matches CFM at NFE 4 (midpoint)"),
+    carried = t.get("carried_methods", {})
+
+    def why_not(pair: tuple[str, str]) -> str:
+        if set(pair) <= set(t["methods"]) and set(pair) & set(carried):
+            names = " and ".join(METHODS[m] for m in pair if m in carried)
+            return f"{names} carried over from an earlier report without its episodes"
+        return "a run is missing"
+
+    for key, name, pair in (
+        ("cot_nfe2_vs_dp_ddim20", "COT at NFE 2 (midpoint) matches DP at DDIM 20", ("cot", "dp")),
+        (
+            "cot_nfe2_vs_cfm_nfe4",
+            "COT at NFE 2 (midpoint) matches CFM at NFE 4 (midpoint)",
+            ("cot", "cfm"),
+        ),
     ):
         lines.append(
             _comparison(name, v[key], score)
             if v[key]
-            else f"- {name}: not computed (a run is missing)."
+            else f"- {name}: not computed ({why_not(pair)})."
         )
     if not v["ot_vs_cot"]:
-        lines.append("- OT-CFM below COT: not computed (a run is missing).")
+        lines.append(f"- OT-CFM below COT: not computed ({why_not(('ot', 'cot'))}).")
     else:
         for metric in ("success", "score"):
             below = [lab for lab, r in v["ot_vs_cot"].items() if r[metric]["verdict"] == "below"]
@@ -731,6 +754,14 @@ def verdict_lines(task: str, t: dict[str, Any] | None) -> list[str]:
                 f" above at {len(above)} ({', '.join(above) or 'none'}), level elsewhere."
             )
     return [*lines, ""]
+
+
+def by_date(carried: dict[str, str]) -> dict[str, list[str]]:
+    """``{method: report date}`` -> ``{report date: [method, ...]}``, in order."""
+    out: dict[str, list[str]] = {}
+    for method, date in carried.items():
+        out.setdefault(date, []).append(method)
+    return out
 
 
 def write_markdown(results: dict[str, Any], path: Path) -> None:
@@ -798,6 +829,12 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
                 " were not kept, so these are that report's numbers, not recomputed."
                 if "carried_from" in t
                 else ""
+            )
+            + "".join(
+                f" **{', '.join(METHODS[m] for m in ms)} carried over from the report of "
+                f"{date}**: those run records were not kept, so their rows are that report's "
+                "numbers (same demos, steps and settings), not recomputed."
+                for date, ms in by_date(t.get("carried_methods", {})).items()
             ),
             "",
             f"![{task}]({STEM}_{task}.png)",
@@ -913,6 +950,61 @@ def carried_tasks(previous: dict[str, Any], runs: dict[str, Any]) -> dict[str, A
     }
 
 
+def with_carried_methods(
+    task: str,
+    t: dict[str, Any],
+    methods: dict[str, list[dict[str, Any]]],
+    old: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """``t`` (a task's summary of its run records ``methods``) plus the rows an earlier
+    report carried for that task (``old``) of the methods no record backs.
+
+    A carried row stays beside the new runs only when both were trained with the same
+    observations, demos, steps and agent settings (the benchmark's like-for-like rule);
+    otherwise the new runs replace the carried summary. A headline comparison keeps the
+    carried verdict while neither of its methods has new runs; one between a carried and a
+    new method needs the carried method's episodes, which were not kept, so it is left out.
+    """
+    if old is None:
+        return t
+    dates = old.get("carried_methods") or (
+        dict.fromkeys(old["methods"], old["carried_from"]) if "carried_from" in old else {}
+    )
+    carried = {m: date for m, date in dates.items() if m not in methods}
+    same = all(old[k] == t[k] for k in ("obs_mode", "demos", "steps")) and {
+        **old["agent"],
+        "policy_kwargs": resolved_network(old["agent"]["policy_kwargs"]),
+    } == {**t["agent"], "policy_kwargs": resolved_network(t["agent"]["policy_kwargs"])}
+    if not carried or not same:
+        return t
+    order = list(METHODS)
+    merged = {**t["methods"], **{m: old["methods"][m] for m in carried}}
+    seeds = {**t["seeds"], **{m: old["seeds"][m] for m in carried}}
+    verdicts = dict(t["verdicts"])
+    involved = {
+        "cot_nfe2_vs_dp_ddim20": ("cot", "dp"),
+        "cot_nfe2_vs_cfm_nfe4": ("cot", "cfm"),
+        "ot_vs_cot": ("ot", "cot"),
+    }
+    for key, pair in involved.items():
+        if not any(m in methods for m in pair):
+            verdicts[key] = old["verdicts"][key]
+    carried_names = {METHODS[m] for m in carried}
+    return {
+        **t,
+        "eval_episodes": sorted(set(t["eval_episodes"]) | set(old["eval_episodes"])),
+        "seeds": {m: seeds[m] for m in order if m in seeds},
+        "notes": task_notes(task, methods, {m: old["seeds"][m] for m in carried}),
+        "imported": {
+            **{k: v for k, v in old.get("imported", {}).items() if k.split()[0] in carried_names},
+            **t["imported"],
+        },
+        "methods": {m: merged[m] for m in order if m in merged},
+        "verdicts": verdicts,
+        "carried_methods": {m: carried[m] for m in order if m in carried},
+    }
+
+
 def report(out: Path, results_dir: Path) -> None:
     """Write the md, JSON and PNGs to ``results_dir`` from the runs cached under ``out``.
 
@@ -928,10 +1020,16 @@ def report(out: Path, results_dir: Path) -> None:
     if not runs and not carried:
         raise SystemExit(f"no runs under {out} and no earlier report in {results_dir}")
     every = [r for ms in runs.values() for rs in ms.values() for r in rs]
-    old = previous.get("config", {}) if carried else {}
+    earlier = previous.get("tasks", {})
+    tasks = {
+        task: with_carried_methods(task, t, runs[task], earlier.get(task))
+        for task, t in summarise(runs).items()
+    }
+    tasks |= carried
+    keeps_old = carried or any("carried_methods" in t for t in tasks.values())
+    old = previous.get("config", {}) if keeps_old else {}
     machines = sorted({r["machine"] for r in every} | set(old.get("machines", [])))
     trained = sorted([r["trained_at"] for r in every] + old.get("trained", []))
-    tasks = {**summarise(runs), **carried}
     results = {
         "config": {
             "out": str(out),

@@ -3,7 +3,8 @@
 The tables must survive a deleted run cache (a new checkout, runs trained on another
 machine): the JSON twin keeps every record, a later report rebuilds the same numbers from
 it, and a run cached again replaces the kept record of its (task, method, seed). A report
-written before records were kept has only summaries; its tasks are carried, marked.
+written before records were kept has only summaries; its tasks are carried, marked, and
+a new run of a task's missing method joins its carried rows when both share the budget.
 """
 
 import json
@@ -96,6 +97,42 @@ def test_a_report_without_records_has_its_tasks_carried_and_marked(tmp_path):
     md = (results / "success_vs_nfe.md").read_text()
     assert "**Carried over from the report of 2026-01-02 00:00 UTC**" in md
 
-    # A cached run of the carried task replaces the carried summary.
-    write_run(out, "pointmaze-medium", "cfm", 0, [False, False])
-    assert "carried_from" not in report(out, results)["tasks"]["pointmaze-medium"]
+    # A cached run of another method joins the carried rows (same budget and settings);
+    # a comparison between a carried and a new method needs episodes, so it is left out.
+    write_run(out, "pointmaze-medium", "ot", 0, [False, False])
+    joined = report(out, results)
+    task = joined["tasks"]["pointmaze-medium"]
+    assert "carried_from" not in task
+    assert task["carried_methods"] == {"cot": "2026-01-02 00:00 UTC"}
+    assert task["methods"]["cot"] == old["tasks"]["pointmaze-medium"]["methods"]["cot"]
+    assert success_at(joined, "pointmaze-medium", "ot") == 0.0
+    assert task["verdicts"]["ot_vs_cot"] == {}
+    assert not any("missing" in note and "COT" in note for note in task["notes"])
+    md = (results / "success_vs_nfe.md").read_text()
+    assert "**COT carried over from the report of 2026-01-02 00:00 UTC**" in md
+    assert "not computed (COT carried over from an earlier report without its episodes)" in md
+    shutil.rmtree(out)  # the joined rows survive a deleted cache too
+    assert report(out, results)["tasks"]["pointmaze-medium"] == task
+
+    # A cached run of the carried method replaces its carried row.
+    write_run(out, "pointmaze-medium", "cot", 0, [False, False])
+    replaced = report(out, results)
+    assert "carried_methods" not in replaced["tasks"]["pointmaze-medium"]
+    assert success_at(replaced, "pointmaze-medium", "cot") == 0.0
+    assert success_at(replaced, "pointmaze-medium", "ot") == 0.0  # kept from its record
+
+
+def test_carried_rows_are_dropped_beside_runs_with_another_budget(tmp_path):
+    out, results = tmp_path / "runs", tmp_path / "results"
+    write_run(out, "pointmaze-medium", "cot", 0, [True, False])
+    old = report(out, results)
+    del old["runs"]
+    (results / "success_vs_nfe.json").write_text(json.dumps(old))
+    shutil.rmtree(out)
+    write_run(out, "pointmaze-medium", "cfm", 0, [True, True])
+    run = out / "pointmaze-medium" / "cfm-s0" / "evals.json"
+    record = json.loads(run.read_text())
+    run.write_text(json.dumps({**record, "steps": 10000}))
+    task = report(out, results)["tasks"]["pointmaze-medium"]
+    assert set(task["methods"]) == {"cfm"}
+    assert "carried_methods" not in task
