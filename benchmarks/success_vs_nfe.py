@@ -540,6 +540,14 @@ def compare(a: list[float], b: list[float]) -> dict[str, Any]:
     }
 
 
+#: The two methods each headline comparison of `task_verdicts` needs.
+VERDICT_METHODS = {
+    "cot_nfe2_vs_dp_ddim20": ("cot", "dp"),
+    "cot_nfe2_vs_cfm_nfe4": ("cot", "cfm"),
+    "ot_vs_cot": ("ot", "cot"),
+}
+
+
 def task_verdicts(methods: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """The headline comparisons of one task; a comparison lacking a run is left out."""
 
@@ -728,21 +736,17 @@ def verdict_lines(task: str, t: dict[str, Any] | None) -> list[str]:
             return f"{names} carried over from an earlier report without its episodes"
         return "a run is missing"
 
-    for key, name, pair in (
-        ("cot_nfe2_vs_dp_ddim20", "COT at NFE 2 (midpoint) matches DP at DDIM 20", ("cot", "dp")),
-        (
-            "cot_nfe2_vs_cfm_nfe4",
-            "COT at NFE 2 (midpoint) matches CFM at NFE 4 (midpoint)",
-            ("cot", "cfm"),
-        ),
+    for key, name in (
+        ("cot_nfe2_vs_dp_ddim20", "COT at NFE 2 (midpoint) matches DP at DDIM 20"),
+        ("cot_nfe2_vs_cfm_nfe4", "COT at NFE 2 (midpoint) matches CFM at NFE 4 (midpoint)"),
     ):
         lines.append(
             _comparison(name, v[key], score)
             if v[key]
-            else f"- {name}: not computed ({why_not(pair)})."
+            else f"- {name}: not computed ({why_not(VERDICT_METHODS[key])})."
         )
     if not v["ot_vs_cot"]:
-        lines.append(f"- OT-CFM below COT: not computed ({why_not(('ot', 'cot'))}).")
+        lines.append(f"- OT-CFM below COT: not computed ({why_not(VERDICT_METHODS['ot_vs_cot'])}).")
     else:
         for metric in ("success", "score"):
             below = [lab for lab, r in v["ot_vs_cot"].items() if r[metric]["verdict"] == "below"]
@@ -971,22 +975,16 @@ def with_carried_methods(
         dict.fromkeys(old["methods"], old["carried_from"]) if "carried_from" in old else {}
     )
     carried = {m: date for m, date in dates.items() if m not in methods}
-    same = all(old[k] == t[k] for k in ("obs_mode", "demos", "steps")) and {
-        **old["agent"],
-        "policy_kwargs": resolved_network(old["agent"]["policy_kwargs"]),
-    } == {**t["agent"], "policy_kwargs": resolved_network(t["agent"]["policy_kwargs"])}
+    same = all(old[k] == t[k] for k in ("obs_mode", "demos", "steps")) and shared_settings(
+        old["agent"]
+    ) == shared_settings(t["agent"])
     if not carried or not same:
         return t
     order = list(METHODS)
     merged = {**t["methods"], **{m: old["methods"][m] for m in carried}}
     seeds = {**t["seeds"], **{m: old["seeds"][m] for m in carried}}
     verdicts = dict(t["verdicts"])
-    involved = {
-        "cot_nfe2_vs_dp_ddim20": ("cot", "dp"),
-        "cot_nfe2_vs_cfm_nfe4": ("cot", "cfm"),
-        "ot_vs_cot": ("ot", "cot"),
-    }
-    for key, pair in involved.items():
+    for key, pair in VERDICT_METHODS.items():
         if not any(m in methods for m in pair):
             verdicts[key] = old["verdicts"][key]
     carried_names = {METHODS[m] for m in carried}
