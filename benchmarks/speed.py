@@ -305,10 +305,16 @@ def backend_section(dataset: list, calls: int, compile_: bool) -> list:
             from agents.common.onnx_runtime import OnnxSampler, onnx_bytes
 
             plain = onnx_bytes(ChunkSampler(agent), obs, noise, optimize=False)
-            graphs["ONNX Runtime, the exporter's graph"] = OnnxSampler(plain, ["obs"], threads=1)
-            graphs["ONNX Runtime (predict_backend='onnxruntime')"] = OnnxSampler(
-                onnx_bytes(ChunkSampler(agent), obs, noise), ["obs"], threads=1
-            )
+            optimized = onnx_bytes(ChunkSampler(agent), obs, noise)
+            # The sessions take and give numpy arrays: convert so every row sees tensors.
+            for backend, model in [
+                ("ONNX Runtime, the exporter's graph", plain),
+                ("ONNX Runtime (predict_backend='onnxruntime')", optimized),
+            ]:
+                session = OnnxSampler(model, ["obs"], threads=1)
+                graphs[backend] = lambda o, n, s=session: torch.from_numpy(
+                    s({"obs": o["obs"].numpy()}, n.numpy())
+                )
         for backend, graph in graphs.items():
             start = time.perf_counter()
             with torch.inference_mode():

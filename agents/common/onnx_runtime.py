@@ -10,9 +10,10 @@ convolutions, ONNX Runtime's kernels run a chunk faster than torch's on one CPU 
   images), an input ``noise`` ``(B, horizon, A)``, one output ``chunks`` ``(B, horizon, A)``;
   the batch size is dynamic and the agent's ``policy.json`` metadata is stored in the model's
   metadata. The file runs with ``onnxruntime`` and numpy alone (no torch).
-- `OnnxSampler` runs such a graph in a session; it is what ``predict`` uses with
-  ``agent.predict_backend = "onnxruntime"``. A session holds a copy of the weights, so the
-  agent rebuilds it whenever they change (`weights_version`).
+- `OnnxSampler` runs such a graph in a session on numpy arrays; it is what ``predict`` uses
+  with ``agent.predict_backend = "onnxruntime"``, without torch on the way (no tensors, no
+  torch thread settings: the session has its own threads). A session holds a copy of the
+  weights, so the agent rebuilds it whenever they change (`weights_version`).
 """
 
 from __future__ import annotations
@@ -153,7 +154,7 @@ def weights_version(tensors: list[torch.Tensor]) -> int:
 
 
 class OnnxSampler:
-    """``(obs window dict, noise) -> chunks`` on an ONNX Runtime CPU session.
+    """``(obs window dict, noise) -> chunks`` on an ONNX Runtime CPU session, numpy only.
 
     Args:
         model: A serialised ONNX model from `onnx_bytes` (or a path to one).
@@ -179,13 +180,22 @@ class OnnxSampler:
         self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
         self.obs_keys = list(obs_keys)
         self.names = input_names(self.obs_keys)
+        declared = {i.name: i.type for i in self.session.get_inputs()}
+        # What each input is fed as: the graph is typed (float32, or uint8 for images).
+        self.dtypes = [_NUMPY_TYPES[declared[name]] for name in self.names]
 
-    def __call__(self, obs: Mapping[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
-        """Chunks ``(B, horizon, A)`` for raw obs windows and initial noise (CPU tensors)."""
-        arrays = [np.ascontiguousarray(obs[key].numpy()) for key in self.obs_keys]
-        feed = dict(zip(self.names, [*arrays, noise.numpy()], strict=True))
-        (chunks,) = self.session.run([CHUNKS], feed)
-        return torch.from_numpy(chunks)
+    def __call__(self, obs: Mapping[str, np.ndarray], noise: np.ndarray) -> np.ndarray:
+        """Chunks ``(B, horizon, A)`` for raw obs windows ``(B, n_obs_steps, ...)`` and noise."""
+        arrays = [*(obs[key] for key in self.obs_keys), noise]
+        feed = {
+            name: np.ascontiguousarray(array, dtype=dtype)
+            for name, array, dtype in zip(self.names, arrays, self.dtypes, strict=True)
+        }
+        return self.session.run([CHUNKS], feed)[0]
+
+
+#: ONNX Runtime's input type names -> the numpy dtypes fed to them.
+_NUMPY_TYPES = {"tensor(float)": np.float32, "tensor(uint8)": np.uint8}
 
 
 __all__ = [

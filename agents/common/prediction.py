@@ -168,7 +168,7 @@ class PredictionMixin:
         return None
 
     def _fast_sampler(
-        self: BaseAgent, obs: dict[str, torch.Tensor], noise: torch.Tensor
+        self: BaseAgent, windows: dict[str, np.ndarray], noise: torch.Tensor
     ) -> _FastSampler | None:
         """The fast path's graph for these inputs' batch size, built now if it must be."""
         settings = self._sampler_settings()
@@ -202,24 +202,26 @@ class PredictionMixin:
         if cached is not None and cached.built_from == built_from:
             if cached.weights is None or cached.version == weights_version(cached.weights):
                 return cached
-        sampler = ChunkSampler(self)
-        if backend == "onnxruntime":
-            # Each session holds a copy of the weights: keep only the newest one, and build
-            # a new one after every in-place change (training, EMA, load_state_dict).
-            for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
-                del self._traced_samplers[key]
-            weights = weight_tensors(model)
-            graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
-            cached = _FastSampler(
-                graph,
-                built_from,
-                getattr(self, "last_nfe", None),
-                weights,
-                weights_version(weights),
-            )
-        else:
-            graph = trace_sampler(sampler, obs, noise)
-            cached = _FastSampler(graph, built_from, getattr(self, "last_nfe", None))
+        with torch_threads(predict_threads_for(self.predict_threads, model)):
+            obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
+            sampler = ChunkSampler(self)
+            if backend == "onnxruntime":
+                # Each session holds a copy of the weights: keep only the newest one, and
+                # build a new one after every in-place change (training, EMA, load).
+                for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
+                    del self._traced_samplers[key]
+                weights = weight_tensors(model)
+                graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
+                cached = _FastSampler(
+                    graph,
+                    built_from,
+                    getattr(self, "last_nfe", None),
+                    weights,
+                    weights_version(weights),
+                )
+            else:
+                graph = trace_sampler(sampler, obs, noise)
+                cached = _FastSampler(graph, built_from, getattr(self, "last_nfe", None))
         self._traced_samplers[built_from[:3]] = cached
         return cached
 
@@ -229,11 +231,15 @@ class PredictionMixin:
         """Obs windows ``(B, n_obs_steps, ...)`` -> chunks ``(B, horizon, A)`` in env units."""
         n = next(iter(windows.values())).shape[0]
         noise = self._initial_noise(n, deterministic)
+        fast = self._fast_sampler(windows, noise)
+        if fast is not None and isinstance(fast.graph, OnnxSampler):
+            # Numpy in and out, on the session's own threads: no torch on the way.
+            self.last_nfe = fast.nfe
+            return fast.graph(windows, noise.numpy())
         with torch_threads(predict_threads_for(self.predict_threads, self.inference_model)):
-            obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
-            fast = self._fast_sampler(obs, noise)
             if fast is None:
                 return self._predict_chunks_eager(windows, noise)
+            obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
             with torch.inference_mode():
                 chunks = fast.graph(obs, noise)
             self.last_nfe = fast.nfe
