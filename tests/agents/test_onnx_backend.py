@@ -70,8 +70,10 @@ def test_windows_of_another_dtype_give_the_float32_windows_chunks(policy: str) -
     agent = chunked(trained(CotAgent, policy, "euler", 1))
     agent.predict_backend = "onnxruntime"
     obs = windows(agent, 2)
-    as_float64 = {k: v.astype(np.float64) for k, v in obs.items()} if isinstance(obs, dict) else (
-        obs.astype(np.float64)
+    as_float64 = (
+        {k: v.astype(np.float64) for k, v in obs.items()}
+        if isinstance(obs, dict)
+        else (obs.astype(np.float64))
     )
     expected, _ = agent.predict(obs, deterministic=True)
     got, _ = agent.predict(as_float64, deterministic=True)
