@@ -62,7 +62,7 @@ from _common import describe_machine, step_times
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
 from agents.common.ema import EMA
-from agents.common.inference import ChunkSampler, trace_sampler
+from agents.common.inference import ChunkSampler, freeze_for_cpu, trace_sampler
 from agents.common.observations import flatten_obs
 from agents.common.threads import predict_threads_for, torch_threads
 from agents.data import Demonstrations, WindowDataset
@@ -291,6 +291,10 @@ def backend_section(dataset: list, calls: int, compile_: bool) -> list:
             "eager module": sampler,
             "TorchScript trace (chosen)": traced,
             "trace + torch.jit.freeze": frozen,
+            # What predict runs for image policies: oneDNN convolutions (freeze_for_cpu).
+            "trace + freeze_for_cpu (image policies)": freeze_for_cpu(
+                trace_sampler(ChunkSampler(agent), obs, noise)
+            ),
         }
         try:
             with warnings.catch_warnings():
@@ -906,7 +910,11 @@ def markdown(results: dict) -> str:
         "module. The plain trace is what `predict` and `export` use: exact, built in under a "
         "second, sharing the live weights (so learning and `load_state_dict` reach it "
         "without a rebuild) and running on plain torch. `freeze` copies the weights into the "
-        "graph (a rebuild after every weight change); `torch.compile` needs a C++ toolchain "
+        "graph (a rebuild after every weight change); `freeze_for_cpu` (freeze, then "
+        "`torch.jit.optimize_for_inference`: oneDNN convolutions) is what `predict` runs for "
+        "image policies on the CPU, where the ResNet-18 encoder gains from it (the images rows "
+        "of the latency table); on these 1-D networks it is its own row; "
+        "`torch.compile` needs a C++ toolchain "
         "and its first call is the build; `torch.jit.script` does not compile these "
         "networks as written. ONNX Runtime runs the same graph exported to ONNX (the "
         "optional `onnx` extra), after `agents.common.onnx_graph.optimize_for_cpu` "

@@ -99,6 +99,21 @@ def trace_sampler(
         return torch.jit.trace(sampler.eval(), (dict(obs), noise), check_trace=False)
 
 
+def freeze_for_cpu(traced: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
+    """``traced`` frozen (its weights folded in as constants) and optimised for CPU inference.
+
+    ``torch.jit.optimize_for_inference`` runs the 2-D convolutions on oneDNN's blocked
+    layouts and folds what it can into them: on the ResNet-18 image encoder at batch 1 that
+    is what lets the TorchScript graph keep up with ONNX Runtime (``docs/results/speed.md``);
+    on the 1-D U-Nets and the MLP it changes nothing measurable, so `predict` freezes image
+    policies only. The result holds a copy of the weights: rebuild it when they change.
+    Equal to ``traced`` within float rounding, not bit for bit.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+
+
 class ExportedPolicy(nn.Module):
     """What `export_policy` scripts: a traced `ChunkSampler` plus the noise draw.
 

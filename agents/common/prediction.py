@@ -7,7 +7,9 @@ the normalisers change; ``agent.fast_predict = False`` runs the eager path. The 
 
 - ``"torchscript"`` (default): the sampler traced to one TorchScript graph
   (`agents.common.inference`), sharing the live weights; its results equal the eager path's
-  bit for bit.
+  bit for bit. Image policies on the CPU run it frozen and optimised for inference
+  (`agents.common.inference.freeze_for_cpu`: oneDNN convolutions for the ResNet encoder),
+  a copy of the weights rebuilt when they change, equal to the eager path within 1e-5.
 - ``"onnxruntime"`` (CPU, the ``onnx`` extra): the same graph exported to ONNX and run by
   ONNX Runtime (`agents.common.onnx_runtime`), faster on the U-Nets at batch 1; equal
   to the eager path within float rounding (1e-5), rebuilt when the weights change.
@@ -28,6 +30,7 @@ from agents.common.inference import (
     check_exportable,
     example_inputs,
     export_policy,
+    freeze_for_cpu,
     policy_metadata,
     trace_sampler,
 )
@@ -212,6 +215,20 @@ class PredictionMixin:
                     del self._traced_samplers[key]
                 weights = weight_tensors(model)
                 graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
+                cached = _FastSampler(
+                    graph,
+                    built_from,
+                    getattr(self, "last_nfe", None),
+                    weights,
+                    weights_version(weights),
+                )
+            elif self.image_keys and self.device.type == "cpu":
+                # A frozen copy per batch size: drop those of older weights first.
+                for key, old in list(self._traced_samplers.items()):
+                    if old.weights is not None and old.version != weights_version(old.weights):
+                        del self._traced_samplers[key]
+                weights = weight_tensors(model)
+                graph = freeze_for_cpu(trace_sampler(sampler, obs, noise))
                 cached = _FastSampler(
                     graph,
                     built_from,

@@ -83,6 +83,23 @@ def test_fast_path_equals_eager_with_images() -> None:
     np.testing.assert_allclose(fast, eager, rtol=0, atol=1e-5)
 
 
+def test_new_weights_reach_the_frozen_image_graph() -> None:
+    # Image policies run a frozen copy of the weights on the CPU: changed weights rebuild it,
+    # and the copies of older weights (one per batch size) are dropped.
+    agent = chunked(trained(CotAgent, "CnnUnetPolicy", "euler", 1))
+    one, two = windows(agent, 1), windows(agent, 2, seed=1)
+    agent.predict(two, deterministic=True)
+    before, _ = agent.predict(one, deterministic=True)
+    assert len(agent._traced_samplers) == 2
+    with torch.no_grad():
+        for parameter in agent.inference_model.parameters():
+            parameter.mul_(0.5)
+    eager, fast, _ = eager_and_fast(agent, one)
+    np.testing.assert_allclose(fast, eager, rtol=0, atol=1e-5)
+    assert not np.allclose(fast, before)
+    assert len(agent._traced_samplers) == 1
+
+
 def test_random_noise_stream_is_the_same_on_both_paths() -> None:
     first, second = (chunked(trained(CotAgent, "MlpPolicy", "euler", 1)) for _ in range(2))
     first.fast_predict = False
