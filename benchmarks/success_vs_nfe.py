@@ -30,7 +30,8 @@ Default budgets (one process, one torch thread, batches built in-process):
   "cpu" U-Net) with COT's conditions from the image PCA, at a reduced, stated budget of
   100 demos and 500 steps of batch 32 (a step costs about 2 s of one core; the report
   marks these numbers as a pipeline check, not a comparison);
-- 50 evaluation seeds and one training seed (``--seeds 2`` adds a second).
+- 50 evaluation seeds and one training seed (``--seeds 2`` adds a second; a seed whose
+  record the results JSON keeps at the same budget is not trained again, see below).
 
 Runs are cached under ``--out`` as ``<task>/<method>-s<seed>/`` (``model.zip``, the
 library's ``train.json``, and ``evals.json`` with the run's budget and one record per
@@ -921,6 +922,35 @@ def kept_runs(previous: dict[str, Any]) -> dict[str, dict[str, list[dict[str, An
     return previous.get(RECORDS_KEY, {})
 
 
+def kept_record_covers(
+    kept: dict[str, dict[str, list[dict[str, Any]]]], unit: tuple[Any, ...]
+) -> bool:
+    """Whether a `run_one` unit has nothing to do that the report's kept records lack.
+
+    True when the unit's run is not cached under ``out`` and the previous report kept a
+    record of its (task, method, seed) with the same budget, evaluated on every sampler
+    of its grid at the same number of episodes: ``--seeds 2`` then trains seed 1 only,
+    instead of training seed 0 again because its cache is gone.
+    """
+    task, method, seed, budget, eval_episodes, out, quick = unit
+    if (out / task / f"{method}-s{seed}" / RUN_FILE).exists():
+        return False
+    record = next((r for r in kept.get(task, {}).get(method, []) if r["seed"] == seed), None)
+    if record is None or (record["demos_collected"], record["steps"], record["quick"]) != (
+        budget.demos,
+        budget.steps,
+        quick,
+    ):
+        return False
+    if budget.batch_size is not None and record["agent"]["batch_size"] != budget.batch_size:
+        return False
+    for solver, nfe in samplers_of(method):
+        entry = record["evals"].get(label_of(solver, nfe), {})
+        if (entry.get("n_episodes"), entry.get("first_seed")) != (eval_episodes, EVAL_SEED):
+            return False
+    return True
+
+
 def merged_runs(
     cached: dict[str, dict[str, list[dict[str, Any]]]],
     kept: dict[str, dict[str, list[dict[str, Any]]]],
@@ -1087,19 +1117,26 @@ def main(argv: list[str] | None = None) -> None:
         eval_episodes = args.eval_episodes or (
             QUICK_EVAL_EPISODES if args.quick else DEFAULT_EVAL_EPISODES
         )
+        json_path = results / f"{STEM}.json"
+        kept = kept_runs(json.loads(json_path.read_text())) if json_path.exists() else {}
         units = []
         for task in tasks:
             default = QUICK_BUDGETS.get(task, QUICK_BUDGET) if args.quick else TASKS[task]
             budget = replace(
                 default, demos=args.episodes or default.demos, steps=args.steps or default.steps
             )
-            # Collected here, once, before any run of the task needs the demos.
-            demo_dataset(*task_and_mode(task), budget.demos, out / "datasets")
-            units += [
-                (task, method, seed, budget, eval_episodes, out, args.quick)
-                for seed in range(args.seeds)
-                for method in args.methods
-            ]
+            todo = []
+            for seed in range(args.seeds):
+                for method in args.methods:
+                    unit = (task, method, seed, budget, eval_episodes, out, args.quick)
+                    if kept_record_covers(kept, unit):
+                        print(f"kept {task} {method}-s{seed}: recorded in {json_path}", flush=True)
+                    else:
+                        todo.append(unit)
+            if todo:
+                # Collected here, once, before any run of the task needs the demos.
+                demo_dataset(*task_and_mode(task), budget.demos, out / "datasets")
+            units += todo
         run_all(units, args.jobs)
     report(out, results)
 

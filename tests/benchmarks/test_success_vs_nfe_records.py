@@ -136,3 +136,21 @@ def test_carried_rows_are_dropped_beside_runs_with_another_budget(tmp_path):
     task = report(out, results)["tasks"]["pointmaze-medium"]
     assert set(task["methods"]) == {"cfm"}
     assert "carried_methods" not in task
+
+
+def test_a_run_whose_record_the_report_keeps_is_not_trained_again(tmp_path):
+    # A new checkout has the JSON but no cache: `run --seeds 2` must not retrain seed 0.
+    out, results = tmp_path / "runs", tmp_path / "results"
+    write_run(out, "pointmaze-medium", "cfm", 0, [True, False, True, True])
+    write_run(out, "pointmaze-medium", "cot", 0, [True, True, True, True])
+    first = report(out, results)
+    shutil.rmtree(out)
+    stdout = run_script(
+        "success_vs_nfe.py", "run", "--tasks", "pointmaze-medium", "--methods", "cfm", "cot",
+        "--eval-episodes", "4", "--out", str(out), "--results", str(results), timeout=300,
+    ).stdout  # fmt: skip
+    assert "kept pointmaze-medium cfm-s0" in stdout and "kept pointmaze-medium cot-s0" in stdout
+    assert "trained" not in stdout and "evaluated" not in stdout
+    assert not (out / "datasets").exists()  # no demos collected for nothing
+    again = json.loads((results / "success_vs_nfe.json").read_text())
+    assert again["tasks"]["pointmaze-medium"] == first["tasks"]["pointmaze-medium"]
