@@ -14,7 +14,10 @@ A run longer than one sitting is split with ``--stop-at STEP`` and continued wit
 schedule, so the continued run trains exactly as one uninterrupted call would.
 
 ``report`` gathers every run under ``--out`` into ``docs/results/pusht_recipe.md``, a JSON
-twin and a PNG of the curves (coverage vs steps and vs CPU minutes).
+twin and a PNG of the curves (coverage vs steps and vs CPU minutes). ``samplers`` grades
+each run's latest model on the whole sampler grid, ``execution`` with 8, 4 or 2 of each
+chunk's actions executed before the next prediction, ``couplings`` measures how much each
+coupling shortens the (noise, chunk) pairs.
 
 Examples::
 
@@ -46,6 +49,8 @@ DP_SAMPLERS = [("ddim", 20), ("ddim", 100)]
 #: The grids ``samplers`` evaluates each finished run's model on.
 FLOW_GRID = [("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10)]
 DP_GRID = [("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100)]
+#: Actions executed per chunk that ``execution`` compares (the recipe trains with 8).
+EXECUTED_STEPS = (8, 4, 2)
 #: (coupling, K, batch size) rows of the ``couplings`` diagnostic.
 COUPLING_GRID = [
     ("independent", 64, 64), ("ot", 64, 64), ("cot", 8, 64), ("cot", 16, 64), ("cot", 64, 64),
@@ -362,6 +367,42 @@ def sampler_grid(args: argparse.Namespace) -> None:
         print(model, json.dumps(record), flush=True)
 
 
+def execution_grid(args: argparse.Namespace) -> None:
+    """Each flow run's latest model executing 8, 4 or 2 actions of every chunk.
+
+    The chunk is trained once (16 rows, 2 observation frames); how many of its rows run
+    before the next prediction is a choice made at evaluation. Fewer rows mean feedback
+    sooner, and more predictions: more chances for a few-step sampler's error, and for a
+    switch between modes, to reach the env. Same 50 seeds and samplers as the curves
+    (midpoint NFE 2, Euler NFE 1). Results go to ``execution.json`` beside each model; a
+    model already evaluated at its step is skipped.
+    """
+    import dataclasses
+
+    import agents
+
+    torch.set_num_threads(1)
+    for model in sorted(Path(args.out).glob(f"{args.runs}/model.zip")):
+        config = json.loads((model.parent / "config.json").read_text())
+        if config["method"] == "dp":
+            continue
+        target = model.parent / "execution.json"
+        agent = agents.load(model, device="cpu")
+        if target.exists() and json.loads(target.read_text())["step"] == agent.num_timesteps:
+            continue
+        trained = agent.config
+        scores = {}
+        for steps in EXECUTED_STEPS:
+            agent.config = dataclasses.replace(trained, n_action_steps=steps)
+            scores[str(steps)] = evaluate_samplers(
+                agent, FLOW_SAMPLERS, args.eval_episodes, config["obs"]
+            )
+        record = {"step": agent.num_timesteps, "trained_n_action_steps": trained.n_action_steps,
+                  "scores": scores}  # fmt: skip
+        write_atomic(target, json.dumps(record, indent=2) + "\n")
+        print(model, json.dumps(record), flush=True)
+
+
 def load_runs(root: Path) -> list[dict[str, Any]]:
     runs = []
     for config_path in sorted(root.glob("*/*/config.json")):
@@ -371,9 +412,10 @@ def load_runs(root: Path) -> list[dict[str, Any]]:
         points = [json.loads(line) for line in curve_path.read_text().splitlines() if line]
         if points:
             run = {"config": json.loads(config_path.read_text()), "points": points}
-            grid = config_path.parent / "samplers.json"
-            if grid.exists():
-                run["samplers"] = json.loads(grid.read_text())
+            for key in ("samplers", "execution"):
+                extra = config_path.parent / f"{key}.json"
+                if extra.exists():
+                    run[key] = json.loads(extra.read_text())
             runs.append(run)
     return runs
 
@@ -463,6 +505,7 @@ def report(args: argparse.Namespace) -> None:
                 f"{p[second]['success']:.2f} |"
             )
     lines += _sampler_table(runs)
+    lines += _execution_table(runs)
     couplings = RESULTS / "pusht_recipe_couplings.md"
     if couplings.exists():
         lines += ["", "## How much each coupling shortens the pairs", "",
@@ -496,6 +539,31 @@ def _sampler_table(runs: list[dict[str, Any]]) -> list[str]:
             )
         lines.append("")
     return lines
+
+
+def _execution_table(runs: list[dict[str, Any]]) -> list[str]:
+    """Rows of coverage / success per executed-actions count, for `execution_grid`'s runs."""
+    graded = [r for r in runs if "execution" in r]
+    if not graded:
+        return []
+    labels = [f"{solver}-{nfe}" for solver, nfe in FLOW_SAMPLERS]
+    header = [f"{label}, {n} executed" for label in labels for n in EXECUTED_STEPS]
+    lines = ["", "## Actions executed per chunk", "",
+             "From `python benchmarks/pusht_recipe.py execution`: each flow run's latest saved "
+             "EMA model (trained with 8) executing 8, 4 or 2 rows of every predicted chunk "
+             "before predicting again; same 50 seeds, coverage / success.", "",
+             "| run | method | seed | step | " + " | ".join(header) + " |",
+             "|---|---|---|---|" + "---|" * len(header)]  # fmt: skip
+    for r in graded:
+        scores = r["execution"]["scores"]
+        cells = [scores[str(n)][label] for label in labels for n in EXECUTED_STEPS]
+        lines.append(
+            f"| {r['config']['name']} | {r['config']['method']} | {r['config']['seed']} | "
+            f"{r['execution']['step']} | "
+            + " | ".join(f"{c['coverage']:.3f} / {c['success']:.2f}" for c in cells)
+            + " |"
+        )
+    return [*lines, ""]
 
 
 def _plot(runs: list[dict[str, Any]], path: Path) -> None:
@@ -595,9 +663,13 @@ def main(argv: list[str] | None = None) -> None:
     g.add_argument("--eval-episodes", type=int, default=50)
     g.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     g.add_argument("--out", default=str(RUNS))
+    x = sub.add_parser("execution", help="each flow run's latest model executing 8 / 4 / 2")
+    x.add_argument("--eval-episodes", type=int, default=50)
+    x.add_argument("--runs", default="*/*", help="glob of run folders under --out")
+    x.add_argument("--out", default=str(RUNS))
     args = parser.parse_args(argv)
     commands = {"run": run, "report": report, "couplings": coupling_costs,
-                "samplers": sampler_grid}  # fmt: skip
+                "samplers": sampler_grid, "execution": execution_grid}  # fmt: skip
     commands[args.command](args)
 
 
