@@ -181,7 +181,10 @@ class OnnxSampler:
         self.obs_keys = list(obs_keys)
         self.names = input_names(self.obs_keys)
         declared = {i.name: i.type for i in self.session.get_inputs()}
-        # What each input is fed as: the graph is typed (float32, or uint8 for images).
+        unknown = {n: declared[n] for n in self.names if declared[n] not in _NUMPY_TYPES}
+        if unknown:
+            raise ValueError(f"the ONNX graph has inputs of types numpy cannot feed: {unknown}")
+        # What each input is fed as: the graph is typed, and the session refuses other dtypes.
         self.dtypes = [_NUMPY_TYPES[declared[name]] for name in self.names]
 
     def __call__(self, obs: Mapping[str, np.ndarray], noise: np.ndarray) -> np.ndarray:
@@ -194,8 +197,17 @@ class OnnxSampler:
         return self.session.run([CHUNKS], feed)[0]
 
 
-#: ONNX Runtime's input type names -> the numpy dtypes fed to them.
-_NUMPY_TYPES = {"tensor(float)": np.float32, "tensor(uint8)": np.uint8}
+#: ONNX Runtime's input type names -> the numpy dtypes fed to them. The graph's observation
+#: inputs take the dtype of the windows it was first built from (float64 from a float64
+#: observation space, uint8 images); later windows are cast to it.
+_NUMPY_TYPES = {
+    f"tensor({name})": np.dtype(dtype)
+    for name, dtype in [
+        ("float", "float32"), ("double", "float64"), ("float16", "float16"), ("uint8", "uint8"),
+        ("int8", "int8"), ("int16", "int16"), ("int32", "int32"), ("int64", "int64"),
+        ("bool", "bool"),
+    ]
+}  # fmt: skip
 
 
 __all__ = [

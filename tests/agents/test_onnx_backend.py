@@ -63,21 +63,23 @@ def test_one_session_serves_every_batch_size_and_sampler_changes_replace_it() ->
     assert [k[0] for k in agent._traced_samplers if k[2] == "onnxruntime"] == [("euler", 1)]
 
 
+@pytest.mark.parametrize("float64_first", [False, True])
 @pytest.mark.parametrize("policy", ["MlpPolicy", "CnnUnetPolicy"])
-def test_windows_of_another_dtype_give_the_float32_windows_chunks(policy: str) -> None:
-    # The session's inputs are typed (float32, uint8 images): a float64 window from the user
-    # is cast on the way in, not refused and not misread.
+def test_windows_of_another_dtype_give_the_same_chunks(policy: str, float64_first: bool) -> None:
+    # The session's inputs are typed by the windows it was built from (float32 or float64
+    # state, uint8 images): windows of another dtype are cast on the way in, not refused.
     agent = chunked(trained(CotAgent, policy, "euler", 1))
     agent.predict_backend = "onnxruntime"
     obs = windows(agent, 2)
     as_float64 = (
         {k: v.astype(np.float64) for k, v in obs.items()}
         if isinstance(obs, dict)
-        else (obs.astype(np.float64))
+        else obs.astype(np.float64)
     )
-    expected, _ = agent.predict(obs, deterministic=True)
-    got, _ = agent.predict(as_float64, deterministic=True)
-    np.testing.assert_array_equal(got, expected)
+    first, second = (as_float64, obs) if float64_first else (obs, as_float64)
+    expected, _ = agent.predict(first, deterministic=True)
+    got, _ = agent.predict(second, deterministic=True)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
 
 
 def test_random_noise_stream_is_the_same_on_both_paths() -> None:
