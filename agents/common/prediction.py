@@ -67,6 +67,15 @@ class _FastSampler:
     weights: list[torch.Tensor] | None = None
     version: int | None = None
 
+    @classmethod
+    def holding_copy(
+        cls, graph: Callable[..., Any], built_from: tuple[Any, ...], agent: Any, model: Any
+    ) -> _FastSampler:
+        """A graph that copied ``model``'s weights: their tensors and version as of now."""
+        weights = weight_tensors(model)
+        nfe = getattr(agent, "last_nfe", None)
+        return cls(graph, built_from, nfe, weights, weights_version(weights))
+
 
 class PredictionMixin:
     """`predict` and the chunk sampler behind it; mixed into `BaseAgent`."""
@@ -213,29 +222,15 @@ class PredictionMixin:
                 # build a new one after every in-place change (training, EMA, load).
                 for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
                     del self._traced_samplers[key]
-                weights = weight_tensors(model)
                 graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
-                cached = _FastSampler(
-                    graph,
-                    built_from,
-                    getattr(self, "last_nfe", None),
-                    weights,
-                    weights_version(weights),
-                )
+                cached = _FastSampler.holding_copy(graph, built_from, self, model)
             elif self.image_keys and self.device.type == "cpu":
                 # A frozen copy per batch size: drop those of older weights first.
                 for key, old in list(self._traced_samplers.items()):
                     if old.weights is not None and old.version != weights_version(old.weights):
                         del self._traced_samplers[key]
-                weights = weight_tensors(model)
                 graph = freeze_for_cpu(trace_sampler(sampler, obs, noise))
-                cached = _FastSampler(
-                    graph,
-                    built_from,
-                    getattr(self, "last_nfe", None),
-                    weights,
-                    weights_version(weights),
-                )
+                cached = _FastSampler.holding_copy(graph, built_from, self, model)
             else:
                 graph = trace_sampler(sampler, obs, noise)
                 cached = _FastSampler(graph, built_from, getattr(self, "last_nfe", None))
