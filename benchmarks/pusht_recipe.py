@@ -49,7 +49,7 @@ DP_SAMPLERS = [("ddim", 20), ("ddim", 100)]
 #: The grids ``samplers`` evaluates each finished run's model on.
 FLOW_GRID = [("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10)]
 DP_GRID = [("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100)]
-#: Actions executed per chunk that ``execution`` compares (the recipe trains with 8).
+#: Actions executed per chunk that ``execution`` compares.
 EXECUTED_STEPS = (8, 4, 2)
 #: (coupling, K, batch size) rows of the ``couplings`` diagnostic.
 COUPLING_GRID = [
@@ -368,14 +368,14 @@ def sampler_grid(args: argparse.Namespace) -> None:
 
 
 def execution_grid(args: argparse.Namespace) -> None:
-    """Each flow run's latest model executing 8, 4 or 2 actions of every chunk.
+    """Each run's latest model executing 8, 4 or 2 actions of every chunk.
 
     The chunk is trained once (16 rows, 2 observation frames); how many of its rows run
     before the next prediction is a choice made at evaluation. Fewer rows mean feedback
     sooner, and more predictions: more chances for a few-step sampler's error, and for a
     switch between modes, to reach the env. Same 50 seeds and samplers as the curves
-    (midpoint NFE 2, Euler NFE 1). Results go to ``execution.json`` beside each model; a
-    model already evaluated at its step is skipped.
+    (flows: midpoint NFE 2, Euler NFE 1; Diffusion Policy: DDIM 20 and 100). Results go to
+    ``execution.json`` beside each model; a model already evaluated at its step is skipped.
     """
     import dataclasses
 
@@ -384,18 +384,17 @@ def execution_grid(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     for model in sorted(Path(args.out).glob(f"{args.runs}/model.zip")):
         config = json.loads((model.parent / "config.json").read_text())
-        if config["method"] == "dp":
-            continue
         target = model.parent / "execution.json"
         agent = agents.load(model, device="cpu")
         if target.exists() and json.loads(target.read_text())["step"] == agent.num_timesteps:
             continue
+        samplers = DP_SAMPLERS if config["method"] == "dp" else FLOW_SAMPLERS
         trained = agent.config
         scores = {}
         for steps in EXECUTED_STEPS:
             agent.config = dataclasses.replace(trained, n_action_steps=steps)
             scores[str(steps)] = evaluate_samplers(
-                agent, FLOW_SAMPLERS, args.eval_episodes, config["obs"]
+                agent, samplers, args.eval_episodes, config["obs"]
             )
         record = {"step": agent.num_timesteps, "trained_n_action_steps": trained.n_action_steps,
                   "scores": scores}  # fmt: skip
@@ -472,9 +471,10 @@ def report(args: argparse.Namespace) -> None:
         "",
         "## Last checkpoint of each run",
         "",
-        "| run | method | seed | obs | demos | network | batch | lr | steps (planned) "
-        "| train CPU min | NFE 2 coverage / success | NFE 1 coverage / success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | method | seed | obs | demos | network | batch | lr | executed per chunk "
+        "| steps (planned) | train CPU min | NFE 2 coverage / success "
+        "| NFE 1 coverage / success |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         c, last = r["config"], r["points"][-1]
@@ -482,7 +482,8 @@ def report(args: argparse.Namespace) -> None:
         network = c["policy"] + ("" if c["policy_kwargs"] == "{}" else f" {c['policy_kwargs']}")
         lines.append(
             f"| {c['name']} | {c['method']} | {c['seed']} | {c['obs']} | {c['episodes']} | "
-            f"{network} | {c['batch_size']} | {c['lr']:g} | {last['step']} ({c['steps']}) | "
+            f"{network} | {c['batch_size']} | {c['lr']:g} | {c['n_action_steps']} | "
+            f"{last['step']} ({c['steps']}) | "
             f"{last['train_cpu_s'] / 60:.1f} | {first}: {last[first]['coverage']:.3f} / "
             f"{last[first]['success']:.2f} | {second}: {last[second]['coverage']:.3f} / "
             f"{last[second]['success']:.2f} |"
@@ -542,27 +543,33 @@ def _sampler_table(runs: list[dict[str, Any]]) -> list[str]:
 
 
 def _execution_table(runs: list[dict[str, Any]]) -> list[str]:
-    """Rows of coverage / success per executed-actions count, for `execution_grid`'s runs."""
+    """Coverage / success per executed-actions count of `execution_grid`'s runs: one table
+    for the flows, one for Diffusion Policy (their samplers differ)."""
     graded = [r for r in runs if "execution" in r]
     if not graded:
         return []
-    labels = [f"{solver}-{nfe}" for solver, nfe in FLOW_SAMPLERS]
-    header = [f"{label}, {n} executed" for label in labels for n in EXECUTED_STEPS]
     lines = ["", "## Actions executed per chunk", "",
-             "From `python benchmarks/pusht_recipe.py execution`: each flow run's latest saved "
-             "EMA model (trained with 8) executing 8, 4 or 2 rows of every predicted chunk "
-             "before predicting again; same 50 seeds, coverage / success.", "",
-             "| run | method | seed | step | " + " | ".join(header) + " |",
-             "|---|---|---|---|" + "---|" * len(header)]  # fmt: skip
-    for r in graded:
-        scores = r["execution"]["scores"]
-        cells = [scores[str(n)][label] for label in labels for n in EXECUTED_STEPS]
-        lines.append(
-            f"| {r['config']['name']} | {r['config']['method']} | {r['config']['seed']} | "
-            f"{r['execution']['step']} | "
-            + " | ".join(f"{c['coverage']:.3f} / {c['success']:.2f}" for c in cells)
-            + " |"
-        )
+             "From `python benchmarks/pusht_recipe.py execution`: each run's latest saved EMA "
+             "model executing 8, 4 or 2 rows of every predicted chunk before predicting again "
+             "(*trained* is the count the run trained and drew its curve with); same 50 seeds, "
+             "coverage / success."]  # fmt: skip
+    for samplers in (FLOW_SAMPLERS, DP_SAMPLERS):
+        labels = [f"{solver}-{nfe}" for solver, nfe in samplers]
+        rows = [r for r in graded if labels[0] in r["execution"]["scores"][str(EXECUTED_STEPS[0])]]
+        if not rows:
+            continue
+        header = [f"{label}, {n} executed" for label in labels for n in EXECUTED_STEPS]
+        lines += ["", "| run | method | seed | trained | step | " + " | ".join(header) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(header)]  # fmt: skip
+        for r in rows:
+            scores = r["execution"]["scores"]
+            cells = [scores[str(n)][label] for label in labels for n in EXECUTED_STEPS]
+            lines.append(
+                f"| {r['config']['name']} | {r['config']['method']} | {r['config']['seed']} | "
+                f"{r['execution']['trained_n_action_steps']} | {r['execution']['step']} | "
+                + " | ".join(f"{c['coverage']:.3f} / {c['success']:.2f}" for c in cells)
+                + " |"
+            )
     return [*lines, ""]
 
 
@@ -663,7 +670,7 @@ def main(argv: list[str] | None = None) -> None:
     g.add_argument("--eval-episodes", type=int, default=50)
     g.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     g.add_argument("--out", default=str(RUNS))
-    x = sub.add_parser("execution", help="each flow run's latest model executing 8 / 4 / 2")
+    x = sub.add_parser("execution", help="each run's latest model executing 8 / 4 / 2")
     x.add_argument("--eval-episodes", type=int, default=50)
     x.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     x.add_argument("--out", default=str(RUNS))

@@ -140,17 +140,14 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     samplers = [(config.solver, config.nfe)]
     if config.nfe1_columns and (config.solver, config.nfe) != ("euler", 1):
         samplers.append(("euler", 1))
-    results: dict[str, EvalResult] = {}
     eval_start = time.perf_counter()
-    for solver, nfe in samplers:
-        for method, path in model_paths.items():
-            agent = load_agent(path, device=config.device, solver=solver, nfe=nfe)
-            headline = (solver, nfe) == samplers[0]
-            gif = out / "cot_rollouts.gif" if config.gif and headline and method == "COT" else None
-            results[f"{method} {solver} NFE {nfe}"] = evaluate_agent(
-                agent, "pusht", config.obs_mode, config.eval_episodes, n_envs=2, seed=EVAL_SEED,
-                gif=gif, n_gif_episodes=1,
-            )  # fmt: skip
+    gifs = {"COT": out / "cot_rollouts.gif"} if config.gif else {}
+    per_method = _evaluate_all(model_paths, samplers, gifs, config)
+    results = {
+        f"{method} {solver} NFE {nfe}": per_method[method][(solver, nfe)]
+        for solver, nfe in samplers
+        for method in model_paths
+    }
     eval_s = time.perf_counter() - eval_start
 
     table = results_table(list(results.values()), list(results))
@@ -217,6 +214,61 @@ def _train_all(
         }
         _show_progress(futures, done_steps, runs, progress)
         return {label: future.result() for label, future in futures.items()}
+
+
+def _evaluate_all(
+    model_paths: dict[str, Path],
+    samplers: list[tuple[str, int]],
+    gifs: dict[str, Path],
+    config: QuickstartConfig,
+) -> dict[str, dict[tuple[str, int], EvalResult]]:
+    """Evaluate every method at every sampler, ``config.jobs`` methods at a time.
+
+    Each method's episodes run in one process, its envs stepped in that process
+    (``EVAL_ENVS`` at a time, one batched prediction for all of them), so the numbers do
+    not depend on ``jobs``; with more than one job the methods run side by side in spawned
+    processes, one core each, as they trained.
+    """
+    jobs = max(1, min(config.jobs, len(model_paths)))
+    threads = _threads_per_job(jobs, len(model_paths))
+    args = {
+        method: (path, samplers, gifs.get(method), config.eval_episodes, config.obs_mode,
+                 config.device, threads)
+        for method, path in model_paths.items()
+    }  # fmt: skip
+    if jobs == 1:
+        return {method: _evaluate_job(*job) for method, job in args.items()}
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        futures = {method: pool.submit(_evaluate_job, *job) for method, job in args.items()}
+        return {method: future.result() for method, future in futures.items()}
+
+
+#: Envs one evaluation process steps together (``vectorization="sync"``).
+EVAL_ENVS = 10
+
+
+def _evaluate_job(
+    path: Path,
+    samplers: list[tuple[str, int]],
+    gif: Path | None,
+    episodes: int,
+    obs_mode: str,
+    device: str,
+    threads: int,
+) -> dict[tuple[str, int], EvalResult]:
+    """A worker: one saved agent on the held-out seeds at each sampler (GIF at the first)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    results = {}
+    for i, (solver, nfe) in enumerate(samplers):
+        agent = load_agent(path, device=device, solver=solver, nfe=nfe)
+        results[(solver, nfe)] = evaluate_agent(
+            agent, "pusht", obs_mode, episodes, n_envs=EVAL_ENVS, seed=EVAL_SEED,
+            gif=gif if i == 0 else None, n_gif_episodes=1, vectorization="sync",
+        )  # fmt: skip
+    return results
 
 
 def _threads_per_job(jobs: int, n_runs: int) -> int:

@@ -183,7 +183,10 @@ _METAWORLD_MODES = ("state", "pixels", "pixels_agent_pos")
 # Diffusion Policy's push-T / low-dim setting; Fetch episodes are 50 steps, so shorter chunks.
 _DP_AGENT = _agent(horizon=16, n_obs_steps=2, n_action_steps=8)
 _FETCH_AGENT = _agent(horizon=8, n_obs_steps=2, n_action_steps=4)
-_PUSHT_AGENT = _agent(horizon=16, n_obs_steps=2, n_action_steps=8, recipe=PUSHT_RECIPE)
+# push-T replans after 2 of the chunk's actions, not Diffusion Policy's 8: a one- or two-step
+# sample is a slightly wrong chunk, and executing only its first rows lets the next
+# observation correct the rest (coverage per executed count: docs/results/pusht_recipe.md).
+_PUSHT_AGENT = _agent(horizon=16, n_obs_steps=2, n_action_steps=2, recipe=PUSHT_RECIPE)
 
 
 def _pointmaze(maze: str, steps: int) -> TaskSpec:

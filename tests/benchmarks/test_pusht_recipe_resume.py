@@ -46,15 +46,18 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_run(tmp_path):
 
 def test_execution_grades_the_latest_model_at_each_executed_count_once(tmp_path):
     recipe(tmp_path)
-    model = tmp_path / "tiny" / "cot-s0" / "model.zip"
-    saved = model.stat().st_mtime_ns
+    recipe(tmp_path, "--method", "dp", "--n-action-steps", "4")
+    graded = {"cot": ({"midpoint-2", "euler-1"}, 8), "dp": ({"ddim-20", "ddim-100"}, 4)}
+    models = {m: tmp_path / "tiny" / f"{m}-s0" / "model.zip" for m in graded}
+    saved = {m: model.stat().st_mtime_ns for m, model in models.items()}
     run_script(SCRIPT, "execution", "--eval-episodes", "2", "--out", str(tmp_path), timeout=600)
-    record = json.loads((model.parent / "execution.json").read_text())
-    assert record["step"] == 60 and record["trained_n_action_steps"] == 8
-    assert set(record["scores"]) == {"8", "4", "2"}
-    for scores_at in record["scores"].values():
-        assert set(scores_at) == {"midpoint-2", "euler-1"}
-        assert all(0.0 <= s["coverage"] <= 1.0 for s in scores_at.values())
-    assert model.stat().st_mtime_ns == saved  # the trained model is not rewritten
+    for method, (samplers, trained) in graded.items():
+        record = json.loads((models[method].parent / "execution.json").read_text())
+        assert record["step"] == 60 and record["trained_n_action_steps"] == trained
+        assert set(record["scores"]) == {"8", "4", "2"}
+        for scores_at in record["scores"].values():
+            assert set(scores_at) == samplers
+            assert all(0.0 <= s["coverage"] <= 1.0 for s in scores_at.values())
+        assert models[method].stat().st_mtime_ns == saved[method]  # not rewritten
     again = run_script(SCRIPT, "execution", "--out", str(tmp_path), timeout=600)
-    assert str(model) not in again.stdout  # graded at this step already: skipped
+    assert "model.zip" not in again.stdout  # graded at this step already: skipped

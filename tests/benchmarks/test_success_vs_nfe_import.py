@@ -11,7 +11,7 @@ from agents import CotAgent
 RECIPE_CONFIG = {
     "method": "cot", "seed": 0, "obs": "keypoints", "episodes": 1000, "pool": 1000,
     "policy": "UnetPolicy", "policy_kwargs": json.dumps({"preset": "small"}), "horizon": 16,
-    "n_obs_steps": 2, "n_action_steps": 8, "batch_size": 64, "lr": 5e-4,
+    "n_obs_steps": 2, "n_action_steps": 2, "batch_size": 64, "lr": 5e-4,
     "lr_warmup_steps": None, "n_clusters": None, "time_beta": None, "coupling_batch": None,
     "steps": 30000, "machine": "test", "date": "2026-01-01 00:00 UTC",
 }  # fmt: skip
