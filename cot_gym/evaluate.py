@@ -333,7 +333,11 @@ class _Rollouts:
         slots = [i for i in range(len(mask)) if mask[i] and _below(self._episode[i], self.n_record)]
         if not slots:
             return
-        frames = self.envs.call("render")
+        if isinstance(self.envs, gym.vector.SyncVectorEnv):
+            # Render only the recorded envs: a frame costs more than a step.
+            frames = {i: self.envs.envs[i].render() for i in slots}
+        else:
+            frames = dict(enumerate(self.envs.call("render")))
         for i in slots:
             self.frames.setdefault(self._episode[i], []).append(np.asarray(frames[i]))
 

@@ -92,6 +92,12 @@ def test_writes_a_gif_of_the_first_episodes(tmp_path):
     )  # fmt: skip
     frames = iio.imread(result.video_path, index=None)
     assert frames.ndim == 4 and len(frames) == result.episodes[0].length + 1
+    # Envs stepped in this process render only the recorded one: the same video.
+    in_process = evaluate(
+        RampedReach(), "fetch-reach", seeds=[0, 1, 2], n_envs=2, vectorization="sync",
+        video_path=tmp_path / "in_process.gif", n_video_episodes=1,
+    )  # fmt: skip
+    np.testing.assert_array_equal(iio.imread(in_process.video_path, index=None), frames)
 
 
 def test_bad_arguments_fail_clearly():
