@@ -10,13 +10,16 @@ collection leaves nothing under the final name.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
+import multiprocessing
 import os
 import shutil
 import tempfile
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -79,6 +82,7 @@ def collect_dataset(
     algorithm_name: str | None = None,
     author: str | None = None,
     description: str | None = None,
+    jobs: int = 1,
 ) -> CollectionResult:
     """Collect ``n_episodes`` expert episodes and write them as Minari dataset ``dataset_id``.
 
@@ -112,6 +116,10 @@ def collect_dataset(
             default, so the stored arrays are exactly the observed ones.
         algorithm_name, author, description: Dataset metadata; the algorithm name defaults
             to the expert's class name.
+        jobs: Processes that run the episodes (spawned, each with its own env). An episode
+            depends only on its seed, so the dataset is the same for any ``jobs``; above 1
+            ``env_factory``, ``expert_factory`` and ``is_success`` must pickle (a
+            ``functools.partial`` of module-level functions does).
 
     Returns:
         A :class:`CollectionResult` with the loaded dataset, its path, and which seeds were
@@ -121,6 +129,8 @@ def collect_dataset(
         raise ValueError(f"n_episodes must be a positive int, got {n_episodes!r}")
     if max_steps is not None and not (isinstance(max_steps, (int, np.integer)) and max_steps > 0):
         raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+    if not (isinstance(jobs, (int, np.integer)) and jobs > 0):
+        raise ValueError(f"jobs must be a positive int, got {jobs!r}")
     seeds = list(range(n_episodes)) if seeds is None else [int(s) for s in seeds]
     if len(seeds) != n_episodes:
         raise ValueError(f"need one seed per episode: {n_episodes} episodes, {len(seeds)} seeds")
@@ -145,26 +155,28 @@ def collect_dataset(
     expert_name = None
     result = CollectionResult(dataset=None, path=final)  # type: ignore[arg-type]
     buffers: list[EpisodeBuffer] = []
-    bar = tqdm(seeds, desc=f"collect {dataset_id}", unit="ep", disable=not progress)
+    bar = tqdm(total=len(seeds), desc=f"collect {dataset_id}", unit="ep", disable=not progress)
+    episode = (expert_factory, is_success, info_keys, max_steps)
     try:
-        for seed in bar:
-            buffer, success, expert_name = _run_episode(
-                env, expert_factory, seed, is_success, info_keys, max_steps, len(buffers)
-            )
-            if limit_is_ours and len(buffer.actions) >= max_steps and not buffer.terminations[-1]:
-                raise RuntimeError(
-                    f"episode of seed {seed} ran {max_steps} steps without terminating: the env "
-                    "has no time limit and the expert did not finish; wrap the env in "
-                    "gymnasium.wrappers.TimeLimit or pass max_steps"
-                )
-            if success:
-                result.success_seeds.append(seed)
-            if success or keep_failed:
-                buffers.append(buffer)
-                result.kept_seeds.append(seed)
-            else:
-                result.dropped_seeds.append(seed)
-            bar.set_postfix(kept=len(result.kept_seeds), dropped=result.n_dropped)
+        with _episode_runner(env, env_factory, episode, min(jobs, len(seeds))) as run_all:
+            for seed, outcome in zip(seeds, run_all(seeds), strict=True):
+                buffer, success, expert_name = outcome
+                bar.update()
+                cut_by_us = limit_is_ours and len(buffer.actions) >= max_steps
+                if cut_by_us and not buffer.terminations[-1]:
+                    raise RuntimeError(
+                        f"episode of seed {seed} ran {max_steps} steps without terminating: the "
+                        "env has no time limit and the expert did not finish; wrap the env in "
+                        "gymnasium.wrappers.TimeLimit or pass max_steps"
+                    )
+                if success:
+                    result.success_seeds.append(seed)
+                if success or keep_failed:
+                    buffers.append(dataclasses.replace(buffer, id=len(buffers)))
+                    result.kept_seeds.append(seed)
+                else:
+                    result.dropped_seeds.append(seed)
+                bar.set_postfix(kept=len(result.kept_seeds), dropped=result.n_dropped)
         observation_space, action_space, spec = env.observation_space, env.action_space, env.spec
     finally:
         bar.close()
@@ -187,15 +199,44 @@ def collect_dataset(
     return result
 
 
+@contextlib.contextmanager
+def _episode_runner(
+    env: gym.Env, env_factory: Callable[[], gym.Env], episode: tuple, jobs: int
+) -> Iterator[Callable[[Sequence[int]], Iterator[tuple[EpisodeBuffer, bool, str]]]]:
+    """``run_all(seeds)``: each seed's episode, in seed order; in this process on ``env``
+    with one job, else in ``jobs`` spawned processes that each build an env once."""
+    if jobs == 1:
+        yield lambda seeds: (_run_episode(env, *episode, seed) for seed in seeds)
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        jobs, mp_context=context, initializer=_start_worker, initargs=(env_factory, episode)
+    ) as pool:
+        yield lambda seeds: pool.map(_worker_episode, seeds, chunksize=4)
+
+
+#: A collection worker's env and episode settings (set once per process by _start_worker).
+_WORKER: dict[str, Any] = {}
+
+
+def _start_worker(env_factory: Callable[[], gym.Env], episode: tuple) -> None:
+    _WORKER["env"], _WORKER["episode"] = env_factory(), episode
+
+
+def _worker_episode(seed: int) -> tuple[EpisodeBuffer, bool, str]:
+    return _run_episode(_WORKER["env"], *_WORKER["episode"], seed)
+
+
 def _run_episode(
     env: gym.Env,
     expert_factory: ExpertFactory,
-    seed: int,
     is_success: Callable[[Mapping[str, Any]], bool],
     info_keys: Sequence[str],
     max_steps: int | None,
-    episode_id: int,
+    seed: int,
 ) -> tuple[EpisodeBuffer, bool, str]:
+    """One expert episode from ``env.reset(seed=seed)`` (its buffer's id is 0: the caller
+    numbers the kept ones)."""
     obs, info = env.reset(seed=seed)
     expert = expert_factory(env, seed)
     expert.reset(obs, info)
@@ -215,7 +256,7 @@ def _run_episode(
         success = success or is_success(info)
         done = bool(terminated) or truncated
     buffer = EpisodeBuffer(
-        id=episode_id,
+        id=0,
         seed=seed,
         observations=_stack_tree(observations),
         actions=np.stack(actions),

@@ -2,7 +2,8 @@
 
 0. Conditioned two moons (`cot_gym.moons`, about a minute): CFM, OT-CFM and COT at Euler
    NFE 1 and midpoint NFE 2, scored by W2^2: where the coupling decides, shown first.
-1. Collect push-T (keypoints) demos with the scripted expert, once (``OUT/datasets``).
+1. Collect push-T (keypoints) demos with the scripted expert, once (``OUT/datasets``), in
+   ``jobs`` processes.
 2. Train COT (``coupling="cot"``) and plain conditional flow matching (CFM,
    ``coupling="independent"``) with the same network, data, seed and number of steps,
    side by side in two processes (one core each). The number of steps fits a wall-clock
@@ -103,7 +104,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     moons_s = time.perf_counter() - start
     dataset = ensure_dataset(
         "pusht", config.obs_mode, episodes=config.episodes, root=out / "datasets",
-        progress=config.progress,
+        progress=config.progress, jobs=config.jobs,
     )  # fmt: skip
     collect_s = time.perf_counter() - start - moons_s
 
@@ -428,7 +429,10 @@ def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seed", type=int, default=d.seed, help="training seed of both")
     parser.add_argument(
-        "--jobs", type=_positive, default=d.jobs, help="methods trained at the same time"
+        "--jobs",
+        type=_positive,
+        default=d.jobs,
+        help="processes: demos collected, methods trained and evaluated at the same time",
     )
     parser.add_argument("--device", default=d.device, help="torch device")
     parser.add_argument(

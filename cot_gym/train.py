@@ -11,6 +11,7 @@ dataset is collected with the same code as ``cot-gym collect``.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -113,12 +114,14 @@ def ensure_dataset(
     root: str | Path | None = None,
     seed: int = 0,
     progress: bool = True,
+    jobs: int = 1,
 ) -> Path:
     """The folder of ``dataset_id`` under ``root``, collected first if it is missing.
 
     Collection runs the task's expert on seeds ``seed .. seed + episodes - 1`` and keeps the
-    successful episodes (as ``cot-gym collect``). An existing dataset is reused as it is,
-    whatever its size: delete it (or pick another id) to collect anew.
+    successful episodes (as ``cot-gym collect``), in ``jobs`` processes (the same dataset
+    for any number). An existing dataset is reused as it is, whatever its size: delete it
+    (or pick another id) to collect anew.
     """
     from minari.storage import get_dataset_path
 
@@ -135,19 +138,33 @@ def ensure_dataset(
     info_keys = [spec.score_key] if spec.score_key else []
     result = collect_dataset(
         spec.env_factory(obs_mode),
-        spec.make_expert,
+        functools.partial(_task_expert, task),
         episodes,
         dataset_id,
         seeds=range(seed, seed + episodes),
-        is_success=spec.is_success,
+        is_success=functools.partial(_task_success, task),
         info_keys=info_keys,
         root=root,
         progress=progress,
         description=f"{spec.description}; obs mode {obs_mode}",
+        jobs=jobs,
     )
     if progress:
         print(f"{dataset_id}: kept {len(result.kept_seeds)} of {episodes} episodes -> {folder}")
     return result.path
+
+
+def _task_expert(task: str, env: Any, seed: int | None) -> Any:
+    """``task``'s expert on ``env``: a module-level ``expert_factory`` that pickles."""
+    from cot_gym.tasks import get_task
+
+    return get_task(task).make_expert(env, seed)
+
+
+def _task_success(task: str, info: Any) -> bool:
+    from cot_gym.tasks import get_task
+
+    return get_task(task).is_success(info)
 
 
 def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:

@@ -208,3 +208,21 @@ def test_a_relative_datasets_folder_works(tmp_path, monkeypatch):
     assert result.path.is_absolute()
     assert (tmp_path / "relative" / "datasets" / "cot_gym" / "rel-test-v0").is_dir()
     assert result.dataset.total_episodes == 1
+
+
+def test_collecting_in_processes_gives_the_same_dataset(tmp_path):
+    from cot_gym.train import _as_dataset, ensure_dataset
+
+    def collect(jobs: int) -> Path:
+        root = tmp_path / str(jobs)
+        dataset_id = "cot_gym/pusht-jobs-v0"
+        return ensure_dataset("pusht", "keypoints", dataset_id, 4, root, progress=False, jobs=jobs)
+
+    folders = [collect(1), collect(2)]
+    one, two = (_as_dataset(folder) for folder in folders)
+    assert one.total_episodes == two.total_episodes == 4
+    for a, b in zip(one.iterate_episodes(), two.iterate_episodes(), strict=True):
+        assert a.id == b.id
+        np.testing.assert_array_equal(a.observations, b.observations)
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert one.storage.metadata["algorithm_name"] == two.storage.metadata["algorithm_name"]
