@@ -132,7 +132,8 @@ class TaskSpec:
                 f"task {self.name!r} has observation modes {list(self.obs_modes)}, got {obs_mode!r}"
             )
         if self.env_id not in gym.registry:
-            # push-T registers itself when cot_gym.envs is imported.
+            # push-T is registered by cot_gym.envs (imported here in case the package
+            # __init__ was shadowed, e.g. in a spawned worker).
             importlib.import_module("cot_gym.envs")
         if self.env_id not in gym.registry:
             raise gym.error.NameNotFound(f"{self.env_id} is not registered (task {self.name!r})")

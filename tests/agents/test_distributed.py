@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,6 @@ from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
 from agents.common.distributed import shard_rows
 
-TESTS = Path(__file__).resolve().parents[1]
 STEPS, COT_STEPS, BATCH = 4, 40, 16
 DEMOS = expert_episodes(10)
 SETTINGS = {
@@ -78,15 +76,7 @@ def ranks(tmp_path_factory) -> list[dict]:
     """Each method trained on 2 gloo ranks (one spawn for all: each costs an import)."""
     out = tmp_path_factory.mktemp("ddp")
     os.environ.pop("WORLD_SIZE", None)
-    # The ranks unpickle this module with this process's sys.path; with `tests/` on it (pytest
-    # adds it when it collects tests/test_*.py), `tests/agents` would shadow the `agents`
-    # package there.
-    saved = list(sys.path)
-    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != TESTS]
-    try:
-        mp.spawn(_rank, args=(2, str(out / "store"), str(out)), nprocs=2)
-    finally:
-        sys.path[:] = saved
+    mp.spawn(_rank, args=(2, str(out / "store"), str(out)), nprocs=2)
     return [torch.load(out / f"rank{r}.pt") for r in range(2)]
 
 
