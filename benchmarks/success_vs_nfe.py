@@ -50,9 +50,9 @@ batch, lr and steps as this script's push-T runs; refused otherwise) as this scr
 push-T runs, so an hour of training per method is not spent twice; their records name
 where they came from, and a ``run`` evaluates them like any other.
 ``--quick`` runs the whole pipeline on tiny budgets (push-T and PointMaze Medium, 3 demos,
-20 steps, 2 evaluation episodes) into ``runs/success_vs_nfe_quick`` and its ``results/``
-folder, never ``docs/results`` unless ``--results`` names it (``--jobs 2`` splits the runs
-over two cores).
+20 steps, 2 evaluation episodes of at most 40 env steps) into ``runs/success_vs_nfe_quick``
+and its ``results/`` folder, never ``docs/results`` unless ``--results`` names it
+(``--jobs 2`` splits the runs over two cores).
 
     python benchmarks/success_vs_nfe.py                        # everything, default budgets
     python benchmarks/success_vs_nfe.py --tasks pusht --methods cot dp --seeds 2
@@ -129,6 +129,9 @@ QUICK_BUDGET = Budget(demos=3, steps=20)
 #: Quick budgets of tasks whose step would make `QUICK_BUDGET` take minutes.
 QUICK_BUDGETS = {"pusht-pixels": Budget(demos=3, steps=4, batch_size=4)}
 QUICK_EVAL_EPISODES = 2
+#: Env steps a quick evaluation episode lasts at most (push-T's 300 steps at 2 executed per
+#: chunk are 150 predictions, DDIM 100's 15,000 network calls an episode).
+QUICK_EPISODE_STEPS = 40
 DEFAULT_EVAL_EPISODES = 50
 #: ``--methods`` keys (those of `cot_gym.train.METHODS`) -> the names the tables use.
 METHODS = {"cfm": "CFM", "ot": "OT-CFM", "cot": "COT", "dp": "DP"}
@@ -287,21 +290,32 @@ def train_run(
 
 
 def evaluate_sampler(
-    model: Path, task: str, obs_mode: str, solver: str, nfe: int, episodes: int, trace: bool
+    model: Path,
+    task: str,
+    obs_mode: str,
+    solver: str,
+    nfe: int,
+    episodes: int,
+    trace: bool,
+    episode_steps: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate the saved agent at one sampler; the record `evals.json` keeps for it.
 
     ``trace=False`` samples step by step instead of through the traced sampler graph (the
     same chunks within 1e-5): tracing a 100-step DDIM graph takes longer than the few
-    chunks a quick evaluation samples.
+    chunks a quick evaluation samples. ``episode_steps`` ends episodes sooner than the
+    task's time limit.
     """
     agent = load_agent(model, device="cpu")
     agent.fast_predict = trace
     if solver != "ddim":
         agent.solver = solver
     agent.nfe = nfe
+    spec = get_task(task)
+    if episode_steps is not None:
+        spec = replace(spec, max_episode_steps=min(episode_steps, spec.max_episode_steps))
     result = evaluate_agent(
-        agent, task, obs_mode, episodes, n_envs=EVAL_ENVS, seed=EVAL_SEED, vectorization="sync"
+        agent, spec, obs_mode, episodes, n_envs=EVAL_ENVS, seed=EVAL_SEED, vectorization="sync"
     )
     by_coverage = result.score_name is not None
     scores = [e.score if by_coverage else e.max_reward for e in result.episodes]
@@ -380,8 +394,9 @@ def run_one(
         if old is not None and (old["n_episodes"], old["first_seed"]) == (eval_episodes, EVAL_SEED):
             continue
         run["evals"][label] = evaluate_sampler(
-            run_dir / "model.zip", name, obs_mode, solver, nfe, eval_episodes, trace=not quick
-        )
+            run_dir / "model.zip", name, obs_mode, solver, nfe, eval_episodes, trace=not quick,
+            episode_steps=QUICK_EPISODE_STEPS if quick else None,
+        )  # fmt: skip
         write_json(path, run)
         r = run["evals"][label]
         print(
@@ -615,7 +630,10 @@ def task_notes(
     default = TASKS.get(task)
     notes = []
     if any(r["quick"] for r in every):
-        notes.append("quick mode (tiny budgets): these numbers say nothing about the methods")
+        notes.append(
+            f"quick mode (tiny budgets, episodes of at most {QUICK_EPISODE_STEPS} env steps):"
+            " these numbers say nothing about the methods"
+        )
     elif task in REDUCED_BUDGETS:
         notes.append(REDUCED_BUDGETS[task])
     elif (

@@ -14,6 +14,7 @@ Besides the tasks listed by :func:`list_tasks`, ``mw-<name>`` is any Meta-World 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import importlib
 from collections.abc import Callable, Mapping
@@ -146,8 +147,15 @@ class TaskSpec:
         )
 
     def env_factory(self, obs_mode: str | None = None, **kwargs: Any) -> Callable[[], gym.Env]:
-        """A picklable zero-argument ``make_env`` (what vector envs take)."""
-        return functools.partial(make_env, self.name, obs_mode, **kwargs)
+        """A picklable zero-argument :meth:`make_env` of this spec (what vector envs take):
+        a spec changed with ``dataclasses.replace`` (e.g. a shorter ``max_episode_steps``)
+        builds its own envs, not the registered task's."""
+        return functools.partial(self.make_env, obs_mode, **kwargs)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # MappingProxyType does not pickle: a spec travels (to env workers) with plain dicts.
+        values = (getattr(self, f.name) for f in dataclasses.fields(self))
+        return _task_spec, tuple(dict(v) if isinstance(v, MappingProxyType) else v for v in values)
 
     def make_expert(self, env: gym.Env, seed: int | None = None) -> Expert:
         """This task's scripted expert bound to ``env`` (one made by :meth:`make_env`)."""
@@ -293,6 +301,11 @@ def get_task(name: str) -> TaskSpec:
         f"unknown task {name!r}; known tasks: {', '.join(_TASKS)}"
         " (and mw-<name> for any Meta-World V3 env)"
     )
+
+
+def _task_spec(*values: Any) -> TaskSpec:
+    """A `TaskSpec` from its field values (unpickling), mappings frozen again."""
+    return TaskSpec(*(_frozen(v) if isinstance(v, dict) else v for v in values))
 
 
 def make_env(

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # the CLI imports this module; torch loads only when an agent is built
     from agents.common.base_agent import BaseAgent
     from cot_gym.evaluate import EvalResult
+    from cot_gym.tasks import TaskSpec
 
 from agents.config import CotConfig, TrainConfig
 
@@ -340,7 +341,7 @@ def load_agent(path: str | Path, device: str = "cpu", **overrides: Any) -> BaseA
 
 def evaluate_agent(
     agent: Any,
-    task: str,
+    task: str | TaskSpec,
     obs_mode: str | None = None,
     episodes: int = 50,
     n_envs: int = 2,
@@ -350,7 +351,8 @@ def evaluate_agent(
     deterministic: bool = False,
     vectorization: str = "async",
 ) -> EvalResult:
-    """``cot_gym.evaluate.evaluate`` on seeds ``seed .. seed + episodes - 1``.
+    """``cot_gym.evaluate.evaluate`` of ``task`` (a name or a `TaskSpec`) on seeds ``seed ..
+    seed + episodes - 1``.
 
     The one place the CLI calls the evaluation harness. The initial noise is drawn afresh for
     every chunk (seeded by the agent, so a run repeats), as Diffusion Policy evaluates:

@@ -1,8 +1,8 @@
 """The success-vs-NFE benchmark's quick mode: every cell, the asked NFE grid, and its cache.
 
-Quick mode runs push-T and PointMaze Medium (3 demos, 20 steps, 2 evaluation episodes) with
-the full sampler grid; the rerun after deleting one evaluation record must redo that one
-evaluation only, with the same numbers, and retrain nothing.
+Quick mode runs push-T and PointMaze Medium (3 demos, 20 steps, 2 evaluation episodes of at
+most 40 env steps) with the full sampler grid; the rerun after deleting one evaluation record
+must redo that one evaluation only, with the same numbers, and retrain nothing.
 """
 
 import json
@@ -41,6 +41,7 @@ def test_quick_mode_fills_every_cell_and_reruns_only_what_is_missing(tmp_path):
             grid = DP_GRID if method == "dp" else FLOW_GRID
             assert {(e["solver"], e["nfe"]) for e in record["evals"].values()} == grid
             assert all(e["n_episodes"] == 2 for e in record["evals"].values())
+            assert all(max(e["episode_length"]) <= 40 for e in record["evals"].values())
             assert record["demos"] >= 1 and record["steps"] == 20
             for label, cell in row["samplers"].items():
                 assert cell["success"] is not None and cell["score"] is not None, (task, label)

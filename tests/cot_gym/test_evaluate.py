@@ -1,5 +1,6 @@
 """The evaluation harness: vectorised runs equal sequential ones seed by seed."""
 
+import dataclasses
 import functools
 import json
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from cot_gym.evaluate import EvalResult, evaluate, results_table
-from cot_gym.tasks import make_env
+from cot_gym.tasks import get_task, make_env
 from cot_gym.wrappers import ActionChunk
 
 
@@ -128,3 +129,12 @@ def test_pusht_reports_coverage_by_name():
     for e in result.episodes:
         assert e.max_reward == pytest.approx(min(e.score / 0.95, 1.0))
     assert "mean max coverage" in result.table()
+
+
+@pytest.mark.parametrize("vectorization", ["sync", "async"])
+def test_a_changed_task_spec_runs_its_own_time_limit(vectorization):
+    # A spec changed with dataclasses.replace travels to the env workers as itself, not as
+    # the registered task of the same name (whose limit is 50 steps).
+    short = dataclasses.replace(get_task("fetch-reach"), max_episode_steps=7)
+    result = evaluate(RampedReach(), short, seeds=[0, 1], n_envs=2, vectorization=vectorization)
+    assert [e.length for e in result.episodes] == [7, 7]
