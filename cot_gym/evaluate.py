@@ -377,11 +377,17 @@ def _action_bounds(space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
 
 def _write_video(path: str | Path, frames: list[np.ndarray], fps: int) -> Path:
     import imageio.v3 as iio
+    from PIL import Image
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
-        iio.imwrite(path, np.stack(frames), duration=1000 / fps, loop=0)
+        # Pillow's default RGB -> palette conversion (median cut) costs ~0.1 s a 680x680
+        # push-T frame, most of a quickstart GIF's time; the fast octree one, a fifth of that.
+        images = [
+            Image.fromarray(f).quantize(256, method=Image.Quantize.FASTOCTREE) for f in frames
+        ]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / fps, loop=0)
     else:
         try:
             iio.imwrite(path, np.stack(frames), fps=fps)

@@ -6,14 +6,16 @@
    ``jobs`` processes.
 2. Train COT (``coupling="cot"``) and plain conditional flow matching (CFM,
    ``coupling="independent"``) with the same network, data, seed and number of steps,
-   side by side in two processes (one core each). The number of steps fits a wall-clock
-   budget: a short probe measures this machine's training step first.
+   side by side in two processes (one core each). The whole run has a wall-clock budget
+   (``minutes``): a short probe of both methods, side by side as they train, measures this
+   machine's step, and the steps fill what the earlier stages and a reserve for the
+   evaluation leave.
 3. Evaluate both on the same held-out seeds at the same NFE, print the table, save both
    agents, a GIF of COT rollouts and ``OUT/quickstart.json``.
 
 Every seed is fixed (demos, weights, batches, initial noise, evaluation resets): a rerun that
-trains the same number of steps (``train_minutes=0`` with ``steps``, or the same machine)
-reproduces the numbers.
+trains the same number of steps (``minutes=0`` with ``steps``, or the same machine) reproduces
+the numbers.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import multiprocessing
 import os
 import platform
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -57,16 +60,18 @@ class QuickstartConfig:
 
     Network, batch and learning rate left None are push-T's recipe, as for ``cot-gym train``
     (`cot_gym.tasks.PUSHT_RECIPE`); every other training default is the agents' own
-    (`agents.config`). ``train_minutes``
-    is the wall-clock budget of the training phase: the steps of both methods are set to
-    what fits it at the measured step time (at most ``steps``); 0 trains exactly ``steps``.
+    (`agents.config`). ``minutes`` is the wall-clock budget of the whole run (moons,
+    collection, training, evaluation; not the install): the steps of both methods are set
+    to what fits the time left after collection, less :data:`EVAL_RESERVE_STEPS` probed
+    steps per 50 evaluation episodes and sampler (at most ``steps``); 0 trains exactly
+    ``steps``.
     """
 
     out: Path = Path("quickstart")
-    moons_steps: int = 800
+    moons_steps: int = 400
     episodes: int = 200
     obs_mode: str = "keypoints"
-    train_minutes: float = 7.0
+    minutes: float = 11.5
     steps: int = 36000
     policy: str | None = None
     preset: str | None = None
@@ -122,25 +127,32 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         seed=config.seed,
         device=config.device,
     )
-    train_start = time.perf_counter()
-    step_ms = None
-    if config.train_minutes > 0:
-        threads = _threads_per_job(config.jobs, len(METHODS))
-        steps, step_ms = _steps_in_budget(base, dataset, config.train_minutes * 60, threads)
-        base = replace(base, steps=steps)
-        if config.progress:
-            print(f"training step {step_ms:.1f} ms here: {steps} steps per method fit "
-                  f"{config.train_minutes:g} min")  # fmt: skip
-    runs = {label: replace(base, method=method) for label, method in METHODS.items()}
-    trained = make_agent(base).config  # the recipe's network and batch, for the record
-    network = trained.policy + (f" {trained.policy_kwargs}" if trained.policy_kwargs else "")
-    model_paths = _train_all(runs, dataset, out, config.jobs, config.progress)
-    train_s = time.perf_counter() - train_start
-
     # Headline sampler first, then (unless off) both methods at one Euler step, NFE 1.
     samplers = [(config.solver, config.nfe)]
     if config.nfe1_columns and (config.solver, config.nfe) != ("euler", 1):
         samplers.append(("euler", 1))
+    runs = {label: replace(base, method=method) for label, method in METHODS.items()}
+    trained = make_agent(base).config  # the recipe's network and batch, for the record
+    network = trained.policy + (f" {trained.policy_kwargs}" if trained.policy_kwargs else "")
+    reserve_steps = EVAL_RESERVE_STEPS * len(samplers) * config.eval_episodes / 50
+    plan: dict[str, float] = {}
+
+    def fit(step_s: float) -> int:
+        """Steps that fill the budget left now, less the evaluation's reserve."""
+        plan["step_ms"], plan["reserve_s"] = step_s * 1000, reserve_steps * step_s
+        plan["left_s"] = config.minutes * 60 - (time.perf_counter() - start) - plan["reserve_s"]
+        steps = _steps_in_budget(plan["left_s"], step_s, config.steps)
+        if config.progress:
+            print(f"training step {step_s * 1000:.1f} ms here: {steps} steps per method fill "
+                  f"the {plan['left_s']:.0f} s left of {config.minutes:g} min (after "
+                  f"{plan['reserve_s']:.0f} s kept for the evaluation)")  # fmt: skip
+        return steps
+
+    train_start = time.perf_counter()
+    model_paths, steps = _train_all(runs, dataset, out, config.jobs, config.progress,
+                                    fit if config.minutes > 0 else None)  # fmt: skip
+    base = replace(base, steps=steps)
+    train_s = time.perf_counter() - train_start
     eval_start = time.perf_counter()
     gifs = {"COT": out / "cot_rollouts.gif"} if config.gif else {}
     per_method = _evaluate_all(model_paths, samplers, gifs, config)
@@ -153,7 +165,9 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
 
     table = results_table(list(results.values()), list(results))
     wall_s = time.perf_counter() - start
-    budget = f", fitted to {config.train_minutes:g} min at {step_ms:.1f} ms/step" if step_ms else ""
+    budget = (
+        f", fitted to a {config.minutes:g}-min run at {plan['step_ms']:.1f} ms/step" if plan else ""
+    )
     print(
         f"\npush-T ({config.obs_mode}), {config.episodes} expert demos, {network}, "
         f"{base.steps} training steps each (batch {trained.batch_size}, lr "
@@ -167,7 +181,9 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         "success rate: share of episodes that reach coverage > 0.95."
     )
     print(
-        f"\nwall time {wall_s:.0f} s (moons {moons_s:.0f} s, collect {collect_s:.0f} s, "
+        f"\nwall time {wall_s:.0f} s"
+        + (f" of a {config.minutes:g}-min budget" if plan else "")
+        + f" (moons {moons_s:.0f} s, collect {collect_s:.0f} s, "
         f"train {train_s:.0f} s, "
         f"evaluate {eval_s:.0f} s); agents: {', '.join(str(p) for p in model_paths.values())}"
         + (f"; GIF: {out / 'cot_rollouts.gif'}" if config.gif else "")
@@ -180,7 +196,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         "network": network,
         "batch_size": trained.batch_size,
         "learning_rate": trained.learning_rate,
-        "step_ms": step_ms,
+        "step_ms": plan.get("step_ms"),
+        "budget": plan,
         "results": {label: result.to_dict() for label, result in results.items()},
         "models": {label: str(path) for label, path in model_paths.items()},
         "wall_s": wall_s,
@@ -199,13 +216,27 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
 
 
 def _train_all(
-    runs: dict[str, TrainSettings], dataset: Path, out: Path, jobs: int, progress: bool
-) -> dict[str, Path]:
-    """Train every run, ``jobs`` at a time in spawned processes; returns the model paths."""
+    runs: dict[str, TrainSettings],
+    dataset: Path,
+    out: Path,
+    jobs: int,
+    progress: bool,
+    fit: Callable[[float], int] | None = None,
+) -> tuple[dict[str, Path], int]:
+    """Train every run, ``jobs`` at a time in spawned processes; the model paths and steps.
+
+    With ``fit``, each run first trains :data:`PROBE_STEPS` steps in the same workers, side
+    by side as they will train (two methods on two cores run slower than one alone), and
+    every run trains ``fit(slowest median step in s)`` steps.
+    """
     jobs = max(1, min(jobs, len(runs)))
     threads = _threads_per_job(jobs, len(runs))
     context = multiprocessing.get_context("spawn")
     with context.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        if fit is not None:
+            probes = [pool.submit(_probe_step_s, s, dataset, threads) for s in runs.values()]
+            steps = fit(max(probe.result() for probe in probes))
+            runs = {label: replace(s, steps=steps) for label, s in runs.items()}
         done_steps = manager.dict({label: 0 for label in runs})
         futures: dict[str, Future[Path]] = {
             label: pool.submit(
@@ -214,7 +245,8 @@ def _train_all(
             for label, settings in runs.items()
         }
         _show_progress(futures, done_steps, runs, progress)
-        return {label: future.result() for label, future in futures.items()}
+        paths = {label: future.result() for label, future in futures.items()}
+    return paths, next(iter(runs.values())).steps
 
 
 def _evaluate_all(
@@ -276,15 +308,17 @@ def _threads_per_job(jobs: int, n_runs: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, min(jobs, n_runs)))
 
 
-def _steps_in_budget(
-    settings: TrainSettings, dataset: Path, budget_s: float, threads: int
-) -> tuple[int, float]:
-    """Steps that fit ``budget_s`` of training, and the median step time in ms.
+#: Training steps a probe runs; the median of the steps after the first 20 is the step time.
+PROBE_STEPS = 60
+#: What 50 evaluation episodes at one sampler cost, in probed training steps of the same
+#: host: rollouts, the trajectory variance (whose DTW compiles in each fresh process) and
+#: the GIF. Measured in docs/results/quickstart.md (stage times), with a margin.
+EVAL_RESERVE_STEPS = 450
 
-    A 60-step COT probe (the slower coupling: it solves an assignment per batch) on
-    ``threads`` measures the step; the result is a multiple of 100, at least 100 and at most
-    ``settings.steps``.
-    """
+
+def _probe_step_s(settings: TrainSettings, dataset: Path, threads: int) -> float:
+    """The median training step of ``settings`` in s, from :data:`PROBE_STEPS` steps on
+    ``threads`` (a worker, or this process: the thread count is restored)."""
     import numpy as np
     import torch
 
@@ -299,13 +333,17 @@ def _steps_in_budget(
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        probe = make_agent(replace(settings, method="cot"))
-        probe.learn(_as_dataset(dataset), 60, callback=stamp, progress_bar=False)
+        probe = make_agent(settings)
+        probe.learn(_as_dataset(dataset), PROBE_STEPS, callback=stamp, progress_bar=False)
     finally:
         torch.set_num_threads(previous)
-    step_s = float(np.median(np.diff(stamps[20:])))
-    fitted = int(budget_s / step_s) // 100 * 100
-    return min(settings.steps, max(fitted, 100)), step_s * 1000
+    return float(np.median(np.diff(stamps[20:])))
+
+
+def _steps_in_budget(budget_s: float, step_s: float, cap: int) -> int:
+    """Steps of ``step_s`` that fit ``budget_s``: a multiple of 100, in [100, ``cap``]."""
+    fitted = int(max(budget_s, 0.0) / step_s) // 100 * 100
+    return min(cap, max(fitted, 100))
 
 
 def _show_progress(
@@ -395,11 +433,12 @@ def add_quickstart_command(subparsers: argparse._SubParsersAction) -> None:
         help="push-T observation mode",
     )
     parser.add_argument(
-        "--train-minutes",
+        "--minutes",
         type=float,
-        default=d.train_minutes,
-        help="wall-clock budget of training: both methods train the steps that fit it at the "
-        "step time measured here (at most --steps); 0 trains exactly --steps",
+        default=d.minutes,
+        help="wall-clock budget of the whole run (not the install): both methods train the "
+        "steps that fill what collection leaves, less a reserve for the evaluation, at the "
+        "step time probed here (at most --steps); 0 trains exactly --steps",
     )
     parser.add_argument(
         "--steps", type=_positive, default=d.steps, help="training steps of each method (cap)"

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 
 from agents import CotAgent
 from cot_gym import cli
 from cot_gym.cli import HelpFormatter, build_parser, main
-from cot_gym.quickstart import _steps_in_budget
+from cot_gym.quickstart import _probe_step_s, _steps_in_budget, _train_all
 from cot_gym.train import TrainSettings, load_agent
 
 SUBCOMMAND_NAMES = ["collect", "train", "eval", "export", "bench", "quickstart"]
@@ -212,15 +214,42 @@ def test_quickstart_fits_the_steps_to_its_time_budget(trained):
     dataset = trained / "data" / "cot_gym" / "pusht-keypoints-v0"
     settings = TrainSettings(task="pusht", steps=250, policy="MlpPolicy", batch_size=16,
                              device="cpu")  # fmt: skip
-    steps, step_ms = _steps_in_budget(settings, dataset, budget_s=1e9, threads=1)
-    assert steps == 250 and step_ms > 0  # capped at settings.steps
-    assert _steps_in_budget(settings, dataset, budget_s=1e-6, threads=1)[0] == 100  # floor
+    step_s = _probe_step_s(settings, dataset, threads=1)
+    assert 0 < step_s < 10
+    assert _steps_in_budget(1e9, step_s, cap=250) == 250  # capped at --steps
+    assert _steps_in_budget(-5.0, step_s, cap=250) == 100  # the earlier stages overran: floor
+    assert _steps_in_budget(1234 * 0.1, 0.1, cap=10_000) == 1200  # a multiple of 100
+
+
+def test_quickstart_training_probes_side_by_side_then_trains_the_fitted_steps(trained, tmp_path):
+    dataset = trained / "data" / "cot_gym" / "pusht-keypoints-v0"
+    base = TrainSettings(task="pusht", steps=10_000, policy="MlpPolicy", batch_size=16,
+                         device="cpu")  # fmt: skip
+    runs = {"COT": replace(base, method="cot"), "CFM": replace(base, method="cfm")}
+    probed = []
+
+    def fit(step_s: float) -> int:
+        probed.append(step_s)
+        return 100
+
+    paths, steps = _train_all(runs, dataset, tmp_path / "fit", jobs=2, progress=False, fit=fit)
+    assert steps == 100 and len(probed) == 1 and probed[0] > 0
+    # The same weights as runs told to train 100 steps: the probe leaves no trace in a worker.
+    fixed = {label: replace(s, steps=100) for label, s in runs.items()}
+    again, _ = _train_all(fixed, dataset, tmp_path / "fixed", jobs=2, progress=False)
+    for label, path in paths.items():
+        agent, same = load_agent(path), load_agent(again[label])
+        assert agent.num_timesteps == 100  # the fitted steps (the probe ran 60 in the worker)
+        weights, same_weights = agent.policy.state_dict(), same.policy.state_dict()
+        assert weights.keys() == same_weights.keys()
+        for name, value in weights.items():
+            torch.testing.assert_close(value, same_weights[name], rtol=0, atol=0)
 
 
 @pytest.mark.slow
 def test_quickstart_tiny_budget(tmp_path, capsys):
     argv = ["quickstart", "--out", str(tmp_path), "--episodes", "2", "--steps", "6",
-            "--train-minutes", "0", "--moons-steps", "5",
+            "--minutes", "0", "--moons-steps", "5",
             "--batch-size", "16", "--eval-episodes", "2", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     text = capsys.readouterr().out
