@@ -51,6 +51,7 @@ FLOW_GRID = [("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("mid
 DP_GRID = [("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100)]
 #: Actions executed per chunk that ``execution`` compares.
 EXECUTED_STEPS = (8, 4, 2)
+EPISODE_STEPS_HELP = "end evaluation episodes after this many env steps (default: push-T's 300)"
 #: (coupling, K, batch size) rows of the ``couplings`` diagnostic.
 COUPLING_GRID = [
     ("independent", 64, 64), ("ot", 64, 64), ("cot", 8, 64), ("cot", 16, 64), ("cot", 64, 64),
@@ -94,16 +95,26 @@ class CurveRecorder(BaseCallback):
         return True
 
 
-def evaluate_samplers(agent, samplers, episodes: int, obs_mode: str) -> dict[str, Any]:
+def evaluate_samplers(
+    agent, samplers, episodes: int, obs_mode: str, episode_steps: int | None = None
+) -> dict[str, Any]:
+    """Coverage, success and trajectory variance at each sampler on the held-out seeds;
+    ``episode_steps`` ends the episodes before push-T's time limit (quick checks)."""
+    from dataclasses import replace
+
+    from cot_gym.tasks import get_task
     from cot_gym.train import evaluate_agent
 
+    task = get_task("pusht")
+    if episode_steps is not None:
+        task = replace(task, max_episode_steps=episode_steps)
     scores: dict[str, Any] = {}
     for solver, nfe in samplers:
         if solver != "ddim":
             agent.solver = solver
         agent.nfe = nfe
         result = evaluate_agent(
-            agent, "pusht", obs_mode, episodes, n_envs=10, seed=EVAL_SEED, vectorization="sync"
+            agent, task, obs_mode, episodes, n_envs=10, seed=EVAL_SEED, vectorization="sync"
         )
         label = f"{solver}-{nfe}"
         scores[label] = {
@@ -186,7 +197,7 @@ def run(args: argparse.Namespace) -> None:
     recorder = CurveRecorder(
         args.eval_every,
         stop,
-        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs),
+        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs, args.episode_steps),
         curve,
     )
     agent.learn(dataset, stop, callback=recorder, progress_bar=False)
@@ -236,7 +247,7 @@ def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -
     recorder = CurveRecorder(
         args.eval_every,
         stop,
-        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs),
+        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs, args.episode_steps),
         curve,
         resumed_from=points[-1],
     )
@@ -361,8 +372,11 @@ def sampler_grid(args: argparse.Namespace) -> None:
             continue
         config = json.loads((model.parent / "config.json").read_text())
         grid = DP_GRID if config["method"] == "dp" else FLOW_GRID
-        scores = evaluate_samplers(agent, grid, args.eval_episodes, config["obs"])
-        record = {"step": agent.num_timesteps, "scores": scores}
+        scores = evaluate_samplers(
+            agent, grid, args.eval_episodes, config["obs"], args.episode_steps
+        )
+        record = {"step": agent.num_timesteps, "episode_steps": args.episode_steps,
+                  "scores": scores}  # fmt: skip
         write_atomic(target, json.dumps(record, indent=2) + "\n")
         print(model, json.dumps(record), flush=True)
 
@@ -394,10 +408,10 @@ def execution_grid(args: argparse.Namespace) -> None:
         for steps in EXECUTED_STEPS:
             agent.config = dataclasses.replace(trained, n_action_steps=steps)
             scores[str(steps)] = evaluate_samplers(
-                agent, samplers, args.eval_episodes, config["obs"]
+                agent, samplers, args.eval_episodes, config["obs"], args.episode_steps
             )
         record = {"step": agent.num_timesteps, "trained_n_action_steps": trained.n_action_steps,
-                  "scores": scores}  # fmt: skip
+                  "episode_steps": args.episode_steps, "scores": scores}  # fmt: skip
         write_atomic(target, json.dumps(record, indent=2) + "\n")
         print(model, json.dumps(record), flush=True)
 
@@ -417,6 +431,13 @@ def load_runs(root: Path) -> list[dict[str, Any]]:
                     run[key] = json.loads(extra.read_text())
             runs.append(run)
     return runs
+
+
+def _name(record: dict[str, Any], name: str | None = None) -> str:
+    """A run's name in a table, marked when its episodes were cut short."""
+    cut = record.get("episode_steps")
+    name = name or record["name"]
+    return name if cut is None else f"{name} (episodes cut at {cut} steps)"
 
 
 def _headline(point: dict[str, Any]) -> tuple[str, str]:
@@ -481,7 +502,7 @@ def report(args: argparse.Namespace) -> None:
         first, second = _headline(last)
         network = c["policy"] + ("" if c["policy_kwargs"] == "{}" else f" {c['policy_kwargs']}")
         lines.append(
-            f"| {c['name']} | {c['method']} | {c['seed']} | {c['obs']} | {c['episodes']} | "
+            f"| {_name(c)} | {c['method']} | {c['seed']} | {c['obs']} | {c['episodes']} | "
             f"{network} | {c['batch_size']} | {c['lr']:g} | {c['n_action_steps']} | "
             f"{last['step']} ({c['steps']}) | "
             f"{last['train_cpu_s'] / 60:.1f} | {first}: {last[first]['coverage']:.3f} / "
@@ -500,7 +521,7 @@ def report(args: argparse.Namespace) -> None:
         for p in r["points"]:
             first, second = _headline(p)
             lines.append(
-                f"| {c['name']} | {c['method']} | {c['seed']} | {p['step']} | "
+                f"| {_name(c)} | {c['method']} | {c['seed']} | {p['step']} | "
                 f"{p['train_cpu_s'] / 60:.1f} | {p[first]['coverage']:.3f} / "
                 f"{p[first]['success']:.2f} | {p[second]['coverage']:.3f} / "
                 f"{p[second]['success']:.2f} |"
@@ -534,7 +555,8 @@ def _sampler_table(runs: list[dict[str, Any]]) -> list[str]:
         for r in rows:
             cells = [r["samplers"]["scores"][label] for label in labels]
             lines.append(
-                f"| {r['config']['name']} | {r['config']['method']} | {r['samplers']['step']} | "
+                f"| {_name(r['samplers'], r['config']['name'])} | {r['config']['method']} | "
+                f"{r['samplers']['step']} | "
                 + " | ".join(f"{c['coverage']:.3f} / {c['success']:.2f}" for c in cells)
                 + " |"
             )
@@ -565,7 +587,8 @@ def _execution_table(runs: list[dict[str, Any]]) -> list[str]:
             scores = r["execution"]["scores"]
             cells = [scores[str(n)][label] for label in labels for n in EXECUTED_STEPS]
             lines.append(
-                f"| {r['config']['name']} | {r['config']['method']} | {r['config']['seed']} | "
+                f"| {_name(r['execution'], r['config']['name'])} | {r['config']['method']} | "
+                f"{r['config']['seed']} | "
                 f"{r['execution']['trained_n_action_steps']} | {r['execution']['step']} | "
                 + " | ".join(f"{c['coverage']:.3f} / {c['success']:.2f}" for c in cells)
                 + " |"
@@ -641,6 +664,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=30_000)
     p.add_argument("--eval-every", type=int, default=5_000)
     p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--episode-steps", type=int, default=None, help=EPISODE_STEPS_HELP)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument(
@@ -668,10 +692,12 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--out", default=str(RUNS))
     g = sub.add_parser("samplers", help="each run's latest model on the whole sampler grid")
     g.add_argument("--eval-episodes", type=int, default=50)
+    g.add_argument("--episode-steps", type=int, default=None, help=EPISODE_STEPS_HELP)
     g.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     g.add_argument("--out", default=str(RUNS))
     x = sub.add_parser("execution", help="each run's latest model executing 8 / 4 / 2")
     x.add_argument("--eval-episodes", type=int, default=50)
+    x.add_argument("--episode-steps", type=int, default=None, help=EPISODE_STEPS_HELP)
     x.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     x.add_argument("--out", default=str(RUNS))
     args = parser.parse_args(argv)

@@ -62,9 +62,9 @@ class QuickstartConfig:
     (`cot_gym.tasks.PUSHT_RECIPE`); every other training default is the agents' own
     (`agents.config`). ``minutes`` is the wall-clock budget of the whole run (moons,
     collection, training, evaluation; not the install): the steps of both methods are set
-    to what fits the time left after collection, less :data:`EVAL_RESERVE_STEPS` probed
-    steps per 50 evaluation episodes and sampler (at most ``steps``); 0 trains exactly
-    ``steps``.
+    to what fits the time left after collection at the probed step time (times
+    :data:`STEP_MARGIN`), less :data:`EVAL_RESERVE_STEPS` steps per 50 evaluation episodes
+    and sampler (at most ``steps``); 0 trains exactly ``steps``.
     """
 
     out: Path = Path("quickstart")
@@ -137,9 +137,10 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
     reserve_steps = EVAL_RESERVE_STEPS * len(samplers) * config.eval_episodes / 50
     plan: dict[str, float] = {}
 
-    def fit(step_s: float) -> int:
+    def fit(probed_s: float) -> int:
         """Steps that fill the budget left now, less the evaluation's reserve."""
-        plan["step_ms"], plan["reserve_s"] = step_s * 1000, reserve_steps * step_s
+        step_s = probed_s * STEP_MARGIN
+        plan["step_ms"], plan["reserve_s"] = probed_s * 1000, reserve_steps * step_s
         plan["left_s"] = config.minutes * 60 - (time.perf_counter() - start) - plan["reserve_s"]
         steps = _steps_in_budget(plan["left_s"], step_s, config.steps)
         if config.progress:
@@ -310,9 +311,12 @@ def _threads_per_job(jobs: int, n_runs: int) -> int:
 
 #: Training steps a probe runs; the median of the steps after the first 20 is the step time.
 PROBE_STEPS = 60
-#: What 50 evaluation episodes at one sampler cost, in probed training steps of the same
+#: The budget plans with the probed step times this: on a shared host a long run's steps
+#: came out to about 27 % slower than its probe's (docs/results/quickstart.md).
+STEP_MARGIN = 1.25
+#: What 50 evaluation episodes at one sampler cost, in (margined) training steps of the same
 #: host: rollouts, the trajectory variance (whose DTW compiles in each fresh process) and
-#: the GIF. Measured in docs/results/quickstart.md (stage times), with a margin.
+#: the GIF. Measured in docs/results/quickstart.md (stage times).
 EVAL_RESERVE_STEPS = 450
 
 

@@ -10,7 +10,7 @@ from benchmark_test_utils import run_script
 SCRIPT = "pusht_recipe.py"
 TINY = [
     "--name", "tiny", "--method", "cot", "--episodes", "6", "--pool", "6", "--steps", "60",
-    "--eval-every", "30", "--eval-episodes", "2", "--batch-size", "16",
+    "--eval-every", "30", "--eval-episodes", "2", "--episode-steps", "40", "--batch-size", "16",
     "--policy-kwargs", '{"hidden_dim": 32, "n_blocks": 1}', "--n-clusters", "4",
 ]  # fmt: skip
 
@@ -50,10 +50,12 @@ def test_execution_grades_the_latest_model_at_each_executed_count_once(tmp_path)
     graded = {"cot": ({"midpoint-2", "euler-1"}, 8), "dp": ({"ddim-20", "ddim-100"}, 4)}
     models = {m: tmp_path / "tiny" / f"{m}-s0" / "model.zip" for m in graded}
     saved = {m: model.stat().st_mtime_ns for m, model in models.items()}
-    run_script(SCRIPT, "execution", "--eval-episodes", "2", "--out", str(tmp_path), timeout=600)
+    run_script(SCRIPT, "execution", "--eval-episodes", "2", "--episode-steps", "40",
+               "--out", str(tmp_path), timeout=600)  # fmt: skip
     for method, (samplers, trained) in graded.items():
         record = json.loads((models[method].parent / "execution.json").read_text())
         assert record["step"] == 60 and record["trained_n_action_steps"] == trained
+        assert record["episode_steps"] == 40
         assert set(record["scores"]) == {"8", "4", "2"}
         for scores_at in record["scores"].values():
             assert set(scores_at) == samplers
