@@ -111,6 +111,12 @@ def _add_collect(subparsers: argparse._SubParsersAction) -> None:
         help="JPEG-encode image observations (much smaller, lossy; default: exact arrays)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    parser.add_argument(
+        "--jobs",
+        type=_positive,
+        default=1,
+        help="processes running episodes (the dataset is the same for any number)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_collect)
 
@@ -136,6 +142,7 @@ def _collect(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             jpeg_encoding=args.jpeg,
             description=f"{spec.description}; obs mode {obs_mode}",
+            jobs=args.jobs,
         )
     except FileExistsError as err:
         raise FileExistsError(f"{err} (pass --overwrite to replace it)") from None

@@ -11,7 +11,6 @@ dataset is collected with the same code as ``cot-gym collect``.
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import time
@@ -139,11 +138,11 @@ def ensure_dataset(
     info_keys = [spec.score_key] if spec.score_key else []
     result = collect_dataset(
         spec.env_factory(obs_mode),
-        functools.partial(_task_expert, task),
+        spec.make_expert,
         episodes,
         dataset_id,
         seeds=range(seed, seed + episodes),
-        is_success=functools.partial(_task_success, task),
+        is_success=spec.is_success,
         info_keys=info_keys,
         root=root,
         progress=progress,
@@ -153,19 +152,6 @@ def ensure_dataset(
     if progress:
         print(f"{dataset_id}: kept {len(result.kept_seeds)} of {episodes} episodes -> {folder}")
     return result.path
-
-
-def _task_expert(task: str, env: Any, seed: int | None) -> Any:
-    """``task``'s expert on ``env``: a module-level ``expert_factory`` that pickles."""
-    from cot_gym.tasks import get_task
-
-    return get_task(task).make_expert(env, seed)
-
-
-def _task_success(task: str, info: Any) -> bool:
-    from cot_gym.tasks import get_task
-
-    return get_task(task).is_success(info)
 
 
 def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:

@@ -183,6 +183,12 @@ def test_cli_collects_pusht(tmp_path: Path, capsys) -> None:
     assert "kept 2 of 2 episodes" in capsys.readouterr().out
     dataset = minari.load_dataset(str(tmp_path / "cot_gym" / "pusht-keypoints-v0"))
     assert dataset.total_episodes == 2 and dataset.observation_space.shape == (20,)
+    # --jobs runs the episodes in processes (the task's bound methods pickle): same demos.
+    assert main(["collect", "--task", "pusht", "--episodes", "2", "--obs", "keypoints",
+                 "--out", str(tmp_path / "jobs"), "--jobs", "2", "--no-progress"]) == 0  # fmt: skip
+    in_jobs = minari.load_dataset(str(tmp_path / "jobs" / "cot_gym" / "pusht-keypoints-v0"))
+    for a, b in zip(dataset.iterate_episodes(), in_jobs.iterate_episodes(), strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["collect", "--help"]])
