@@ -46,6 +46,9 @@ EVAL_SEED = 100_000
 METHODS = {"cot": "cot", "cfm": "independent", "ot": "ot", "dp": "dp"}
 FLOW_SAMPLERS = [("midpoint", 2), ("euler", 1)]
 DP_SAMPLERS = [("ddim", 20), ("ddim", 100)]
+#: Samplers a curve evaluates only where a call stops, not at every checkpoint: DDIM 100
+#: is 100 network calls a chunk, which at 2 executed actions is most of a run's evaluation.
+FINAL_ONLY = {("ddim", 100)}
 #: The grids ``samplers`` evaluates each finished run's model on.
 FLOW_GRID = [("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10)]
 DP_GRID = [("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100)]
@@ -62,7 +65,11 @@ COUPLING_GRID = [
 
 
 class CurveRecorder(BaseCallback):
-    """Every ``every`` steps (and at the end), evaluate and append a point to ``path``."""
+    """Every ``every`` steps (and at the end), evaluate and append a point to ``path``.
+
+    ``evaluate_fn(model, final)`` returns the point's scores; ``final`` is true at step
+    ``n_steps``, where this call stops.
+    """
 
     def __init__(
         self, every: int, n_steps: int, evaluate_fn, path: Path, resumed_from: dict | None = None
@@ -84,7 +91,7 @@ class CurveRecorder(BaseCallback):
             train_cpu = time.process_time() - self.start_cpu - self.eval_cpu
             train_wall = time.perf_counter() - self.start_wall
             before = time.process_time()
-            scores = self.evaluate_fn(self.model)
+            scores = self.evaluate_fn(self.model, step == self.n_steps)
             self.eval_cpu += time.process_time() - before
             point = {"step": step, "train_cpu_s": train_cpu, "wall_s": train_wall, **scores}
             with self.path.open("a") as log:
@@ -123,6 +130,17 @@ def evaluate_samplers(
             "trajectory_variance": result.trajectory_variance,
         }
     return scores
+
+
+def curve_evaluation(samplers, args: argparse.Namespace):
+    """The ``CurveRecorder`` evaluation: every sampler where the call stops, the samplers
+    outside ``FINAL_ONLY`` at the checkpoints before."""
+
+    def evaluate(agent, final: bool) -> dict[str, Any]:
+        chosen = [s for s in samplers if final or s not in FINAL_ONLY]
+        return evaluate_samplers(agent, chosen, args.eval_episodes, args.obs, args.episode_steps)
+
+    return evaluate
 
 
 def demo_episodes(obs: str, episodes: int, pool: int, root: Path) -> list[dict[str, Any]]:
@@ -197,7 +215,7 @@ def run(args: argparse.Namespace) -> None:
     recorder = CurveRecorder(
         args.eval_every,
         stop,
-        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs, args.episode_steps),
+        curve_evaluation(samplers, args),
         curve,
     )
     agent.learn(dataset, stop, callback=recorder, progress_bar=False)
@@ -247,7 +265,7 @@ def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -
     recorder = CurveRecorder(
         args.eval_every,
         stop,
-        lambda a: evaluate_samplers(a, samplers, args.eval_episodes, args.obs, args.episode_steps),
+        curve_evaluation(samplers, args),
         curve,
         resumed_from=points[-1],
     )
@@ -444,6 +462,14 @@ def _headline(point: dict[str, Any]) -> tuple[str, str]:
     return ("midpoint-2", "euler-1") if "midpoint-2" in point else ("ddim-20", "ddim-100")
 
 
+def _cell(point: dict[str, Any], label: str) -> str:
+    """``coverage / success`` of one sampler at a curve point; a dash where the point
+    did not evaluate it (``FINAL_ONLY``)."""
+    if label not in point:
+        return "—"
+    return f"{point[label]['coverage']:.3f} / {point[label]['success']:.2f}"
+
+
 NOTES_MARKER = "<!-- notes: kept by `report` -->"
 
 
@@ -505,9 +531,8 @@ def report(args: argparse.Namespace) -> None:
             f"| {_name(c)} | {c['method']} | {c['seed']} | {c['obs']} | {c['episodes']} | "
             f"{network} | {c['batch_size']} | {c['lr']:g} | {c['n_action_steps']} | "
             f"{last['step']} ({c['steps']}) | "
-            f"{last['train_cpu_s'] / 60:.1f} | {first}: {last[first]['coverage']:.3f} / "
-            f"{last[first]['success']:.2f} | {second}: {last[second]['coverage']:.3f} / "
-            f"{last[second]['success']:.2f} |"
+            f"{last['train_cpu_s'] / 60:.1f} | {first}: {_cell(last, first)} | "
+            f"{second}: {_cell(last, second)} |"
         )
     lines += [
         "",
@@ -522,9 +547,7 @@ def report(args: argparse.Namespace) -> None:
             first, second = _headline(p)
             lines.append(
                 f"| {_name(c)} | {c['method']} | {c['seed']} | {p['step']} | "
-                f"{p['train_cpu_s'] / 60:.1f} | {p[first]['coverage']:.3f} / "
-                f"{p[first]['success']:.2f} | {p[second]['coverage']:.3f} / "
-                f"{p[second]['success']:.2f} |"
+                f"{p['train_cpu_s'] / 60:.1f} | {_cell(p, first)} | {_cell(p, second)} |"
             )
     lines += _sampler_table(runs)
     lines += _execution_table(runs)
@@ -609,10 +632,11 @@ def _plot(runs: list[dict[str, Any]], path: Path) -> None:
         c, points = r["config"], r["points"]
         label = f"{c['name']} {c['method']} s{c['seed']}"
         first, second = _headline(points[0])
-        steps = [p["step"] for p in points]
-        cpu = [p["train_cpu_s"] / 60 for p in points]
         for col, key in enumerate((first, second)):
-            cov = [p[key]["coverage"] for p in points]
+            scored = [p for p in points if key in p]
+            steps = [p["step"] for p in scored]
+            cpu = [p["train_cpu_s"] / 60 for p in scored]
+            cov = [p[key]["coverage"] for p in scored]
             style = "--" if c["method"] == "cfm" else (":" if c["method"] == "dp" else "-")
             axes[col, 0].plot(steps, cov, style, color=colour, marker="o", ms=3, label=label)
             axes[col, 1].plot(cpu, cov, style, color=colour, marker="o", ms=3, label=label)

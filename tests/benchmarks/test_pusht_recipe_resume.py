@@ -50,6 +50,12 @@ def test_execution_grades_the_latest_model_at_each_executed_count_once(tmp_path)
     graded = {"cot": ({"midpoint-2", "euler-1"}, 8), "dp": ({"ddim-20", "ddim-100"}, 4)}
     models = {m: tmp_path / "tiny" / f"{m}-s0" / "model.zip" for m in graded}
     saved = {m: model.stat().st_mtime_ns for m, model in models.items()}
+    dp_curve = (models["dp"].parent / "curve.jsonl").read_text().splitlines()
+    # DDIM 100 is evaluated only where the run stops, DDIM 20 at every checkpoint.
+    assert [sorted(json.loads(line)) for line in dp_curve] == [
+        ["ddim-20", "step", "train_cpu_s", "wall_s"],
+        ["ddim-100", "ddim-20", "step", "train_cpu_s", "wall_s"],
+    ]
     run_script(SCRIPT, "execution", "--eval-episodes", "2", "--episode-steps", "40",
                "--out", str(tmp_path), timeout=600)  # fmt: skip
     for method, (samplers, trained) in graded.items():
