@@ -144,7 +144,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, Any]:
         plan["left_s"] = config.minutes * 60 - (time.perf_counter() - start) - plan["reserve_s"]
         steps = _steps_in_budget(plan["left_s"], step_s, config.steps)
         if config.progress:
-            print(f"training step {step_s * 1000:.1f} ms here: {steps} steps per method fill "
+            print(f"training step {probed_s * 1000:.1f} ms here (planned at x{STEP_MARGIN:g}): "
+                  f"{steps} steps per method fill "
                   f"the {plan['left_s']:.0f} s left of {config.minutes:g} min (after "
                   f"{plan['reserve_s']:.0f} s kept for the evaluation)")  # fmt: skip
         return steps
