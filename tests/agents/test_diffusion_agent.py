@@ -61,9 +61,11 @@ def test_ddim_spends_exactly_nfe_steps_at_dp_step_indices(monkeypatch: pytest.Mo
 
     monkeypatch.setattr(agent.inference_model, "forward", spy)
     obs = np.zeros((2, 3), np.float32)
-    for nfe in (1, 2, 4, 20, 100):
+    # DDIM 100 on the eager path: tracing its 100 unrolled calls would take a minute here.
+    for nfe, fast in ((1, True), (2, True), (4, True), (20, True), (100, False)):
         seen.clear()
         agent.nfe = nfe  # a plain attribute, read at every predict
+        agent.fast_predict = fast
         agent.predict(obs, deterministic=True)
         assert agent.last_nfe == nfe == len(seen)
         stride = 100 // nfe
