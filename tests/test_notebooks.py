@@ -1,8 +1,8 @@
-"""The notebooks run top to bottom, headless, at the CI budget (``COT_GYM_NOTEBOOK_BUDGET=ci``)."""
+"""The notebooks run top to bottom, headless: those that train at the CI budget
+(``COT_GYM_NOTEBOOK_BUDGET=ci``), those that read results on the committed ones."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
@@ -53,7 +53,7 @@ def test_notebook_runs_at_ci_budget(path, tmp_path, monkeypatch):
     if path.stem == "couplings":
         assert sum("image/png" in o.data for o in images) == 2, "pairings and transport figures"
         assert all((run / f"moons-{c}.zip").is_file() for c in ("independent", "ot", "cot"))
-    if path.stem == "diversity":  # a fresh quick run of benchmarks/diversity.py
-        results = json.loads((run / "diversity_quick.json").read_text())
-        assert results["config"]["quick"] and "rows" in results["pusht"]
+    if path.stem in ("diversity", "nfe_sweep"):  # they plot the committed results
+        assert not run.exists()
+    if path.stem == "diversity":
         assert sum("image/png" in o.data for o in images) == 3, "maze and push-T bars, paths"
