@@ -415,7 +415,9 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
     ``out/pusht/<method>-s<seed>/`` with an ``evals.json`` header that names where it came
     from (``imported_from``) and its training CPU time from the recipe's curve; the
     evaluations are then this script's own.
-    A method already under ``out`` is left alone; a run of other settings is refused.
+    A method already under ``out`` is left alone, a run short of its steps is skipped
+    (named, so a folder where runs still train can be imported from), and a run of
+    other settings is refused.
     """
     import agents
 
@@ -438,7 +440,9 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
             continue
         agent = agents.load(run_dir / "model.zip", device="cpu")
         if agent.num_timesteps != budget.steps:
-            raise SystemExit(f"{run_dir} stopped at step {agent.num_timesteps} of {budget.steps}")
+            # Still training (or stopped early): its model is not this script's run yet.
+            print(f"skipped {run_dir}: at step {agent.num_timesteps} of {budget.steps}", flush=True)
+            continue
         curve = [json.loads(line) for line in (run_dir / "curve.jsonl").read_text().splitlines()]
         target.mkdir(parents=True, exist_ok=True)
         # The header first: a model.zip without it would be taken for an unrecorded run.

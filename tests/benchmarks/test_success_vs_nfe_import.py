@@ -46,8 +46,8 @@ def test_a_recipe_run_of_other_settings_is_refused_by_name(tmp_path):
     assert not (tmp_path / "pusht").exists()
 
 
-def test_an_unfinished_recipe_run_is_refused_and_nothing_is_imported(tmp_path):
+def test_an_unfinished_recipe_run_is_skipped_by_name_and_not_imported(tmp_path):
     result = import_recipe(recipe_run(tmp_path / "recipe"), tmp_path / "out")
-    assert result.returncode != 0
-    assert "stopped at step 1 of 30000" in result.stderr
-    assert not (tmp_path / "out" / "pusht" / "cot-s0" / "model.zip").exists()
+    assert result.returncode == 0
+    assert "skipped" in result.stdout and "at step 1 of 30000" in result.stdout
+    assert not (tmp_path / "out" / "pusht" / "cot-s0").exists()
