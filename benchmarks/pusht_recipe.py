@@ -128,6 +128,8 @@ def evaluate_samplers(
             "coverage": result.mean_score,
             "success": result.success_rate,
             "trajectory_variance": result.trajectory_variance,
+            # Each episode's max coverage: how far the failures end from the 0.95 line.
+            "episode_coverage": [e.score for e in result.episodes],
         }
     return scores
 
