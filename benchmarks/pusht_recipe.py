@@ -136,10 +136,12 @@ def evaluate_samplers(
 
 def curve_evaluation(samplers, args: argparse.Namespace):
     """The ``CurveRecorder`` evaluation: every sampler where the call stops, the samplers
-    outside ``FINAL_ONLY`` at the checkpoints before."""
+    outside ``FINAL_ONLY`` at the checkpoints before (and at the stop too with
+    ``--no-final-samplers``)."""
 
     def evaluate(agent, final: bool) -> dict[str, Any]:
-        chosen = [s for s in samplers if final or s not in FINAL_ONLY]
+        with_final_only = final and args.final_samplers
+        chosen = [s for s in samplers if with_final_only or s not in FINAL_ONLY]
         return evaluate_samplers(agent, chosen, args.eval_episodes, args.obs, args.episode_steps)
 
     return evaluate
@@ -225,7 +227,9 @@ def run(args: argparse.Namespace) -> None:
 
 
 #: Run arguments that do not change what a run trains (a resumed run may differ in them).
-UNTRAINED_ARGS = {"command", "resume", "stop_at", "out", "threads", "eval_episodes"}
+UNTRAINED_ARGS = {
+    "command", "resume", "stop_at", "out", "threads", "eval_episodes", "final_samplers",
+}  # fmt: skip
 
 
 def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -> None:
@@ -704,6 +708,13 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         metavar="STEP",
         help="stop at STEP of the --steps schedule (checkpointed; continue with --resume)",
+    )
+    p.add_argument(
+        "--final-samplers",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="evaluate the slow samplers (DDIM 100) where the call stops; --no-final-samplers "
+        "leaves them out, e.g. for a run that success_vs_nfe.py grades on its grid anyway",
     )
     p.add_argument("--out", default=str(RUNS))
     r = sub.add_parser("report", help="tables and plot from every run under --out")

@@ -1,11 +1,13 @@
 """A push-T recipe run stopped with ``--stop-at`` and continued with ``--resume`` is the
 uninterrupted run: same curve points (same weights, EMA and schedule) and the same model."""
 
+import argparse
+import importlib.util
 import json
 import subprocess
 from pathlib import Path
 
-from benchmark_test_utils import run_script
+from benchmark_test_utils import ROOT, run_script
 
 SCRIPT = "pusht_recipe.py"
 TINY = [
@@ -69,3 +71,25 @@ def test_execution_grades_the_latest_model_at_each_executed_count_once(tmp_path)
         assert models[method].stat().st_mtime_ns == saved[method]  # not rewritten
     again = run_script(SCRIPT, "execution", "--out", str(tmp_path), timeout=600)
     assert "model.zip" not in again.stdout  # graded at this step already: skipped
+
+
+def test_no_final_samplers_leaves_the_slow_samplers_out_of_the_stop_too(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("pusht_recipe", ROOT / "benchmarks" / SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    chosen_by_call = []
+
+    def evaluate_samplers(agent, samplers, *rest):
+        chosen_by_call.append([f"{solver}-{nfe}" for solver, nfe in samplers])
+        return {}
+
+    monkeypatch.setattr(module, "evaluate_samplers", evaluate_samplers)
+    for final_samplers in (True, False):
+        args = argparse.Namespace(
+            final_samplers=final_samplers, eval_episodes=2, obs="keypoints", episode_steps=40
+        )
+        evaluate = module.curve_evaluation(module.DP_SAMPLERS, args)
+        evaluate(None, False)
+        evaluate(None, True)
+    assert chosen_by_call == [["ddim-20"], ["ddim-20", "ddim-100"], ["ddim-20"], ["ddim-20"]]
