@@ -415,9 +415,9 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
     ``out/pusht/<method>-s<seed>/`` with an ``evals.json`` header that names where it came
     from (``imported_from``) and its training CPU time from the recipe's curve; the
     evaluations are then this script's own.
-    A method already under ``out`` is left alone, a run short of its steps is skipped
-    (named, so a folder where runs still train can be imported from), and a run of
-    other settings is refused.
+    A method already under ``out`` is left alone, a run short of its steps (or not yet
+    saved) is skipped by name, so a folder where runs still train can be imported from,
+    and a run of other settings is refused.
     """
     import agents
 
@@ -437,6 +437,9 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
             raise SystemExit(f"{run_dir} is not this script's push-T run: (saved, needed) {differ}")
         target = out / "pusht" / run_dir.name
         if (target / "model.zip").exists():
+            continue
+        if not (run_dir / "model.zip").exists():
+            print(f"skipped {run_dir}: no model saved yet", flush=True)
             continue
         agent = agents.load(run_dir / "model.zip", device="cpu")
         if agent.num_timesteps != budget.steps:
@@ -1111,7 +1114,7 @@ def main(argv: list[str] | None = None) -> None:
         "import-recipe: take pusht_recipe.py's finished push-T runs (--recipe) as this "
         "script's (then `run --tasks pusht` evaluates them)",
     )
-    parser.add_argument("--recipe", default="runs/pusht_recipe/unet1m-d1000")
+    parser.add_argument("--recipe", default="runs/pusht_recipe/unet1m-d1000-x2")
     parser.add_argument("--tasks", nargs="+", choices=list(TASKS), default=None)
     parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     parser.add_argument("--seeds", type=int, default=1, help="training seeds 0 .. N-1")

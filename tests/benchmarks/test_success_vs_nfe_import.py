@@ -47,7 +47,12 @@ def test_a_recipe_run_of_other_settings_is_refused_by_name(tmp_path):
 
 
 def test_an_unfinished_recipe_run_is_skipped_by_name_and_not_imported(tmp_path):
-    result = import_recipe(recipe_run(tmp_path / "recipe"), tmp_path / "out")
-    assert result.returncode == 0
-    assert "skipped" in result.stdout and "at step 1 of 30000" in result.stdout
-    assert not (tmp_path / "out" / "pusht" / "cot-s0").exists()
+    recipe = recipe_run(tmp_path / "recipe")
+    just_started = recipe / "ot-s0"  # config written, no model saved yet
+    just_started.mkdir()
+    (just_started / "config.json").write_text(json.dumps({**RECIPE_CONFIG, "method": "ot"}))
+    result = import_recipe(recipe, tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "cot-s0: at step 1 of 30000" in result.stdout
+    assert "ot-s0: no model saved yet" in result.stdout
+    assert not (tmp_path / "out" / "pusht").exists()
