@@ -936,10 +936,18 @@ def plot_task(task: str, t: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-0.03, 1.03)
     axes[0].legend(fontsize=7)
-    note = " (quick / partial)" if t["notes"] else ""
-    fig.suptitle(f"{task}: {t['demos']} demos, {t['steps']} steps{note}")
+    fig.suptitle(f"{task}: {t['demos']} demos, {t['steps']} steps{plot_caveat(t['notes'])}")
     fig.tight_layout()
     save_figure(fig, path)
+
+
+def plot_caveat(notes: list[str]) -> str:
+    """A plot title's short form of `task_notes`: what kind of caveat the report states."""
+    if any(n.startswith("quick mode") for n in notes):
+        return " (quick mode)"
+    if any(n.startswith("partial") for n in notes):
+        return " (partial: see the report)"
+    return " (caveats: see the report)" if notes else ""
 
 
 def kept_runs(previous: dict[str, Any]) -> dict[str, dict[str, list[dict[str, Any]]]]:
