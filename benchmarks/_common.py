@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 def describe_machine() -> str:
     """Cores, CPU model, torch version and threads, Python version."""
@@ -28,6 +30,16 @@ def describe_machine() -> str:
         f"{os.cpu_count()} cores ({cpu}), torch {torch.__version__} with {threads} "
         f"thread{'s' if threads != 1 else ''}, Python {platform.python_version()}"
     )
+
+
+def repo_relative(path: Path | str) -> str:
+    """``path`` as a results file states it: relative to the repository root when inside it
+    (a reader's checkout has this layout, not this machine's absolute paths), else absolute."""
+    path = Path(path).resolve()
+    try:
+        return path.relative_to(REPO).as_posix()
+    except ValueError:
+        return str(path)
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:

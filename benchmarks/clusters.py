@@ -70,7 +70,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine, write_atomic
+from _common import describe_machine, repo_relative, write_atomic
 from scipy.spatial.distance import cdist
 from success_vs_nfe import (
     SHARED_SETTINGS,
@@ -656,7 +656,7 @@ def report(out: Path, results_dir: Path, batches: int) -> None:
     tasks = {task: summarise_task(task, runs[task]) for task in order}
     results = {
         "config": {
-            "out": str(out),
+            "out": repo_relative(out),
             "batches": batches,
             "machines": sorted({m for t in tasks.values() for m in t["machines"]}),
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),

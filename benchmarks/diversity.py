@@ -56,7 +56,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from _common import describe_machine, write_atomic
+from _common import describe_machine, repo_relative, write_atomic
 from pusht_recipe import demo_episodes
 from pusht_recipe import main as pusht_recipe_main
 from success_vs_nfe import (
@@ -771,7 +771,7 @@ def main(argv: list[str] | None = None) -> None:
     pusht = pusht_part(runs, args.pusht_eval_episodes, out, trace)
     config = {
         **vars(args),
-        "out": str(out),
+        "out": repo_relative(out),
         "pusht_runs": str(runs),
         "machine": describe_machine(),
         "wall_s": time.perf_counter() - start,

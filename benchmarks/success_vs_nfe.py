@@ -79,7 +79,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine, write_atomic
+from _common import describe_machine, repo_relative, write_atomic
 
 from cot_gym.tasks import get_task
 from cot_gym.train import (
@@ -1093,7 +1093,7 @@ def report(out: Path, results_dir: Path) -> None:
     trained = sorted([r["trained_at"] for r in every] + old.get("trained", []))
     results = {
         "config": {
-            "out": str(out),
+            "out": repo_relative(out),
             "machines": machines,
             "trained": [trained[0], trained[-1]],
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
