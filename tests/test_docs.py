@@ -1,7 +1,9 @@
 """The documentation site builds with ``--strict``: a broken link, a missing page or an API
-reference to a name that no longer exists fails here, not on a reader's screen."""
+reference to a name that no longer exists fails here, not on a reader's screen. The README,
+outside the site, links into it: its links must resolve too."""
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -10,12 +12,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-pytest.importorskip("mkdocs", reason="the docs extra is not installed: pip install -e '.[docs]'")
-pytest.importorskip("mkdocstrings", reason="the docs extra is not installed")
-pytest.importorskip("material", reason="the docs extra is not installed")
+#: A markdown link's target: ``[text](target)`` or ``[text](target#anchor)``.
+LINK = re.compile(r"\]\(([^)#\s]*)(?:#[^)\s]*)?\)")
 
 
 def test_site_builds_strict_with_the_api_reference_and_cli_help(tmp_path):
+    for package in ("mkdocs", "mkdocstrings", "material"):
+        pytest.importorskip(
+            package, reason="the docs extra is not installed: pip install -e '.[docs]'"
+        )
     site = tmp_path / "site"
     result = subprocess.run(
         [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
@@ -37,3 +42,11 @@ def test_site_builds_strict_with_the_api_reference_and_cli_help(tmp_path):
     # Every results page is reachable from the site.
     for page in (ROOT / "docs" / "results").glob("*.md"):
         assert (site / "results" / page.stem / "index.html").is_file(), page.name
+
+
+def test_readme_links_resolve_to_files_of_the_repository():
+    targets = [t for t in LINK.findall((ROOT / "README.md").read_text()) if t]
+    local = [t for t in targets if not re.match(r"[a-z]+://", t)]
+    assert local, "the README links to no file of the repository"
+    missing = [t for t in local if not (ROOT / t).exists()]
+    assert not missing, f"README links to missing files: {missing}"
