@@ -1,0 +1,12 @@
+"""Readers of the demonstration formats robot learning uses, beside Minari.
+
+`open_dataset` recognises LeRobot (v3.0, v2.x), robomimic / MimicGen HDF5 and Diffusion
+Policy zarr replay buffers from their files and yields episodes as `learn` takes them;
+`write_lerobot` writes episodes as a LeRobot v3.0 folder. pyarrow, PyAV and zarr come with
+``pip install cot-gym[datasets]``.
+"""
+
+from agents.datasets.keys import KeySpec, parse_key_spec
+from agents.datasets.source import FORMATS, DatasetSource, detect_format, open_dataset
+
+__all__ = ["FORMATS", "DatasetSource", "KeySpec", "detect_format", "open_dataset", "parse_key_spec"]

@@ -1,0 +1,111 @@
+"""robomimic / MimicGen HDF5 files, read with h5py.
+
+Layout (robomimic's ``dataset_states_to_obs.py`` and MimicGen's generators write it):
+``data`` (attrs ``total`` and ``env_args``, a JSON string naming the env and its kwargs),
+``data/demo_<i>`` (attr ``num_samples``) holding ``actions (T, A)``, ``obs/<key> (T, ...)``,
+``next_obs/<key>``, ``rewards``, ``dones``, ``states``; and ``mask/<filter>``, arrays of
+demo names (bytes) such as ``train`` / ``valid`` or MimicGen's ``20_percent``.
+
+Memory: one demo's arrays at a time, read from the open file.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from agents.datasets.reader import Feature, FormatReader
+
+_DEMO = re.compile(r"^demo_(\d+)$")
+
+
+def is_robomimic(path: Path) -> bool:
+    """Whether ``path`` is an HDF5 file with a ``data`` group of ``demo_<i>`` groups."""
+    if not path.is_file() or not h5py.is_hdf5(path):
+        return False
+    with h5py.File(path, "r") as file:
+        data = file.get("data")
+        return isinstance(data, h5py.Group) and any(_DEMO.match(k) for k in data)
+
+
+class RobomimicReader(FormatReader):
+    """A robomimic / MimicGen HDF5 file; ``filter_key`` keeps the demos of ``mask/<filter>``."""
+
+    def __init__(self, path: str | Path, filter_key: str | None = None) -> None:
+        path = Path(path)
+        if not is_robomimic(path):
+            raise ValueError(f"{path}: not a robomimic HDF5 file (no data/demo_<i> groups)")
+        with h5py.File(path, "r") as file:
+            data = file["data"]
+            demos = sorted((k for k in data if _DEMO.match(k)), key=lambda k: int(k[5:]))
+            masks = sorted(file["mask"]) if "mask" in file else []
+            if filter_key is not None:
+                if filter_key not in masks:
+                    raise KeyError(
+                        f"{path}: no mask/{filter_key}; its filters are {masks or 'none'}"
+                    )
+                keep = {_text(n) for n in file["mask"][filter_key][()]}
+                demos = [d for d in demos if d in keep]
+            metadata: dict[str, Any] = {"filters": masks, "filter": filter_key}
+            if "env_args" in data.attrs:
+                metadata["env_args"] = json.loads(_text(data.attrs["env_args"]))
+            first = data[demos[0]] if demos else None
+            self._features = _features(first) if first is not None else {}
+        super().__init__(path, "robomimic", _fps(metadata.get("env_args")), metadata)
+        self._demos = demos
+
+    @property
+    def features(self) -> dict[str, Feature]:
+        return self._features
+
+    @property
+    def episode_names(self) -> list[str]:
+        return list(self._demos)
+
+    def default_obs_keys(self) -> list[str]:
+        return [f"{k}={k.removeprefix('obs/')}" for k in self._features if k.startswith("obs/")]
+
+    @property
+    def default_action_key(self) -> str:
+        return "actions"
+
+    def read(self, index: int, keys: Iterable[str]) -> dict[str, np.ndarray]:
+        with h5py.File(self.path, "r") as file:
+            demo = file["data"][self._demos[index]]
+            out = {}
+            for key in keys:
+                if key not in demo:
+                    raise KeyError(f"{self.path}: {self._demos[index]} has no {key!r}")
+                out[key] = demo[key][()]
+            return out
+
+
+def _text(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _features(demo: h5py.Group) -> dict[str, Feature]:
+    """Per-step arrays of one demo: ``actions``, ``obs/<key>`` (the first demo's keys)."""
+    features = {}
+    for name in ("actions", "rewards", "dones"):
+        if name in demo:
+            features[name] = Feature(demo[name].shape[1:] or (1,), demo[name].dtype)
+    for group in ("obs",):
+        for key, value in demo.get(group, {}).items():
+            kind = "image" if value.dtype == np.uint8 and value.ndim == 4 else "array"
+            features[f"{group}/{key}"] = Feature(value.shape[1:] or (1,), value.dtype, kind)
+    return features
+
+
+def _fps(env_args: dict[str, Any] | None) -> float | None:
+    """robosuite's ``control_freq`` (Hz) when the env args record it."""
+    if not env_args:
+        return None
+    freq = env_args.get("env_kwargs", {}).get("control_freq")
+    return float(freq) if freq else None

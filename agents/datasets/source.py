@@ -1,0 +1,270 @@
+"""One entry point for every format: recognise it from the files, choose and rename keys.
+
+>>> from agents.datasets import open_dataset
+>>> source = open_dataset("pusht.zarr", obs_keys=["img=pixels", "state[:2]=agent_pos"])
+>>> agent.learn(source, n_steps=1000)      # or agent.learn("lerobot/pusht") for the defaults
+
+Recognised layouts: a LeRobot folder (``meta/info.json``), a Diffusion Policy replay buffer
+(``data/`` and ``meta/episode_ends``, zarr v2 or v3, or ``*.zarr.zip``), a robomimic /
+MimicGen HDF5 file (``data/demo_<i>``). Minari datasets are not handled here
+(`agents.data` reads them).
+
+Every episode passes the same checks whatever its format: the keys exist (else the keys the
+dataset has are listed), rows agree, values are finite (the episode and row are named), image
+sizes agree across episodes, and episodes shorter than ``min_length`` steps are dropped with a
+count (an error when none is left). Image observations come out ``(T, H, W, C)`` uint8 (float
+images holding 0..255, as Diffusion Policy's push-T ``img``, are converted); low-dim ones
+``(T, D)``: a per-step ``(9, 2)`` array becomes 18 values, after its slice.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.common.observations import check_values
+from agents.datasets.keys import KeySpec, parse_key_spec, parse_key_specs
+from agents.datasets.lerobot import LeRobotReader, is_lerobot
+from agents.datasets.reader import FormatReader
+from agents.datasets.robomimic import RobomimicReader, is_robomimic
+from agents.datasets.zarr_replay import ZarrReplayReader, is_zarr_replay
+
+#: Format names `detect_format` returns.
+FORMATS = ("lerobot", "zarr", "robomimic")
+
+
+def detect_format(path: str | Path) -> str | None:
+    """The layout of ``path``: one of :data:`FORMATS`, or None (e.g. a Minari dataset)."""
+    path = Path(path)
+    if path.is_dir() and is_lerobot(path):
+        return "lerobot"
+    if is_zarr_replay(path):
+        return "zarr"
+    if is_robomimic(path):
+        return "robomimic"
+    return None
+
+
+def open_reader(path: str | Path, filter_key: str | None = None) -> FormatReader:
+    """The format reader of ``path`` (see `detect_format`).
+
+    Raises:
+        ValueError: If the layout is not recognised, or ``filter_key`` is given for a format
+            without filters.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset {str(path)!r} does not exist")
+    kind = detect_format(path)
+    if kind is None:
+        raise ValueError(
+            f"{str(path)!r} is in no layout this library reads: expected a LeRobot folder "
+            "(meta/info.json), a Diffusion Policy zarr (data/, meta/episode_ends), a robomimic "
+            "HDF5 file (data/demo_<i>) or a Minari dataset"
+        )
+    if filter_key is not None and kind != "robomimic":
+        raise ValueError(f"filter {filter_key!r}: only robomimic files have mask/<filter> lists")
+    if kind == "lerobot":
+        return LeRobotReader(path)
+    if kind == "zarr":
+        return ZarrReplayReader(path)
+    return RobomimicReader(path, filter_key)
+
+
+def open_dataset(
+    path: str | Path,
+    obs_keys: Sequence[str] | None = None,
+    action_key: str | None = None,
+    filter_key: str | None = None,
+) -> DatasetSource:
+    """Open a LeRobot, Diffusion Policy zarr or robomimic dataset for `learn`.
+
+    Args:
+        path: The dataset's folder or file.
+        obs_keys: Key specs (`agents.datasets.keys`: ``"img=pixels"``, ``"state[:2]=agent_pos"``,
+            ``"keypoint+state[:2]=obs"``); None takes the format's defaults: LeRobot's
+            ``observation.*`` features (``observation.images.top`` -> ``images/top``),
+            robomimic's ``obs/<key>`` (-> ``<key>``), every zarr ``data/<key>`` but ``action``.
+        action_key: The actions' key spec (None: ``action``, or robomimic's ``actions``).
+        filter_key: robomimic only: keep the demos listed in ``mask/<filter_key>``.
+    """
+    return DatasetSource(open_reader(path, filter_key), obs_keys, action_key)
+
+
+class DatasetSource:
+    """Episodes of another ecosystem's dataset as `learn` takes them: ``{"observations":
+    {name: (T, ...)}, "actions": (T, A)}``, read one episode at a time.
+
+    Attributes:
+        reader: The format reader.
+        obs_specs: The observation key specs applied.
+        action_spec: The action key spec.
+        info: What the agent records about its data: format, path, fps, keys, metadata.
+    """
+
+    def __init__(
+        self,
+        reader: FormatReader,
+        obs_keys: Sequence[str] | None = None,
+        action_key: str | None = None,
+    ) -> None:
+        self.reader = reader
+        if isinstance(obs_keys, str):
+            obs_keys = [obs_keys]
+        self.obs_specs = parse_key_specs(
+            obs_keys if obs_keys is not None else reader.default_obs_keys()
+        )
+        if not self.obs_specs:
+            raise ValueError(f"{self._where}: no observation keys chosen; {self._available}")
+        self.action_spec = parse_key_spec(action_key or reader.default_action_key)
+        for spec in [*self.obs_specs, self.action_spec]:
+            for key in spec.keys:
+                if key not in reader.features:
+                    raise KeyError(f"{self._where} has no key {key!r} (in {str(spec)!r}); "
+                                   f"{self._available}")  # fmt: skip
+        for spec in self.obs_specs:
+            if self._is_image(spec) and (len(spec.terms) > 1 or spec.terms[0].index is not None):
+                raise ValueError(f"{str(spec)!r}: an image key cannot be sliced or joined")
+        self.info: dict[str, Any] = {
+            "format": reader.format,
+            "path": str(reader.path),
+            "fps": reader.fps,
+            "obs_keys": [str(s) for s in self.obs_specs],
+            "action_key": str(self.action_spec),
+            "episodes": len(reader.episode_names),
+            "metadata": reader.metadata,
+        }
+
+    @property
+    def _where(self) -> str:
+        return f"{str(self.reader.path)!r} ({self.reader.format})"
+
+    @property
+    def _available(self) -> str:
+        listed = ", ".join(
+            f"{k} {list(f.shape)} {f.kind if f.kind != 'array' else f.dtype}"
+            for k, f in self.reader.features.items()
+        )
+        return f"its keys: {listed}"
+
+    def _is_image(self, spec: KeySpec) -> bool:
+        feature = self.reader.features[spec.terms[0].key]
+        return feature.kind in ("video", "image")
+
+    def __len__(self) -> int:
+        return len(self.reader.episode_names)
+
+    def __repr__(self) -> str:
+        return (f"DatasetSource({self._where}, {len(self)} episodes, obs "
+                f"{self.info['obs_keys']}, action {self.info['action_key']!r})")  # fmt: skip
+
+    def __str__(self) -> str:
+        return str(self.reader.path)
+
+    @property
+    def obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-step shape of each observation (images ``(H, W, C)``), from the metadata."""
+        shapes = {}
+        for spec in self.obs_specs:
+            if self._is_image(spec):
+                shapes[spec.name] = self.reader.features[spec.terms[0].key].shape
+            else:
+                shapes[spec.name] = (self._width(spec),)
+        return shapes
+
+    @property
+    def action_dim(self) -> int:
+        return self._width(self.action_spec)
+
+    def _width(self, spec: KeySpec) -> int:
+        total = 0
+        for term in spec.terms:
+            shape = self.reader.features[term.key].shape
+            probe = term.take(np.zeros((1, *shape)))
+            total += int(np.prod(probe.shape[1:]))
+        return total
+
+    def episode(self, index: int) -> dict[str, Any]:
+        """Episode ``index``: ``{"observations": {name: array}, "actions": (T, A) float32}``."""
+        name = self.reader.episode_names[index]
+        specs = [*self.obs_specs, self.action_spec]
+        raw = self.reader.read(index, sorted({k for s in specs for k in s.keys}))
+        obs = {spec.name: self._build(spec, raw, name) for spec in self.obs_specs}
+        actions = self._build(self.action_spec, raw, name).astype(np.float32)
+        rows = {"actions": len(actions), **{k: len(v) for k, v in obs.items()}}
+        if len(set(rows.values())) > 1:
+            raise ValueError(f"{self._where} {name}: keys have different row counts {rows}")
+        return {"observations": obs, "actions": actions}
+
+    def _build(self, spec: KeySpec, raw: dict[str, np.ndarray], name: str) -> np.ndarray:
+        where = f"{self._where} {name}: {spec.name!r}"
+        if spec is not self.action_spec and self._is_image(spec):
+            return _as_uint8_image(raw[spec.terms[0].key], where)
+        parts = []
+        for term in spec.terms:
+            value = term.take(np.asarray(raw[term.key]))
+            parts.append(value.reshape(len(value), -1))
+        value = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+        check_values(where, value)
+        return value
+
+    def iter_episodes(self, min_length: int = 1) -> Iterator[dict[str, Any]]:
+        """Episodes in order, one read at a time; those under ``min_length`` steps dropped.
+
+        Raises:
+            ValueError: If every episode is shorter than ``min_length``, or images of one key
+                differ in size between episodes (naming both).
+        """
+        first_shapes: dict[str, tuple[str, tuple[int, ...]]] = {}
+        dropped = kept = 0
+        names = self.reader.episode_names
+        for index, name in enumerate(names):
+            episode = self.episode(index)
+            for key, value in episode["observations"].items():
+                if value.dtype != np.uint8 or value.ndim != 4:
+                    continue
+                seen = first_shapes.setdefault(key, (name, value.shape[1:]))
+                if seen[1] != value.shape[1:]:
+                    raise ValueError(
+                        f"{self._where}: mixed image sizes in {key!r}: {name} is "
+                        f"{_size(value.shape[1:])}, {seen[0]} is {_size(seen[1])}; resize every "
+                        "episode's images to one size"
+                    )
+            if len(episode["actions"]) < min_length:
+                dropped += 1
+                continue
+            kept += 1
+            yield episode
+        if dropped and not kept:
+            raise ValueError(
+                f"{self._where}: all {dropped} episodes are shorter than {min_length} steps (the "
+                "chunk horizon); lower horizon or use longer episodes"
+            )
+        if dropped:
+            warnings.warn(
+                f"{self._where}: dropped {dropped} of {len(names)} episodes shorter than "
+                f"{min_length} steps (the chunk horizon)",
+                stacklevel=2,
+            )
+
+
+def _size(shape: tuple[int, ...]) -> str:
+    return "x".join(str(n) for n in shape)
+
+
+def _as_uint8_image(value: np.ndarray, where: str) -> np.ndarray:
+    """``(T, H, W, C)`` uint8; float images must hold whole numbers in 0..255."""
+    value = np.asarray(value)
+    if value.dtype == np.uint8:
+        return value
+    check_values(where, value)
+    if value.size and (value.min() < 0 or value.max() > 255):
+        raise ValueError(
+            f"{where}: image values must lie in 0..255 to become uint8 pixels, got "
+            f"{value.min():.3g} .. {value.max():.3g}"
+        )
+    return np.rint(value).astype(np.uint8)
