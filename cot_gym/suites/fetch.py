@@ -5,7 +5,12 @@ from __future__ import annotations
 import gymnasium as gym
 
 from cot_gym.suites.goals import TerminateOnSuccess
-from cot_gym.suites.observations import PIXEL_MODES, FlattenKeys, RenderObservation, fast_offscreen
+from cot_gym.suites.observations import (
+    PIXEL_MODES,
+    FlattenKeys,
+    RenderObservation,
+    prepare_offscreen,
+)
 
 #: gymnasium-robotics' episode length for every Fetch task.
 MAX_EPISODE_STEPS = 50
@@ -53,7 +58,7 @@ def make_fetch_env(
         reward_type=reward_type, render_mode=render_mode, width=width, height=height
     )
     if render_mode == "rgb_array":
-        fast_offscreen(env.unwrapped.model, width, height)
+        prepare_offscreen(env.unwrapped.model, width, height)
     if terminate_on_success:
         env = TerminateOnSuccess(env, "is_success")
     if obs_type == "dict":

@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from cot_gym.suites.observations import PIXEL_MODES, RenderObservation, fast_offscreen
+from cot_gym.suites.observations import PIXEL_MODES, RenderObservation, prepare_offscreen
 
 #: Meta-World's own episode length.
 MAX_EPISODE_STEPS = 500
@@ -92,7 +92,7 @@ def make_metaworld_env(
     sawyer._freeze_rand_vec = False
     sawyer.seeded_rand_vec = True
     if render_mode == "rgb_array":
-        fast_offscreen(sawyer.model, width, height)
+        prepare_offscreen(sawyer.model, width, height)
     env: gym.Env = SeededMetaWorld(sawyer, terminate_on_success=terminate_on_success)
     if obs_type in PIXEL_MODES:
         env = RenderObservation(

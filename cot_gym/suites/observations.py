@@ -10,6 +10,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from cot_gym.suites.rendering import offscreen_backend, render_frame
+
 #: Observation modes every MuJoCo suite understands (push-T names them the same way).
 PIXEL_MODES = ("pixels", "pixels_agent_pos")
 
@@ -84,7 +86,7 @@ class RenderObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
             self.observation_space = spaces.Dict({"pixels": image, "agent_pos": proprio})
 
     def _render(self) -> np.ndarray:
-        frame = np.asarray(self.env.render())
+        frame = np.asarray(render_frame(self.env))
         return np.ascontiguousarray(frame[::-1] if self.flip else frame)
 
     def observation(self, observation: Any) -> np.ndarray | dict[str, np.ndarray]:
@@ -98,12 +100,16 @@ class RenderObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
         return self._render()
 
 
-def fast_offscreen(model: mujoco.MjModel, width: int, height: int) -> None:
-    """Make small offscreen renders cheap: no shadows or reflections, a buffer of the frame size.
+def prepare_offscreen(model: mujoco.MjModel, width: int, height: int) -> None:
+    """Get ``model`` ready to render offscreen: an OpenGL backend that works, and cheap frames.
 
-    Measured on Meta-World push at 84x84 with OSMesa: 101 ms -> 17 ms per frame. Must run
-    before the first render, since the offscreen buffer is allocated then.
+    Selects the backend (:func:`~cot_gym.suites.rendering.offscreen_backend`, which raises
+    :class:`~cot_gym.suites.rendering.RenderingUnavailableError` naming what to install when
+    none works), then turns off shadows and reflections and sizes the buffer to the frame
+    (measured on Meta-World push at 84x84 with OSMesa: 101 ms -> 17 ms per frame). Must run
+    before the first render, since the backend is bound and the buffer allocated then.
     """
+    offscreen_backend()
     model.vis.global_.offwidth = width
     model.vis.global_.offheight = height
     model.vis.quality.shadowsize = 0

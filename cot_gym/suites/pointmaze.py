@@ -11,7 +11,12 @@ from typing import Any
 
 import gymnasium as gym
 
-from cot_gym.suites.observations import PIXEL_MODES, FlattenKeys, RenderObservation, fast_offscreen
+from cot_gym.suites.observations import (
+    PIXEL_MODES,
+    FlattenKeys,
+    RenderObservation,
+    prepare_offscreen,
+)
 
 #: maze name -> (gymnasium-robotics map, start cell, goal cell, episode length).
 MAZES: dict[str, tuple[str, tuple[int, int], tuple[int, int], int]] = {
@@ -84,7 +89,7 @@ def make_pointmaze_env(
         height=height,
     )
     if render_mode == "rgb_array":
-        fast_offscreen(env.unwrapped.point_env.model, width, height)
+        prepare_offscreen(env.unwrapped.point_env.model, width, height)
     env = FixedStartGoal(env, reset_cell, goal_cell)
     if obs_type == "dict":
         return env

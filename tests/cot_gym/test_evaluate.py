@@ -86,7 +86,7 @@ def test_summary_matches_episodes_and_round_trips_json(tmp_path):
     assert "success rate" in table and "trajectory variance" in table and "cfm" in table
 
 
-def test_writes_a_gif_of_the_first_episodes(tmp_path):
+def test_writes_a_gif_of_the_first_episodes(tmp_path, mujoco_rendering):
     result = evaluate(
         RampedReach(), "fetch-reach", seeds=[0, 1, 2], n_envs=2,
         video_path=tmp_path / "rollout.gif", n_video_episodes=1,

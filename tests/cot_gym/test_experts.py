@@ -37,7 +37,7 @@ def test_maze_expert_takes_both_routes_across_seeds(name):
     assert len(routes) >= 2
 
 
-def test_experts_read_the_simulator_so_pixel_modes_work():
+def test_experts_read_the_simulator_so_pixel_modes_work(mujoco_rendering):
     rate, _ = _success_rate("fetch-reach", range(3), obs_mode="pixels")
     assert rate == 1.0
 

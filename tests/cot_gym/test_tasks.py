@@ -64,7 +64,9 @@ def test_bad_obs_mode_names_the_modes():
         ("mw-push", "pixels"),
     ],
 )
-def test_obs_modes_match_their_spaces(name, mode):
+def test_obs_modes_match_their_spaces(name, mode, request):
+    if mode.startswith("pixels"):
+        request.getfixturevalue("mujoco_rendering")
     env = make_env(name, obs_mode=mode, width=32, height=24)
     obs, _ = env.reset(seed=1)
     assert env.observation_space.contains(obs)
@@ -78,7 +80,7 @@ def test_obs_modes_match_their_spaces(name, mode):
     env.close()
 
 
-def test_metaworld_pixels_are_its_render_flipped_upright():
+def test_metaworld_pixels_are_its_render_flipped_upright(mujoco_rendering):
     # The table fills the bottom of the corner camera's view once flipped; Meta-World
     # renders it at the top.
     image = make_env("mw-push", obs_mode="pixels").reset(seed=0)[0].astype(np.float64)
