@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +26,19 @@ from agents.chunking import current_row
 from agents.common.normalize import MinMaxNormalizer, normalize_image
 from agents.common.observations import check_values, flatten_obs, is_image
 
-#: What `learn` accepts: a MinariDataset, a Minari id or folder, or a list of episode dicts.
+#: What `learn` accepts: a MinariDataset, a Minari id or folder, a LeRobot / robomimic /
+#: Diffusion Policy zarr path or `agents.datasets.DatasetSource`, or a list of episode dicts.
 DatasetLike = Any
+
+
+def _open_other_format(dataset: DatasetLike) -> DatasetLike:
+    """A path in LeRobot, robomimic or zarr layout -> its `agents.datasets.DatasetSource`."""
+    if isinstance(dataset, (str, os.PathLike)) and Path(dataset).exists():
+        from agents.datasets import detect_format, open_dataset
+
+        if detect_format(dataset) is not None:
+            return open_dataset(dataset)
+    return dataset
 
 
 def _episodes_from_minari(dataset: Any) -> list[dict[str, Any]]:
@@ -103,12 +114,21 @@ class Demonstrations:
     observations: dict[str, np.ndarray]
     actions: np.ndarray
     episode_ends: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def from_dataset(cls, dataset: DatasetLike) -> Demonstrations:
-        episodes = _resolve(dataset)
-        if not episodes:
-            raise ValueError("the dataset holds no episodes")
+    def from_dataset(cls, dataset: DatasetLike, min_length: int = 1) -> Demonstrations:
+        """Read ``dataset``; a LeRobot / robomimic / zarr one drops episodes under
+        ``min_length`` steps (`agents.datasets.DatasetSource.iter_episodes`) and gives
+        ``info`` (its format, fps and keys), which a list or Minari dataset leaves empty."""
+        dataset = _open_other_format(dataset)
+        info = dict(getattr(dataset, "info", {}))
+        if hasattr(dataset, "iter_episodes"):
+            episodes = dataset.iter_episodes(min_length)
+        else:
+            episodes = _resolve(dataset)
+            if not episodes:
+                raise ValueError("the dataset holds no episodes")
         obs_parts: dict[str, list[np.ndarray]] = {}
         act_parts: list[np.ndarray] = []
         lengths: list[int] = []
@@ -164,10 +184,13 @@ class Demonstrations:
                 )
             act_parts.append(actions)
             lengths.append(steps)
+        if not lengths:
+            raise ValueError(f"the dataset holds no episodes: {dataset}")
         return cls(
             observations={k: np.concatenate(v) for k, v in obs_parts.items()},
             actions=np.concatenate(act_parts),
             episode_ends=np.cumsum(lengths),
+            info=info,
         )
 
     @property

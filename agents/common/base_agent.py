@@ -103,6 +103,9 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         self.action_normalizer: MinMaxNormalizer | None = None
         self.obs_shapes: dict[str, tuple[int, ...]] = {}
         self.image_keys: list[str] = []
+        #: What the first `learn` call's dataset recorded (format, fps, keys); see
+        #: `agents.datasets.DatasetSource.info`. Empty for Minari datasets and lists.
+        self.dataset_info: dict[str, Any] = {}
         self.action_dim: int | None = None
         self.num_timesteps = 0
         #: Runs started (`learn` with ``reset_num_timesteps``); seeds each run's batch stream.

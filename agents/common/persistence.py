@@ -109,6 +109,7 @@ class PersistenceMixin:
             "action_space": space_to_json(self.action_space),
             "obs_shapes": {k: list(v) for k, v in self.obs_shapes.items()},
             "image_keys": self.image_keys,
+            "dataset_info": self.dataset_info,
             "action_dim": self.action_dim,
             "num_timesteps": self.num_timesteps,
             "n_runs": self._n_runs,
@@ -177,6 +178,7 @@ def _restore(
     with _archive_fields(path):
         agent.obs_shapes = {k: tuple(v) for k, v in metadata["obs_shapes"].items()}
         agent.image_keys = list(metadata["image_keys"])
+        agent.dataset_info = dict(metadata.get("dataset_info", {}))  # older archives: none
         agent.action_dim = int(metadata["action_dim"])
         agent.num_timesteps = int(metadata["num_timesteps"])
         agent._n_runs = int(metadata["n_runs" if "n_runs" in metadata else "n_learn_calls"])

@@ -141,7 +141,7 @@ class TrainingMixin:
         warn_if_oversubscribed()
         # Traced samplers share the weights, but not a network or normaliser rebuilt here.
         self._traced_samplers.clear()
-        windows = self._setup(Demonstrations.from_dataset(dataset))
+        windows = self._setup(Demonstrations.from_dataset(dataset, min_length=self.horizon))
         fitted = self._prepare_training(windows) if first_call else None
         if new_run:
             self.num_timesteps = 0
@@ -249,6 +249,7 @@ class TrainingMixin:
             self.action_normalizer = windows.action_normalizer
             self.obs_shapes = demos.obs_shapes
             self.image_keys = demos.image_keys
+            self.dataset_info = demos.info
             self.action_dim = demos.actions.shape[1]
             self._build()
         else:
@@ -272,7 +273,10 @@ class TrainingMixin:
         act_dim = demos.actions.shape[1]
         want = self.action_dim or (self.action_space.shape[-1] if self.action_space else None)
         if want is not None and act_dim != want:
-            raise ValueError(f"dataset actions have dim {act_dim}, the agent expects {want}")
+            source = "trained network" if self.action_dim else "action space"
+            raise ValueError(
+                f"dataset actions have dim {act_dim}, the agent expects {want} (its {source})"
+            )
 
     def _to_device(self: BaseAgent, batch: Any) -> Any:
         if isinstance(batch, torch.Tensor):
