@@ -67,7 +67,8 @@ class ZarrReplayReader(FormatReader):
                 f"{path}: {_ENDS} {self._ends[:5].tolist()}... must increase and end at or "
                 f"before the data's {max(n_rows)} rows"
             )
-        zarr_format = root.metadata.zarr_format
+        # zarr 2 (Python 3.10) reads only format 2 and has no metadata object.
+        zarr_format = getattr(getattr(root, "metadata", None), "zarr_format", 2)
         super().__init__(path, f"zarr-replay-v{zarr_format}", None, {"zarr_format": zarr_format})
 
     @property
