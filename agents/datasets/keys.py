@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_TERM = re.compile(r"^(?P<key>[^\[\]=+]+?)(?:\[(?P<index>[-0-9:\s]*)\])?$")
+_TERM = re.compile(r"^(?P<key>[^\[\]=+]+?)(?:\[(?P<index>[^\]]*)\])?$")
 
 
 @dataclass(frozen=True)
