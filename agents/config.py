@@ -26,6 +26,10 @@ from agents.chunking import check_chunk_layout
 
 #: Network names, SB3-style (see `agents.policies.build_policy`).
 POLICY_NAMES = ("MlpPolicy", "UnetPolicy", "CnnUnetPolicy")
+#: Image backbones of ``CnnUnetPolicy`` (``policy_kwargs={"obs_encoder_kwargs": {"backbone":
+#: name}}``): Diffusion Policy's ResNet-18, or the small convolutional network that trains
+#: on a CPU core (`agents.nets.conv.SmallConvNet`).
+IMAGE_BACKBONES = ("resnet18", "small-cnn")
 #: Minibatch couplings of `CotAgent`: conditional OT (COT Policy), OT-CFM, I-CFM.
 COUPLINGS = ("cot", "ot", "independent")
 #: Network evaluations per step of each fixed-grid ODE solver.

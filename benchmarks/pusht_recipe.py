@@ -147,8 +147,10 @@ def curve_evaluation(samplers, args: argparse.Namespace):
     return evaluate
 
 
-def demo_episodes(obs: str, episodes: int, pool: int, root: Path) -> list[dict[str, Any]]:
-    """The first ``episodes`` of a pool of expert demos (seeds 0, 1, ...), collected once."""
+def demo_dataset(obs: str, episodes: int, pool: int, root: Path) -> Any:
+    """The first ``episodes`` of a pool of expert demos (seeds 0, 1, ...), collected once,
+    as a ``minari.MinariDataset`` read when `learn` is given it: a run then holds the demos
+    once, in `agents.data.Demonstrations` (pixel demos are GBs), not a list of them too."""
     import minari
 
     from cot_gym.train import ensure_dataset
@@ -159,10 +161,14 @@ def demo_episodes(obs: str, episodes: int, pool: int, root: Path) -> list[dict[s
         "pusht", obs, dataset_id=f"cot_gym/pusht-{obs}-pool{pool}-v0", episodes=pool,
         root=root, progress=False,
     )  # fmt: skip
-    data = minari.MinariDataset(folder / "data")
+    return minari.MinariDataset(folder / "data", episode_indices=np.arange(episodes))
+
+
+def demo_episodes(obs: str, episodes: int, pool: int, root: Path) -> list[dict[str, Any]]:
+    """`demo_dataset`'s episodes read into a list of episode dicts."""
     return [
         {"observations": ep.observations, "actions": ep.actions}
-        for ep in data.iterate_episodes(range(episodes))
+        for ep in demo_dataset(obs, episodes, pool, root).iterate_episodes()
     ]
 
 
@@ -173,7 +179,7 @@ def run(args: argparse.Namespace) -> None:
     out = Path(args.out) / args.name / f"{args.method}-s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
     curve = out / "curve.jsonl"
-    dataset = demo_episodes(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
+    dataset = demo_dataset(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
     if args.resume:
         resume(args, out, dataset)
         return
@@ -211,7 +217,7 @@ def run(args: argparse.Namespace) -> None:
         samplers = FLOW_SAMPLERS
     config = {
         **vars(args),
-        "demo_steps": sum(len(e["actions"]) for e in dataset),
+        "demo_steps": int(dataset.total_steps),
         "machine": describe_machine(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
@@ -232,7 +238,7 @@ UNTRAINED_ARGS = {
 }  # fmt: skip
 
 
-def resume(args: argparse.Namespace, out: Path, dataset: list[dict[str, Any]]) -> None:
+def resume(args: argparse.Namespace, out: Path, dataset: Any) -> None:
     """Continue the run in ``out`` from its latest checkpoint to ``args.steps``.
 
     The checkpoint holds the optimiser, EMA and learning-rate schedule, so the continued run
@@ -312,7 +318,7 @@ def coupling_costs(args: argparse.Namespace) -> None:
     from agents.data import Demonstrations
 
     demos = Demonstrations.from_dataset(
-        demo_episodes(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
+        demo_dataset(args.obs, args.episodes, args.pool, Path(args.out) / "datasets")
     )
     rows = []
     for coupling, k, batch_size in COUPLING_GRID:
@@ -665,7 +671,9 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("run", help="train one agent, evaluating checkpoints as it goes")
     p.add_argument("--name", required=True, help="recipe label (runs sharing it are compared)")
     p.add_argument("--method", choices=sorted(METHODS), default="cot")
-    p.add_argument("--obs", default="keypoints", choices=["state", "keypoints"])
+    p.add_argument(
+        "--obs", default="keypoints", choices=["state", "keypoints", "pixels_agent_pos"]
+    )
     p.add_argument("--episodes", type=int, default=200, help="demos trained on")
     p.add_argument("--pool", type=int, default=1000, help="demos collected (seeds 0..pool-1)")
     p.add_argument("--policy", default="MlpPolicy")

@@ -39,6 +39,15 @@ PUSHT_RECIPE: Mapping[str, Any] = MappingProxyType(
     {"policy": "UnetPolicy", "policy_kwargs": {"preset": "small"}, "batch_size": 64,
      "learning_rate": 5e-4}
 )  # fmt: skip
+#: push-T's image recipe on a CPU (step time and learning curves in
+#: ``docs/results/pusht_pixels.md``): the small convolutional backbone
+#: (`agents.nets.conv.SmallConvNet`, an 84x84 random crop) beside the low-dim recipe's U-Net,
+#: batch and learning rate; Diffusion Policy's ResNet-18 at batch 256 costs about 9 s a step
+#: on one core.
+PUSHT_PIXEL_CPU_RECIPE: Mapping[str, Any] = MappingProxyType(
+    {"policy_kwargs": {"preset": "small", "obs_encoder_kwargs": {"backbone": "small-cnn"}},
+     "batch_size": 64, "learning_rate": 5e-4}
+)  # fmt: skip
 #: The entries of a task's recipe that belong to its network: an agent built with another
 #: network keeps the agents' own defaults for them (see `cot_gym.train.make_agent`).
 RECIPE_KEYS = ("learning_rate", "batch_size", "policy_kwargs")
@@ -88,10 +97,15 @@ class TaskSpec:
         concatenates, in order; ``None`` when the observation is not a dict.
     :param agent_kwargs: default ``CotAgent`` keyword arguments for this task, ``policy``
         included (see :meth:`agent_settings`).
+    :param pixel_cpu_recipe: the :data:`RECIPE_KEYS` of image modes when training on a CPU
+        (e.g. :data:`PUSHT_PIXEL_CPU_RECIPE`); ``None``: the agents' own defaults.
     :param score_key: an ``info`` entry whose per-episode maximum is reported beside the
         reward (push-T's ``"coverage"``), or ``None``.
     :param obs_mode_kwarg: the env kwarg that selects the observation mode.
     :param description: one line for listings.
+    :param control_hz: env steps per second of simulated time (the simulator's
+        ``dt * frame_skip``, inverted): what converts an inference latency into control
+        steps (`cot_gym.wrappers.runtimes`).
     """
 
     name: str
@@ -103,9 +117,11 @@ class TaskSpec:
     success_key: str
     obs_keys: tuple[str, ...] | None = None
     agent_kwargs: Mapping[str, Any] = field(default_factory=_frozen)
+    pixel_cpu_recipe: Mapping[str, Any] | None = None
     score_key: str | None = None
     obs_mode_kwarg: str = "obs_type"
     description: str = ""
+    control_hz: float | None = None
 
     @property
     def default_obs_mode(self) -> str:
@@ -162,16 +178,20 @@ class TaskSpec:
         module, _, cls = self.expert.partition(":")
         return getattr(importlib.import_module(module), cls)(env, seed=seed)
 
-    def agent_settings(self, obs_mode: str | None = None) -> dict[str, Any]:
+    def agent_settings(self, obs_mode: str | None = None, cpu: bool = False) -> dict[str, Any]:
         """``CotAgent`` kwargs for ``obs_mode``: the task's low-dim recipe (``policy`` and
         the :data:`RECIPE_KEYS` it sets, :data:`STATE_POLICY` at
         :data:`STATE_LEARNING_RATE` unless the task has its own), or for image modes
-        :data:`PIXEL_POLICY` with the agents' own defaults; the chunk layout either way."""
+        :data:`PIXEL_POLICY` with the agents' own defaults (with ``cpu``, training on a
+        CPU: the task's :attr:`pixel_cpu_recipe` where it has one); the chunk layout
+        either way."""
         settings = copy.deepcopy(dict(self.agent_kwargs))  # callers may edit policy_kwargs
         if (obs_mode or self.default_obs_mode).startswith("pixels"):
             settings["policy"] = PIXEL_POLICY
             for key in RECIPE_KEYS:
                 settings.pop(key, None)
+            if cpu and self.pixel_cpu_recipe is not None:
+                settings.update(copy.deepcopy(dict(self.pixel_cpu_recipe)))
         return settings
 
 
@@ -210,6 +230,7 @@ def _pointmaze(maze: str, steps: int) -> TaskSpec:
         obs_keys=("observation", "desired_goal"),
         agent_kwargs=_DP_AGENT,
         description=f"PointMaze {maze.capitalize()}, fixed start/goal with two shortest routes",
+        control_hz=100.0,  # MuJoCo timestep 0.01 s, one substep per env step
     )
 
 
@@ -225,6 +246,7 @@ def _fetch(name: str, task: str, expert: str) -> TaskSpec:
         obs_keys=("observation", "desired_goal"),
         agent_kwargs=_FETCH_AGENT,
         description=f"gymnasium-robotics Fetch {task.replace('_', ' ')}, ends on success",
+        control_hz=25.0,  # 0.002 s x 20 substeps
     )
 
 
@@ -239,6 +261,7 @@ def _metaworld(env_name: str) -> TaskSpec:
         success_key="success",
         agent_kwargs=_DP_AGENT,
         description=f"Meta-World {env_name}, goal observable, ends on success",
+        control_hz=80.0,  # 0.0025 s x frame_skip 5
     )
 
 
@@ -252,8 +275,10 @@ _PUSHT = TaskSpec(
     expert="cot_gym.experts.pusht:PushTExpert",
     success_key="is_success",
     agent_kwargs=_PUSHT_AGENT,
+    pixel_cpu_recipe=PUSHT_PIXEL_CPU_RECIPE,
     score_key="coverage",
     description="push-T (Diffusion Policy dynamics), success at coverage > 0.95",
+    control_hz=10.0,  # 100 Hz physics, 10 physics steps per action
 )
 
 _TASKS: dict[str, TaskSpec] = {

@@ -157,9 +157,12 @@ def ensure_dataset(
 def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
     """A fresh `CotAgent` (or `DiffusionAgent` for ``method="dp"``) for the task."""
     from agents import CotAgent, DiffusionAgent
+    from agents.common.persistence import resolve_device
     from cot_gym.tasks import RECIPE_KEYS, get_task
 
-    task_kwargs = get_task(settings.task).agent_settings(settings.obs_mode)
+    # An image run on a CPU gets the task's CPU image recipe (a ResNet-18 step costs seconds).
+    cpu = resolve_device(settings.device).type == "cpu"
+    task_kwargs = get_task(settings.task).agent_settings(settings.obs_mode, cpu=cpu)
     task_policy = task_kwargs.pop("policy")
     policy = settings.policy or task_policy
     if policy != task_policy:
@@ -227,6 +230,8 @@ def train_agent(
     out_dir.mkdir(parents=True, exist_ok=True)
     record = {"settings": asdict(settings), "dataset": str(dataset),
               "checkpoint_every": checkpoint_every, "resumed_from": []}  # fmt: skip
+    if hasattr(dataset, "options"):  # an `agents.datasets.DatasetSource`: its keys, to resume
+        record["dataset_options"] = dataset.options
     _write_json(out_dir / RUN_RECORD, record)
     agent = make_agent(settings, verbose=verbose)
     return _train(agent, settings.steps, dataset, out_dir, record, progress, callbacks)
@@ -299,7 +304,8 @@ def _train(
     start = time.perf_counter()
     if n_steps > 0:
         agent.learn(
-            _as_dataset(dataset), n_steps, callback=callbacks, progress_bar=progress,
+            _as_dataset(dataset, record.get("dataset_options")), n_steps, callback=callbacks,
+            progress_bar=progress,
             reset_num_timesteps=not record["resumed_from"],
         )  # fmt: skip
     record["train_wall_s"] = record.get("train_wall_s", 0.0) + time.perf_counter() - start
@@ -362,12 +368,19 @@ def evaluate_agent(
     )
 
 
-def _as_dataset(dataset: str | Path | Any) -> Any:
-    """A dataset folder as a ``MinariDataset`` (ids and dataset objects pass through).
+def _as_dataset(dataset: str | Path | Any, options: dict[str, Any] | None = None) -> Any:
+    """A dataset folder as a ``MinariDataset`` (ids and dataset objects pass through); a
+    LeRobot / robomimic / zarr path opened with ``options`` (`agents.datasets.open_dataset`'s
+    keys, as `train_agent` recorded them).
 
     Raises:
         ValueError: If the folder holds no Minari dataset.
     """
+    if isinstance(dataset, (str, Path)):
+        from agents.datasets import detect_format, open_dataset
+
+        if Path(dataset).exists() and detect_format(dataset) is not None:
+            return open_dataset(dataset, **(options or {}))
     if isinstance(dataset, (str, Path)) and Path(dataset).is_dir():
         import minari
 

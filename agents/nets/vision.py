@@ -1,4 +1,7 @@
-"""Observation encoder for dict observations: one ResNet-18 per camera plus low-dim keys.
+"""Observation encoder for dict observations: one image backbone per camera plus low-dim keys.
+
+The backbone is Diffusion Policy's ResNet-18 (``"resnet18"``, the default) or the CPU
+network `agents.nets.conv.SmallConvNet` (``"small-cnn"``).
 
 ``shape_meta`` follows Diffusion Policy's convention::
 
@@ -17,9 +20,12 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from agents.config import IMAGE_BACKBONES
+from agents.nets.conv import SmallConvNet
 from agents.nets.resnet import ResNet18
 
 OBS_TYPES = ("rgb", "low_dim")
+_BACKBONES: dict[str, type[nn.Module]] = {"resnet18": ResNet18, "small-cnn": SmallConvNet}
 
 
 class ImageCrop(nn.Module):
@@ -54,14 +60,19 @@ class MultiImageObsEncoder(nn.Module):
 
     Inputs: each ``"rgb"`` key ``(B, To, C, H, W)`` float in ``[-1, 1]`` (already normalised);
     each ``"low_dim"`` key ``(B, To, *shape)``. Every frame of a camera goes through that
-    camera's own ResNet-18 (after :class:`ImageCrop`); per frame, the camera features (keys
+    camera's own backbone (after :class:`ImageCrop`); per frame, the camera features (keys
     sorted) and the flattened low-dim keys (sorted) are concatenated, and the ``To`` frames
-    are flattened time-major: ``output_dim = To * (512 * n_cameras + sum(low_dim sizes))``.
+    are flattened time-major: ``output_dim = To * (F * n_cameras + sum(low_dim sizes))``,
+    ``F`` the backbone's features (512 for the ResNet-18, ``2 * num_keypoints`` for
+    ``"small-cnn"``).
 
     Args:
         shape_meta: see the module docstring.
         n_obs_steps: ``To``, frames per observation window.
         crop_shape: ``(h, w)`` crop of every image, or ``None`` to use the full frame.
+        backbone: one of :data:`agents.config.IMAGE_BACKBONES`.
+        backbone_kwargs: keyword arguments of the backbone (``"small-cnn"``: ``widths``,
+            ``patch``, ``num_keypoints``; see `agents.nets.conv.SmallConvNet`).
     """
 
     def __init__(
@@ -69,8 +80,18 @@ class MultiImageObsEncoder(nn.Module):
         shape_meta: Mapping[str, Any],
         n_obs_steps: int,
         crop_shape: Sequence[int] | None = (84, 84),
+        backbone: str = "resnet18",
+        backbone_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
+        if backbone not in _BACKBONES:
+            raise ValueError(
+                f"unknown image backbone {backbone!r}; expected one of {list(IMAGE_BACKBONES)}"
+            )
+        if backbone_kwargs and backbone == "resnet18":
+            raise ValueError(
+                f"the resnet18 backbone takes no settings, got {dict(backbone_kwargs)}"
+            )
         if "obs" not in shape_meta:
             raise ValueError(f"shape_meta needs an 'obs' entry, got keys {list(shape_meta)}")
         if n_obs_steps < 1:
@@ -102,8 +123,12 @@ class MultiImageObsEncoder(nn.Module):
         self.rgb_keys = tuple(rgb_keys)
         self.low_dim_keys = tuple(low_dim_keys)
         self.crop = nn.Identity() if crop_shape is None else ImageCrop(crop_shape)
-        self.backbones = nn.ModuleDict({k: ResNet18(self.shapes[k][0]) for k in self.rgb_keys})
-        frame_dim = ResNet18.output_dim * len(self.rgb_keys) + sum(
+        make = _BACKBONES[backbone]
+        self.backbones = nn.ModuleDict(
+            {k: make(self.shapes[k][0], **(backbone_kwargs or {})) for k in self.rgb_keys}
+        )
+        features = next(iter(self.backbones.values())).output_dim if self.rgb_keys else 0
+        frame_dim = features * len(self.rgb_keys) + sum(
             prod(self.shapes[k]) for k in self.low_dim_keys
         )
         self.output_dim = n_obs_steps * frame_dim
