@@ -11,12 +11,13 @@ import torch.nn.functional as F
 from agents.common.base_agent import BaseAgent
 from agents.common.distributed import Shard
 from agents.common.normalize import normalize_image
-from agents.config import CotConfig, check_solver
+from agents.config import EVALS_PER_STEP, CotConfig, check_solver
 from agents.data import WindowDataset
 from agents.flow.batches import FlowBatchBuilder
 from agents.flow.conditions import ConditionDiscretizer, ImagePCA
 from agents.flow.coupling import make_coupling
 from agents.flow.sampling import integrate
+from agents.guidance import guided_field, step_capped
 from agents.policies import ChunkPolicy
 
 #: Images are PCA-encoded this many frames at a time (bounded memory).
@@ -153,6 +154,27 @@ class CotAgent(BaseAgent):
             return model(x, t * self.time_scale, global_cond)
 
         chunks, self.last_nfe = integrate(field, noise, self.solver, self.nfe)
+        return chunks
+
+    def _sample_guided(
+        self,
+        model: ChunkPolicy,
+        global_cond: torch.Tensor,
+        noise: torch.Tensor,
+        target: torch.Tensor,
+        weights: torch.Tensor,
+        max_guidance: float,
+    ) -> torch.Tensor:
+        """`_sample` with the inpainting guidance of `agents.guidance` (same solver, NFE)."""
+        check_solver(self.solver, self.nfe)
+
+        def field(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return model(x, t * self.time_scale, global_cond)
+
+        if self.solver != "dopri5":
+            max_guidance = step_capped(max_guidance, self.nfe // EVALS_PER_STEP[self.solver])
+        guided = guided_field(field, target, weights, max_guidance)
+        chunks, self.last_nfe = integrate(guided, noise, self.solver, self.nfe)
         return chunks
 
     def _sampler_settings(self) -> tuple[str, int] | None:

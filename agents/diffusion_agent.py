@@ -16,6 +16,7 @@ from agents.common.distributed import Shard, shard_rows
 from agents.config import DiffusionConfig, check_ddim_nfe
 from agents.data import WindowDataset
 from agents.diffusion_scheduler import DiffusionScheduler
+from agents.guidance import guided_ddim_sample, step_capped
 from agents.policies import ChunkPolicy
 
 
@@ -120,6 +121,29 @@ class DiffusionAgent(BaseAgent):
 
         chunks = self.noise_scheduler.ddim_sample(eps_model, noise, int(self.nfe))
         self.last_nfe = calls
+        return chunks
+
+    def _sample_guided(
+        self,
+        model: ChunkPolicy,
+        global_cond: torch.Tensor,
+        noise: torch.Tensor,
+        target: torch.Tensor,
+        weights: torch.Tensor,
+        max_guidance: float,
+    ) -> torch.Tensor:
+        """`_sample` with the inpainting guidance of `agents.guidance` (same DDIM steps)."""
+        check_ddim_nfe(self.nfe, self.config.num_train_timesteps)
+
+        def eps_model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return model(x, t, global_cond)
+
+        nfe = int(self.nfe)
+        chunks = guided_ddim_sample(
+            self.noise_scheduler, eps_model, noise, nfe, target, weights,
+            step_capped(max_guidance, nfe),
+        )  # fmt: skip
+        self.last_nfe = int(self.nfe)
         return chunks
 
     def _sampler_settings(self) -> tuple[str, int]:

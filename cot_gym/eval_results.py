@@ -8,6 +8,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = ["EpisodeResult", "EvalResult", "results_table"]
 
 
@@ -54,6 +56,9 @@ class EvalResult:
     mean_score: float | None = None
     video_path: str | None = None
     episodes: tuple[EpisodeResult, ...] = field(default_factory=tuple)
+    #: Asynchronous runs only (``evaluate(delay=...)``): the delay setting, the joining and
+    #: each chunk call's latency (ms) and delay (control steps); None when synchronous.
+    realtime: dict[str, Any] | None = None
 
     def summary(self) -> dict[str, Any]:
         """The headline numbers as ``{label: value}``, in table order."""
@@ -76,6 +81,11 @@ class EvalResult:
                 "wall time [s]": self.wall_s,
             }
         )
+        if self.realtime is not None:
+            delays = self.realtime["delays"]
+            rows["delay"] = self.realtime["delay"]
+            rows["join"] = self.realtime["execution"]["join"]
+            rows["delay [steps] median"] = float(np.median(delays)) if delays else None
         return rows
 
     def table(self) -> str:

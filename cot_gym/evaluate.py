@@ -14,6 +14,7 @@ reports them in ``info["executed_actions"]``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,6 +27,8 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 from cot_gym.eval_results import EpisodeResult, EvalResult, results_table
 from cot_gym.tasks import TaskSpec, default_is_success, get_task
 from cot_gym.trajectory_variance import normalize_actions, trajectory_variance
+from cot_gym.wrappers.async_chunk import AsyncExecution
+from cot_gym.wrappers.runtimes import SimulatedRuntime
 
 __all__ = ["EpisodeResult", "EvalResult", "Policy", "evaluate", "results_table"]
 
@@ -60,6 +63,9 @@ def evaluate(
     vectorization: str = "async",
     context: str | None = "forkserver",
     name: str | None = None,
+    delay: int | str | None = None,
+    execution: AsyncExecution | None = None,
+    control_hz: float | None = None,
 ) -> EvalResult:
     """Run one episode per seed with ``policy`` and summarise them.
 
@@ -90,6 +96,17 @@ def evaluate(
             ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
             (MuJoCo rendering) and OpenMP (torch) state and can hang on its first render.
         name: The label of the result (default: the task name, or the factory's name).
+        delay: None (the default): synchronous, the env waits for every ``predict``. Else
+            the env keeps stepping while a chunk is computed (`cot_gym.wrappers.runtimes`):
+            an int is the delay in control steps (deterministic for a fixed seed list;
+            0 with the default ``execution`` gives the synchronous result exactly), and
+            ``"measured"`` converts each call's wall time at ``control_hz``. The policy
+            must return chunks from windows (``predict_chunks``, as `agents.CotAgent`) and
+            the env must be the raw one (one action per step).
+        execution: With ``delay``: how chunks are requested and joined
+            (`cot_gym.wrappers.AsyncExecution`; default: ``join="switch"``).
+        control_hz: Control steps per second for ``delay="measured"`` (default: the
+            task's ``control_hz``).
 
     Raises:
         ValueError: If ``policy.predict`` returns NaN or inf (or not one action per
@@ -106,11 +123,23 @@ def evaluate(
     if vectorization not in ("async", "sync"):
         raise ValueError(f"vectorization must be 'async' or 'sync', got {vectorization!r}")
     record = video_path is not None and n_video_episodes > 0
+    runtime = None
+    if delay is not None:
+        if isinstance(task, TaskSpec | str) and control_hz is None:
+            control_hz = (get_task(task) if isinstance(task, str) else task).control_hz
+        policy = runtime = SimulatedRuntime(policy, delay, execution, control_hz)
+    elif execution is not None:
+        raise ValueError("execution applies to asynchronous runs: give a delay too")
     factory, success_fn, score_name, name = _resolve_task(
         task, obs_mode, record, success_fn, score_name, name
     )
     envs = _vector_env(factory, min(n_envs, len(seeds)), vectorization, context)
     try:
+        if runtime is not None and len(envs.single_action_space.shape) != 1:
+            raise ValueError(
+                "delay needs the raw env (one action per step), got the action space "
+                f"{envs.single_action_space}: pass the task, not an ActionChunk-wrapped env"
+            )
         run = _Rollouts(envs, policy, seeds, success_fn, score_name, deterministic, record,
                         n_video_episodes)  # fmt: skip
         start = time.perf_counter()
@@ -120,9 +149,25 @@ def evaluate(
         envs.close()
     if record:
         video_path = str(_write_video(video_path, run.video_frames(), video_fps))
-    return _summarise(
+    result = _summarise(
         run, envs, name, score_name, wall_s, tv_max_iter, video_path if record else None
     )
+    if runtime is None:
+        return result
+    return dataclasses.replace(result, realtime=realtime_record(runtime))
+
+
+def realtime_record(runtime: SimulatedRuntime) -> dict[str, Any]:
+    """What an asynchronous evaluation used: its delay setting, joining and every chunk
+    call's latency (ms) and delay (control steps)."""
+    execution = runtime.execution
+    return {
+        "delay": runtime.delay,
+        "control_hz": runtime.control_hz,
+        "execution": dataclasses.asdict(execution),
+        "latencies_ms": [round(v, 3) for v in runtime.latencies_ms],
+        "delays": list(runtime.delays),
+    }
 
 
 def _resolve_task(

@@ -165,6 +165,18 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
     ) -> torch.Tensor:
         """Normalised chunks ``(B, horizon, A)`` from initial noise of the same shape."""
 
+    @abstractmethod
+    def _sample_guided(
+        self,
+        model: ChunkPolicy,
+        global_cond: torch.Tensor,
+        noise: torch.Tensor,
+        target: torch.Tensor,
+        weights: torch.Tensor,
+        max_guidance: float,
+    ) -> torch.Tensor:
+        """`_sample` guided towards ``target`` rows of weight ``weights`` (`agents.guidance`)."""
+
     def _extra_state(self) -> dict[str, Any]:
         """Subclass state saved with the agent (tensors / plain containers only)."""
         return {}

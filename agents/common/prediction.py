@@ -17,6 +17,7 @@ the normalisers change; ``agent.fast_predict = False`` runs the eager path. The 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -44,6 +45,7 @@ from agents.common.onnx_runtime import (
 )
 from agents.common.predict_state import PredictState, check_predict_inputs
 from agents.common.threads import PREDICT_THREADS, predict_threads_for, torch_threads
+from agents.guidance import MAX_GUIDANCE
 from agents.policies import ChunkPolicy
 
 if TYPE_CHECKING:
@@ -147,6 +149,79 @@ class PredictionMixin:
                 state.action_queue[i].extend(rows)
         actions = np.stack([state.action_queue[i].popleft() for i in range(n_envs)])
         return (actions if batched else actions[0]), state
+
+    def predict_chunks(
+        self: BaseAgent, windows: np.ndarray | dict[str, np.ndarray], deterministic: bool = False
+    ) -> np.ndarray:
+        """Whole chunks for observation windows, whatever env the agent was given.
+
+        Args:
+            windows: ``(n_obs_steps, *obs_shape)`` or a batch ``(B, n_obs_steps, ...)``
+                (per key for dict observations), oldest frame first, in env units.
+            deterministic: As in `predict`.
+
+        Returns:
+            ``(horizon, A)`` or ``(B, horizon, A)`` chunks in env units, aligned as in
+            `agents.chunking` (row ``n_obs_steps - 1`` is the action for the window's last step).
+        """
+        if self.policy is None:
+            raise RuntimeError("the agent has no network yet: call learn() or load() first")
+        obs, batched = check_obs(windows, self.obs_shapes, self.n_obs_steps)
+        chunks = self._predict_chunks(obs, deterministic)
+        return chunks if batched else chunks[0]
+
+    def predict_inpainted(
+        self: BaseAgent,
+        windows: np.ndarray | dict[str, np.ndarray],
+        target: np.ndarray,
+        weights: np.ndarray,
+        deterministic: bool = False,
+        max_guidance: float = MAX_GUIDANCE,
+    ) -> np.ndarray:
+        """Chunks that agree with ``target`` where ``weights`` is high (Real-Time Chunking).
+
+        The agent's own sampler (solver and NFE, or DDIM steps) runs with the training-free
+        inpainting guidance of `agents.guidance`, eagerly (it needs gradients with respect
+        to the sample): each network call costs a forward and a backward pass.
+
+        Args:
+            windows: Observation windows, as `predict_chunks` takes them (batch B or none).
+            target: ``(horizon, A)`` or ``(B, horizon, A)`` rows to agree with, env units.
+            weights: ``(horizon,)`` or ``(B, horizon)`` in [0, 1]: 1 freezes a row, 0 leaves
+                it free.
+            deterministic: As in `predict`.
+            max_guidance: The cap on the guidance weight (RTC's beta).
+
+        Returns:
+            Chunks in env units, batched as ``windows``.
+        """
+        if self.policy is None:
+            raise RuntimeError("the agent has no network yet: call learn() or load() first")
+        obs, batched = check_obs(windows, self.obs_shapes, self.n_obs_steps)
+        n = next(iter(obs.values())).shape[0]
+        shape = (n, self.horizon, self.action_dim)
+        target = np.asarray(target, dtype=np.float32)
+        weights = np.asarray(weights, dtype=np.float32)
+        if target.shape != shape and target.shape != shape[1:]:
+            raise ValueError(f"target must be (horizon, A) = {shape[1:]} or {shape}, got "
+                             f"{target.shape}")  # fmt: skip
+        if weights.shape not in ((self.horizon,), shape[:2]):
+            raise ValueError(f"weights must be ({self.horizon},) or {shape[:2]}, got "
+                             f"{weights.shape}")  # fmt: skip
+        if not (np.isfinite(target).all() and ((weights >= 0) & (weights <= 1)).all()):
+            raise ValueError("target must be finite and weights in [0, 1]")
+        model = self.inference_model
+        noise = self._initial_noise(n, deterministic)
+        as_tensor = functools.partial(torch.as_tensor, device=self.device)
+        target_n = as_tensor(self.action_normalizer.normalize(np.broadcast_to(target, shape)))
+        weights_t = as_tensor(np.broadcast_to(weights, shape[:2]).copy())
+        with torch_threads(predict_threads_for(self.predict_threads, model)), torch.no_grad():
+            normalized = normalize_obs(obs, self.obs_normalizers, self.image_keys, self.device)
+            chunks = self._sample_guided(
+                model, model.encode(normalized), noise, target_n, weights_t, max_guidance
+            )
+            chunks = self.action_normalizer.unnormalize_torch(chunks).cpu().numpy()
+        return chunks if batched else chunks[0]
 
     def export(self: BaseAgent, path: str | Path) -> Path:
         """Write the policy at the current solver and NFE as a standalone file.

@@ -1,5 +1,14 @@
-"""Gymnasium wrappers for chunked-action policies."""
+"""Gymnasium wrappers and runtimes for chunked-action policies."""
 
 from cot_gym.wrappers.action_chunk import ActionChunk
+from cot_gym.wrappers.async_chunk import JOINS, AsyncExecution, ChunkScheduler
+from cot_gym.wrappers.runtimes import SimulatedRuntime, ThreadedRuntime
 
-__all__ = ["ActionChunk"]
+__all__ = [
+    "JOINS",
+    "ActionChunk",
+    "AsyncExecution",
+    "ChunkScheduler",
+    "SimulatedRuntime",
+    "ThreadedRuntime",
+]

@@ -1,0 +1,120 @@
+"""Delay-aware evaluation with real agents: d = 0 is the synchronous run, delays are
+deterministic and recorded, and the threaded runtime executes what the simulated one does."""
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+
+from agents import CotAgent, DiffusionAgent
+from cot_gym.evaluate import evaluate
+from cot_gym.tasks import get_task
+from cot_gym.wrappers import AsyncExecution, SimulatedRuntime, ThreadedRuntime
+
+TASK = dataclasses.replace(get_task("pusht"), max_episode_steps=24)
+SEEDS = [3, 1, 4]
+
+
+def random_pusht_episodes(n: int = 3, length: int = 20) -> list[dict[str, np.ndarray]]:
+    env = TASK.make_env()
+    rng = np.random.default_rng(0)
+    episodes = []
+    for i in range(n):
+        obs, _ = env.reset(seed=i)
+        observations, actions = [obs], []
+        for _ in range(length):
+            action = rng.uniform(100, 400, 2).astype(np.float32)
+            obs, *_ = env.step(action)
+            observations.append(obs)
+            actions.append(action)
+        episodes.append({"observations": np.stack(observations), "actions": np.stack(actions)})
+    return episodes
+
+
+@functools.cache
+def saved_agent(kind: str, folder: str) -> str:
+    cls = {"cot": CotAgent, "dp": DiffusionAgent}[kind]
+    extra = {"n_clusters": 4} if cls is CotAgent else {"nfe": 4}
+    agent = cls(
+        "MlpPolicy", horizon=8, n_obs_steps=2, n_action_steps=2, batch_size=16, device="cpu",
+        policy_kwargs={"hidden_dim": 32, "n_blocks": 1, "time_embed_dim": 8}, seed=0,
+        verbose=0, **extra,
+    )  # fmt: skip
+    agent.learn(random_pusht_episodes(), n_steps=10, progress_bar=False)
+    return str(agent.save(f"{folder}/{kind}.zip"))
+
+
+def fresh(kind: str, tmp_path_factory) -> CotAgent | DiffusionAgent:
+    """A loaded copy: each starts from the same noise generator state."""
+    path = saved_agent(kind, str(tmp_path_factory.getbasetemp()))
+    return (CotAgent if kind == "cot" else DiffusionAgent).load(path, device="cpu")
+
+
+def run(agent, **kwargs):
+    return evaluate(agent, TASK, seeds=SEEDS, n_envs=2, vectorization="sync", **kwargs)
+
+
+@pytest.mark.parametrize("kind", ["cot", "dp"])
+def test_delay_zero_reproduces_the_synchronous_evaluation(kind, tmp_path_factory):
+    synchronous = run(fresh(kind, tmp_path_factory))
+    delayed = run(fresh(kind, tmp_path_factory), delay=0)
+    assert delayed.episodes == synchronous.episodes
+    assert delayed.trajectory_variance == synchronous.trajectory_variance
+    assert synchronous.realtime is None and delayed.realtime["delays"] == [0] * len(
+        delayed.realtime["latencies_ms"]
+    )
+
+
+def test_a_fixed_delay_is_deterministic_and_changes_what_runs(tmp_path_factory):
+    first = run(fresh("cot", tmp_path_factory), delay=3)
+    again = run(fresh("cot", tmp_path_factory), delay=3)
+    synchronous = run(fresh("cot", tmp_path_factory), delay=0)
+    assert first.episodes == again.episodes
+    assert first.trajectory_variance != synchronous.trajectory_variance
+    assert set(first.realtime["delays"]) == {3} and first.summary()["delay"] == 3
+
+
+def test_measured_delay_records_each_latency_in_control_steps(tmp_path_factory):
+    result = run(fresh("cot", tmp_path_factory), delay="measured")
+    record = result.realtime
+    assert record["control_hz"] == 10.0 and record["delay"] == "measured"
+    assert len(record["latencies_ms"]) == len(record["delays"]) > len(SEEDS)
+    expected = [int(np.ceil(ms / 100 - 1e-9)) for ms in record["latencies_ms"]]
+    # Latencies are stored rounded to the microsecond: allow a step at a boundary.
+    assert np.abs(np.array(record["delays"]) - expected).max() <= 1
+
+
+def test_bad_delays_fail_before_any_episode(tmp_path_factory):
+    agent = fresh("cot", tmp_path_factory)
+    for bad in (-2, float("nan"), "later"):
+        with pytest.raises(ValueError, match="delay"):
+            run(agent, delay=bad)
+    with pytest.raises(ValueError, match="delay=7 exceeds horizon - n_obs_steps = 6"):
+        run(agent, delay=7, execution=AsyncExecution(fallback=None))
+    with pytest.raises(ValueError, match="give a delay"):
+        run(agent, execution=AsyncExecution(join="rtc"))
+
+
+@pytest.mark.parametrize("join", ["switch", "rtc", "best_of_n"])
+@pytest.mark.parametrize("kind", ["cot", "dp"])
+def test_threaded_runtime_executes_the_simulated_actions(kind, join, tmp_path_factory):
+    execution, delay = AsyncExecution(join=join, n_candidates=3), 2
+    actions = {}
+    for name in ("simulated", "threaded"):
+        agent, env = fresh(kind, tmp_path_factory), TASK.make_env()
+        obs, _ = env.reset(seed=5)
+        executed = []
+        runtime = SimulatedRuntime(agent, delay, execution)
+        state = None
+        with ThreadedRuntime(agent, delay, execution) as threaded:
+            for t in range(12):
+                if name == "threaded":
+                    action = threaded.act(obs)
+                else:
+                    batch, state = runtime.predict(obs[None], state, np.array([t == 0]))
+                    action = batch[0]
+                executed.append(action)
+                obs, *_ = env.step(action)
+        actions[name] = np.stack(executed)
+    np.testing.assert_array_equal(actions["simulated"], actions["threaded"])
