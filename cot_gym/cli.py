@@ -20,7 +20,7 @@ import sys
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from agents.config import POLICY_NAMES, UNET_PRESETS
 from cot_gym.cli_options import (
@@ -37,6 +37,8 @@ from cot_gym.cli_options import (
     add_optimiser_options,
     fields_from_args,
 )
+from cot_gym.dataset_bridge import add_dataset_options, is_other_format
+from cot_gym.export_dataset import add_export_dataset_command
 from cot_gym.quickstart import add_quickstart_command
 from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
 
@@ -216,8 +218,12 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         help="DataLoader workers building batches (and couplings) beside training",
     )
     parser.add_argument(
-        "--dataset", default=None, help="Minari dataset id (default: cot_gym/<task>-<obs>-v0)"
+        "--dataset",
+        default=None,
+        help="Minari dataset id, or the path of a LeRobot folder, robomimic HDF5 file or "
+        "Diffusion Policy zarr (default: cot_gym/<task>-<obs>-v0)",
     )
+    add_dataset_options(parser)
     parser.add_argument(
         "--datasets-dir",
         default=None,
@@ -266,14 +272,19 @@ def _train(args: argparse.Namespace) -> int:
     obs_mode = args.obs or spec.default_obs_mode
     out = Path(args.out or f"runs/{spec.name}-{obs_mode}-{settings.method}")
     progress = not args.no_progress and main_rank
-    if main_rank:  # one rank collects a missing dataset; the others wait and read it
-        ensure_dataset(
-            spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=progress
+    if is_other_format(args.dataset):  # users' own demos: checked against the env, not collected
+        dataset = _own_dataset(args, spec, obs_mode)
+    elif args.obs_keys or args.action_key or args.filter_key:
+        raise ValueError("--obs-keys, --action-key and --filter apply to a LeRobot, robomimic "
+                         f"or zarr --dataset path; {args.dataset!r} is none")  # fmt: skip
+    else:
+        if main_rank:  # one rank collects a missing dataset; the others wait and read it
+            ensure_dataset(spec.name, obs_mode, args.dataset, args.episodes,
+                           args.datasets_dir, progress=progress)  # fmt: skip
+        _wait_for_every_rank()
+        dataset = ensure_dataset(
+            spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=False
         )
-    _wait_for_every_rank()
-    dataset = ensure_dataset(
-        spec.name, obs_mode, args.dataset, args.episodes, args.datasets_dir, progress=False
-    )
     agent = train_agent(
         settings, dataset, out, checkpoint_every=args.checkpoint_every, progress=progress,
         verbose=int(args.verbose) if main_rank else 0,
@@ -288,6 +299,20 @@ def _train(args: argparse.Namespace) -> int:
         )  # fmt: skip
         _print_eval(result, _label(agent), out / "eval.json")
     return 0
+
+
+def _own_dataset(args: argparse.Namespace, spec: Any, obs_mode: str) -> Any:
+    """``--dataset``'s LeRobot / robomimic / zarr demos, keys mapped onto the task's env."""
+    from cot_gym.dataset_bridge import open_for_task
+
+    env = spec.make_env(obs_mode)
+    try:
+        return open_for_task(
+            args.dataset, spec.name, obs_mode, env.observation_space, env.action_space,
+            args.obs_keys, args.action_key, args.filter_key, env.metadata.get("render_fps"),
+        )  # fmt: skip
+    finally:
+        env.close()
 
 
 def _join_process_group() -> bool:
@@ -470,6 +495,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_train,
     _add_eval,
     _add_export,
+    add_export_dataset_command,
     _add_bench,
     add_quickstart_command,
 ]

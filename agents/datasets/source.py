@@ -119,13 +119,13 @@ class DatasetSource:
             obs_keys if obs_keys is not None else reader.default_obs_keys()
         )
         if not self.obs_specs:
-            raise ValueError(f"{self._where}: no observation keys chosen; {self._available}")
+            raise ValueError(f"{self._where}: no observation keys chosen; {self.available_keys}")
         self.action_spec = parse_key_spec(action_key or reader.default_action_key)
         for spec in [*self.obs_specs, self.action_spec]:
             for key in spec.keys:
                 if key not in reader.features:
                     raise KeyError(f"{self._where} has no key {key!r} (in {str(spec)!r}); "
-                                   f"{self._available}")  # fmt: skip
+                                   f"{self.available_keys}")  # fmt: skip
         for spec in self.obs_specs:
             if self._is_image(spec) and (len(spec.terms) > 1 or spec.terms[0].index is not None):
                 raise ValueError(f"{str(spec)!r}: an image key cannot be sliced or joined")
@@ -140,11 +140,20 @@ class DatasetSource:
         }
 
     @property
+    def options(self) -> dict[str, Any]:
+        """`open_dataset`'s keyword arguments that reopen this source as it is."""
+        return {
+            "obs_keys": self.info["obs_keys"],
+            "action_key": self.info["action_key"],
+            "filter_key": self.reader.metadata.get("filter"),
+        }
+
+    @property
     def _where(self) -> str:
         return f"{str(self.reader.path)!r} ({self.reader.format})"
 
     @property
-    def _available(self) -> str:
+    def available_keys(self) -> str:
         listed = ", ".join(
             f"{k} {list(f.shape)} {f.kind if f.kind != 'array' else f.dtype}"
             for k, f in self.reader.features.items()
