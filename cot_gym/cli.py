@@ -48,7 +48,7 @@ __all__ = ["SUBCOMMANDS", "USER_ERRORS", "build_parser", "main"]
 #: `cot-gym eval --backend` choices: the fast path's backends
 #: (`agents.common.prediction.PREDICT_BACKENDS`, not imported: it would load torch for --help)
 #: or the step-by-step path.
-BACKENDS = ("torchscript", "onnxruntime", "eager")
+BACKENDS = ("auto", "torchscript", "onnxruntime", "eager")
 USER_ERRORS = (ValueError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError,
                IsADirectoryError, PermissionError, ImportError)  # fmt: skip
 
@@ -386,9 +386,10 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--backend",
         choices=BACKENDS,
-        default="torchscript",
-        help="how predict runs the sampler: the traced TorchScript graph (bit-equal to eager), "
-        "ONNX Runtime (CPU, the onnx extra; equal within 1e-5) or step by step",
+        default="auto",
+        help="how predict runs the sampler: auto (ONNX Runtime on the CPU where it matches the "
+        "eager sampler, else TorchScript), the traced TorchScript graph (bit-equal to eager), "
+        "ONNX Runtime (CPU; equal within 1e-5) or step by step",
     )
     parser.add_argument("--gif", default=None, help="write a GIF of 3 rollouts to this path")
     parser.add_argument(
@@ -424,7 +425,7 @@ def _add_export(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Load an agent and write its policy at its (or the given) solver and NFE as a file "
             "that runs without cot-gym: --out ending in .onnx gives an ONNX model for "
-            "onnxruntime (inputs obs.<key> and noise, output chunks; needs the onnx extra), any "
+            "onnxruntime (inputs obs.<key> and noise, output chunks), any "
             "other suffix a TorchScript file for torch.jit.load. Normalisation is inside both."
         ),
         formatter_class=HelpFormatter,
@@ -513,6 +514,12 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in SUBCOMMANDS:
         add(subparsers)
+    for command in subparsers.choices.values():
+        # Every subcommand takes it, so scripts can pass it to any; most have no bar to hide.
+        if "--no-progress" not in command._option_string_actions:
+            command.add_argument(
+                "--no-progress", action="store_true", help="no progress bars (this one shows none)"
+            )
     return parser
 
 

@@ -45,19 +45,26 @@ def _task_pieces(task: str, obs_mode: str | None) -> tuple[Any, Callable[[], Any
     return spec, spec.env_factory(obs_mode), spec.make_expert
 
 
+def _integer_at_least(value: str, low: int) -> int:
+    # argparse names a failed type by its function's __name__ unless the function raises
+    # ArgumentTypeError itself; the message must name the expected value, not this helper.
+    try:
+        number = int(value)
+    except ValueError:
+        number = None
+    if number is None or number < low:
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value!r}")
+    return number
+
+
 def _positive(value: str) -> int:
     """An ``int >= 1`` argument (argparse reports the option's name on failure)."""
-    number = int(value)
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return number
+    return _integer_at_least(value, 1)
 
 
 def _non_negative(value: str) -> int:
-    number = int(value)
-    if number < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return number
+    """An ``int >= 0`` argument."""
+    return _integer_at_least(value, 0)
 
 
 def _json_object(value: str) -> dict[str, Any]:

@@ -1,9 +1,9 @@
 """The fixed-NFE sampler on ONNX Runtime: the fastest CPU path we measured at batch 1.
 
-Optional: the ``onnx`` extra (``pip install "cot-gym[onnx]"``: ``onnx`` to export,
-``onnxruntime`` to run). On the 1-D U-Nets, whose batch-1 forward is a chain of small
-convolutions, ONNX Runtime's kernels run a chunk faster than torch's on one CPU thread
-(measured in ``docs/results/speed.md``, "Predict latency per chunk").
+Needs ``onnx`` (to export) and ``onnxruntime`` (to run), both dependencies of the package;
+the default ``predict_backend="auto"`` takes this path on the CPU. On the 1-D U-Nets, whose
+batch-1 forward is a chain of small convolutions, ONNX Runtime's kernels run a chunk faster
+than torch's on one CPU thread (measured in ``docs/results/speed.md``, "Predict latency per chunk").
 
 - `export_onnx` writes a `ChunkSampler` as an ONNX graph: one input per observation key,
   named ``obs.<key>`` (raw env units, ``(B, n_obs_steps, *shape)``, float32 or uint8 for
@@ -47,7 +47,7 @@ def require_onnx() -> None:
             missing.append(module)
     if missing:
         raise ImportError(
-            f"the ONNX path needs {' and '.join(missing)}: pip install 'cot-gym[onnx]'"
+            f"the ONNX path needs {' and '.join(missing)}: pip install onnx onnxruntime"
         )
 
 

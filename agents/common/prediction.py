@@ -5,12 +5,16 @@ first `predict` of each (solver, NFE, batch size) and kept until one of those, t
 the normalisers change; ``agent.fast_predict = False`` runs the eager path. The graph runs on
 ``agent.predict_backend``:
 
-- ``"torchscript"`` (default): the sampler traced to one TorchScript graph
+- ``"auto"`` (default): ``"onnxruntime"`` on the CPU, where it is the fastest path, provided its
+  first result for each graph equals the eager sampler's within `AUTO_ONNX_TOLERANCE` (checked
+  when the graph is built; otherwise ``"torchscript"``, with a warning); ``"torchscript"``
+  on other devices. Seeded predictions are reproducible per backend, not across them.
+- ``"torchscript"``: the sampler traced to one TorchScript graph
   (`agents.common.inference`), sharing the live weights; its results equal the eager path's
   bit for bit. Image policies on the CPU run it frozen and optimised for inference
   (`agents.common.inference.freeze_for_cpu`: oneDNN convolutions for the ResNet encoder),
   a copy of the weights rebuilt when they change, equal to the eager path within 1e-5.
-- ``"onnxruntime"`` (CPU, the ``onnx`` extra): the same graph exported to ONNX and run by
+- ``"onnxruntime"`` (CPU): the same graph exported to ONNX and run by
   ONNX Runtime (`agents.common.onnx_runtime`), faster on the U-Nets at batch 1; equal
   to the eager path within float rounding (1e-5), rebuilt when the weights change.
 """
@@ -18,8 +22,10 @@ the normalisers change; ``agent.fast_predict = False`` runs the eager path. The 
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -40,6 +46,7 @@ from agents.common.onnx_runtime import (
     OnnxSampler,
     export_onnx,
     onnx_bytes,
+    require_onnx,
     weight_tensors,
     weights_version,
 )
@@ -49,13 +56,19 @@ from agents.guidance import MAX_GUIDANCE
 from agents.policies import ChunkPolicy
 
 if TYPE_CHECKING:
-    from pathlib import Path
-
     from agents.common.base_agent import BaseAgent
 
 
 #: Where the fast path's graph runs (see the module docstring).
-PREDICT_BACKENDS = ("torchscript", "onnxruntime")
+PREDICT_BACKENDS = ("auto", "torchscript", "onnxruntime")
+
+#: How far ``"auto"`` lets ONNX Runtime's first chunks stray from the eager sampler's (absolute,
+#: in env units, after a relative 1e-4), before it settles on TorchScript instead.
+AUTO_ONNX_TOLERANCE = 1e-4
+
+#: Suffixes `PredictionMixin.export` writes: TorchScript ones, then ONNX.
+TORCHSCRIPT_SUFFIXES = (".pt", ".pth", ".torchscript")
+EXPORT_SUFFIXES = (*TORCHSCRIPT_SUFFIXES, ".onnx")
 
 
 @dataclass
@@ -79,16 +92,52 @@ class _FastSampler:
         return cls(graph, built_from, nfe, weights, weights_version(weights))
 
 
+def onnxruntime_available() -> bool:
+    """Whether ONNX Runtime and the ONNX exporter's ``onnx`` package can be imported."""
+    try:
+        require_onnx()
+    except ImportError:
+        return False
+    return True
+
+
+def _agrees(
+    graph: OnnxSampler, sampler: ChunkSampler, obs: dict[str, torch.Tensor], noise: torch.Tensor
+) -> bool:
+    """Whether the ONNX graph's chunks match the eager sampler's on these inputs."""
+    with torch.no_grad():
+        eager = sampler(obs, noise).cpu().numpy()
+    fast = graph({k: v.cpu().numpy() for k, v in obs.items()}, noise.cpu().numpy())
+    return bool(np.allclose(fast, eager, rtol=1e-4, atol=AUTO_ONNX_TOLERANCE))
+
+
 class PredictionMixin:
     """`predict` and the chunk sampler behind it; mixed into `BaseAgent`."""
 
     #: Run a fixed-NFE sampler as one traced graph (see the module docstring).
     fast_predict: bool = True
-    #: Where the fast path runs: "torchscript" or "onnxruntime" (see the module docstring).
-    predict_backend: str = "torchscript"
+    #: Where the fast path runs: "auto", "torchscript" or "onnxruntime" (module docstring).
+    predict_backend: str = "auto"
     #: Threads `predict` runs with: ``"auto"`` (per network), a count, or None (torch's
     #: setting); see `agents.common.threads`. Torch's threads are only ever lowered to it.
     predict_threads: int | str | None = PREDICT_THREADS
+
+    @property
+    def resolved_predict_backend(self: BaseAgent) -> str:
+        """The backend the fast path runs on now: ``predict_backend`` with ``"auto"`` decided."""
+        backend = self.predict_backend
+        if backend not in PREDICT_BACKENDS:
+            raise ValueError(f"predict_backend must be one of {PREDICT_BACKENDS}, got {backend!r}")
+        if backend == "auto":
+            on_cpu = self.device.type == "cpu"
+            exact = not getattr(self, "_onnx_inexact", False)
+            return "onnxruntime" if on_cpu and exact and onnxruntime_available() else "torchscript"
+        if backend == "onnxruntime" and self.device.type != "cpu":
+            raise ValueError(
+                f"predict_backend 'onnxruntime' runs on the CPU; this agent is on {self.device}"
+                " (use 'torchscript', or load the agent with device='cpu')"
+            )
+        return backend
 
     @property
     def inference_model(self: BaseAgent) -> ChunkPolicy:
@@ -232,7 +281,7 @@ class PredictionMixin:
         ``(B, horizon, A)`` in env units, normalisation inside, the ``policy.json`` metadata
         in the model's metadata (`agents.common.onnx_runtime`).
 
-        Any other suffix (conventionally ``.pt``): a TorchScript file that runs with plain
+        ``.pt`` (or ``.pth``, ``.torchscript``): a TorchScript file that runs with plain
         torch (``torch.jit.load``), without this package: obs window dict in, chunk out;
         ``policy(obs, noise)`` with given initial noise, or ``policy(obs, seed=s)`` to draw it
         from a seeded generator. Its ``policy.json`` extra file records the shapes, solver
@@ -243,8 +292,17 @@ class PredictionMixin:
 
         Returns:
             The path written.
+
+        Raises:
+            ValueError: ``path`` has another suffix (the format would be a guess).
         """
-        if str(path).endswith(".onnx"):
+        suffix = Path(path).suffix.lower()
+        if suffix not in EXPORT_SUFFIXES:
+            raise ValueError(
+                f"export writes an .onnx (ONNX) or .pt (TorchScript; also "
+                f"{', '.join(TORCHSCRIPT_SUFFIXES[1:])}) file, got {str(path)!r}"
+            )
+        if suffix == ".onnx":
             check_exportable(self)
             sampler = ChunkSampler(self, torch.device("cpu"))
             return export_onnx(sampler, *example_inputs(self), path, policy_metadata(self))
@@ -261,14 +319,7 @@ class PredictionMixin:
         settings = self._sampler_settings()
         if not self.fast_predict or settings is None:
             return None
-        backend = self.predict_backend
-        if backend not in PREDICT_BACKENDS:
-            raise ValueError(f"predict_backend must be one of {PREDICT_BACKENDS}, got {backend!r}")
-        if backend == "onnxruntime" and self.device.type != "cpu":
-            raise ValueError(
-                f"predict_backend 'onnxruntime' runs on the CPU; this agent is on {self.device}"
-                " (use 'torchscript', or load the agent with device='cpu')"
-            )
+        backend = self.resolved_predict_backend
         model = self.inference_model
         threads = predict_threads_for(
             self.predict_threads, model, onnxruntime=backend == "onnxruntime"
@@ -298,6 +349,15 @@ class PredictionMixin:
                 for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
                     del self._traced_samplers[key]
                 graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
+                if self.predict_backend == "auto" and not _agrees(graph, sampler, obs, noise):
+                    warnings.warn(
+                        "predict_backend='auto': ONNX Runtime's chunks differ from the eager "
+                        f"sampler's by more than {AUTO_ONNX_TOLERANCE}; using TorchScript",
+                        RuntimeWarning,
+                        stacklevel=3,
+                    )
+                    self._onnx_inexact = True
+                    return self._fast_sampler(windows, noise)
                 cached = _FastSampler.holding_copy(graph, built_from, self, model)
             elif self.image_keys and self.device.type == "cpu":
                 # A frozen copy per batch size: drop those of older weights first.

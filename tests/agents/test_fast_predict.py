@@ -1,4 +1,7 @@
-"""The traced fixed-NFE sampler equals the eager path, and is rebuilt when it must be."""
+"""The traced fixed-NFE sampler equals the eager path, and is rebuilt when it must be.
+
+These are the TorchScript backend's tests (set explicitly: the CPU default ``"auto"`` takes
+ONNX Runtime, tested in ``test_onnx_backend.py``)."""
 
 from __future__ import annotations
 
@@ -32,7 +35,9 @@ def trained(
     agent = make_agent(
         agent_cls, policy, batch_size=8, nfe=nfe, **({"solver": solver} if solver else {})
     )
-    return agent.learn(random_episodes(images=images), n_steps=2, progress_bar=False)
+    agent.learn(random_episodes(images=images), n_steps=2, progress_bar=False)
+    agent.predict_backend = "torchscript"
+    return agent
 
 
 def windows(agent: BaseAgent, n: int, seed: int = 0) -> dict[str, np.ndarray] | np.ndarray:
@@ -187,6 +192,14 @@ def test_export_refuses_an_adaptive_solver(tmp_path: Path) -> None:
     agent = trained(CotAgent, "MlpPolicy", "dopri5", None)
     with pytest.raises(ValueError, match="fixed-grid solver"):
         agent.export(tmp_path / "policy.pt")
+
+
+@pytest.mark.parametrize("name", ["policy.txt", "policy", "policy.onnx.bak"])
+def test_export_refuses_a_suffix_it_would_have_to_guess(name: str, tmp_path: Path) -> None:
+    agent = trained(CotAgent, "MlpPolicy", "midpoint", 2)
+    with pytest.raises(ValueError, match=r"export writes an \.onnx .* or \.pt .*policy"):
+        agent.export(tmp_path / name)
+    assert not any(tmp_path.iterdir())
 
 
 def test_export_loads_in_a_fresh_process_without_the_package(tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 from agent_test_utils import random_episodes
 from test_fast_predict import chunked, trained, windows
@@ -17,9 +18,6 @@ from test_fast_predict import chunked, trained, windows
 from agents import CotAgent, DiffusionAgent
 from agents.common.base_agent import BaseAgent
 from agents.common.onnx_runtime import require_onnx
-
-ort = pytest.importorskip("onnxruntime")
-pytest.importorskip("onnx")
 
 CASES = [
     (CotAgent, "MlpPolicy", "euler", 1),
@@ -48,6 +46,33 @@ def test_onnxruntime_path_equals_eager(
     np.testing.assert_allclose(fast, eager, atol=1e-5)
     assert agent.last_nfe == nfe
     assert agent._traced_samplers and all(key[2] == "onnxruntime" for key in agent._traced_samplers)
+
+
+def test_the_cpu_default_is_onnxruntime_and_equals_eager() -> None:
+    agent = chunked(trained(CotAgent, "UnetPolicy", "midpoint", 2))
+    agent.predict_backend = "auto"
+    assert agent.resolved_predict_backend == "onnxruntime"
+    obs = windows(agent, 2)
+    fast, _ = agent.predict(obs, deterministic=True)
+    assert [key[2] for key in agent._traced_samplers] == ["onnxruntime"]
+    np.testing.assert_array_equal(agent.predict(obs, deterministic=True)[0], fast)  # seeded
+    agent.fast_predict = False
+    np.testing.assert_allclose(fast, agent.predict(obs, deterministic=True)[0], atol=1e-5)
+
+
+def test_auto_settles_on_torchscript_when_onnx_strays(monkeypatch) -> None:
+    import agents.common.prediction as prediction
+
+    monkeypatch.setattr(prediction, "_agrees", lambda *args: False)
+    agent = chunked(trained(CotAgent, "MlpPolicy", "midpoint", 2))
+    agent.predict_backend = "auto"
+    obs = windows(agent, 2)
+    with pytest.warns(RuntimeWarning, match="using TorchScript"):
+        fast, _ = agent.predict(obs, deterministic=True)
+    assert agent.resolved_predict_backend == "torchscript"
+    assert [key[2] for key in agent._traced_samplers] == ["torchscript"]
+    agent.fast_predict = False
+    np.testing.assert_allclose(fast, agent.predict(obs, deterministic=True)[0], atol=1e-5)
 
 
 def test_one_session_serves_every_batch_size_and_sampler_changes_replace_it() -> None:
@@ -116,10 +141,15 @@ def test_an_unknown_backend_is_refused() -> None:
         agent.predict(windows(agent, 1))
 
 
-def test_a_missing_runtime_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_missing_runtime_names_it_and_auto_runs_torchscript(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
-    with pytest.raises(ImportError, match=r"onnxruntime: pip install 'cot-gym\[onnx\]'"):
+    with pytest.raises(ImportError, match=r"needs onnxruntime: pip install onnx onnxruntime"):
         require_onnx()
+    agent = chunked(trained(CotAgent, "MlpPolicy", "euler", 1))
+    agent.predict_backend = "auto"
+    assert agent.resolved_predict_backend == "torchscript"
 
 
 @pytest.mark.parametrize(

@@ -29,6 +29,20 @@ def test_every_subcommand_is_registered():
     assert list(_subparsers()) == SUBCOMMAND_NAMES
 
 
+def test_every_subcommand_takes_no_progress():
+    for name, parser in _subparsers().items():
+        assert "--no-progress" in parser._option_string_actions, name
+
+
+@pytest.mark.parametrize("value", ["abc", "0", "1.5"])
+def test_a_bad_count_names_the_expected_value_not_a_helper(value, capsys):
+    with pytest.raises(SystemExit):
+        main(["collect", "--task", "pusht", "--episodes", value, "--out", "x"])
+    error = capsys.readouterr().err
+    assert f"argument --episodes: expected an integer >= 1, got '{value}'" in error
+    assert "_positive" not in error
+
+
 @pytest.mark.parametrize("name", SUBCOMMAND_NAMES)
 def test_help_documents_every_option_with_its_default(name, capsys):
     with pytest.raises(SystemExit) as exit_info:
