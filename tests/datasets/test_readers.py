@@ -118,3 +118,13 @@ def test_learn_reads_a_folder_and_records_its_fps(tmp_path: Path) -> None:
     agent.save(tmp_path / "model.zip")
     loaded = CotAgent.load(tmp_path / "model.zip", device="cpu")
     assert loaded.dataset_info == agent.dataset_info
+
+
+def test_a_path_alone_is_recognised_with_the_formats_defaults(tmp_path: Path) -> None:
+    from agents.data import Demonstrations
+
+    path = write_dp_pusht_zarr(tmp_path / "pusht.zarr", episodes(LENGTHS, state_dim=5), 3)
+    demos = Demonstrations.from_dataset(str(path))
+    assert demos.info["format"] == "zarr-replay-v3"
+    assert sorted(demos.observations) == ["img", "keypoint", "n_contacts", "state"]
+    assert demos.image_keys == ["img"] and demos.episode_ends.tolist() == [5, 12, 18]

@@ -1,0 +1,234 @@
+"""Users' own data, measured: push-T pixel demos as a LeRobot v3.0 folder (AV1 video).
+
+1. Collects ``--episodes`` push-T ``pixels_agent_pos`` expert demos (Minari; reused if there).
+2. Writes them as a LeRobot v3.0 folder with AV1 video (`cot_gym.export_dataset`).
+3. Reads the same frames back from each, every read in a fresh process (``--repeats``
+   times): frames per second decoded into `agents.data.Demonstrations` and the process's
+   peak resident memory, beside a process that imports the same modules and reads nothing.
+4. Trains a COT agent on the LeRobot folder for ``--steps`` (the CPU image recipe of
+   ``cot-gym train``) and evaluates it in ``cot_gym/PushT`` on ``--eval-episodes`` held-out
+   seeds; with ``--compare-minari`` also the same run on the Minari demos.
+
+Writes ``docs/results/datasets.md`` and ``.json``.
+
+    python benchmarks/datasets_io.py --episodes 20 --steps 300 --eval-episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _common import describe_machine, repo_relative, write_atomic, write_json
+
+RUNS = Path("runs/datasets_io")
+RESULTS = Path("docs/results")
+OBS = "pixels_agent_pos"
+#: How the LeRobot folder's features map back onto the env's observation keys.
+KEYS = ["observation.image=pixels", "observation.state=agent_pos"]
+
+
+def read_once(reader: str, path: str) -> dict[str, Any]:
+    """One read into `Demonstrations` in this process: seconds, frames, peak RSS (MiB)."""
+    import minari  # noqa: F401  (imported by every reader alike, so the baseline has it)
+
+    from agents.data import Demonstrations
+    from agents.datasets import open_dataset
+    from agents.datasets.optional import require
+
+    require("av"), require("pyarrow.parquet")
+    start = time.perf_counter()
+    frames = 0
+    if reader != "none":
+        dataset = open_dataset(path, obs_keys=KEYS) if reader == "lerobot" else path
+        demos = Demonstrations.from_dataset(dataset)
+        frames = len(demos.observations["pixels"])
+    seconds = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    return {"seconds": seconds, "frames": frames, "peak_rss_mib": peak}
+
+
+def measure_reads(minari_path: Path, lerobot_path: Path, repeats: int) -> dict[str, Any]:
+    """Median decode rate and peak memory per reader, each read in a fresh process."""
+    out = {}
+    for reader, path in [("none", minari_path), ("minari", minari_path),
+                         ("lerobot", lerobot_path)]:  # fmt: skip
+        runs = []
+        for _ in range(repeats):
+            line = subprocess.run(
+                [sys.executable, __file__, "_read", reader, str(path)],
+                check=True, capture_output=True, text=True,
+            ).stdout.strip().splitlines()[-1]  # fmt: skip
+            runs.append(json.loads(line))
+        seconds = float(np.median([r["seconds"] for r in runs]))
+        out[reader] = {
+            "frames": runs[0]["frames"],
+            "seconds_median": seconds,
+            "frames_per_s": runs[0]["frames"] / seconds if runs[0]["frames"] else None,
+            "peak_rss_mib_median": float(np.median([r["peak_rss_mib"] for r in runs])),
+            "runs": runs,
+        }
+    return out
+
+
+def frame_error(minari_path: Path, lerobot_path: Path) -> dict[str, float]:
+    """How far the AV1 frames are from the exact ones (uint8 levels)."""
+    from agents.data import Demonstrations
+    from agents.datasets import open_dataset
+
+    exact = Demonstrations.from_dataset(str(minari_path)).observations["pixels"]
+    video = Demonstrations.from_dataset(open_dataset(lerobot_path, obs_keys=KEYS))
+    error = np.abs(video.observations["pixels"].astype(np.int16) - exact)
+    return {"mean_abs": float(error.mean()), "p99_abs": float(np.percentile(error, 99))}
+
+
+def train_and_eval(dataset: Any, out: Path, args: argparse.Namespace) -> dict[str, Any]:
+    from cot_gym.train import TrainSettings, evaluate_agent, train_agent
+
+    settings = TrainSettings(task="pusht", obs_mode=OBS, method="cot", steps=args.steps,
+                             seed=args.seed, device="cpu", num_workers=0)  # fmt: skip
+    start = time.perf_counter()
+    agent = train_agent(settings, dataset, out, checkpoint_every=0, progress=False)
+    train_s = time.perf_counter() - start
+    result = evaluate_agent(agent, "pusht", OBS, episodes=args.eval_episodes,
+                            n_envs=args.eval_envs, vectorization="sync")  # fmt: skip
+    keep = ("n_episodes", "success_rate", "mean_max_reward", "score_name", "mean_score", "wall_s")
+    return {"train_s": train_s, "eval": {k: getattr(result, k) for k in keep},
+            "dataset_info": agent.dataset_info}  # fmt: skip
+
+
+def folder_mib(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 2**20
+
+
+def report(record: dict[str, Any]) -> str:
+    reads = record["reads"]
+    base = reads["none"]["peak_rss_mib_median"]
+    lines = [
+        "# Users' own data: push-T pixel demos as a LeRobot v3.0 folder (AV1)",
+        "",
+        f"Machine: {record['machine']}. Written by `benchmarks/datasets_io.py` "
+        f"({record['command']}); {record['date']}.",
+        "",
+        f"Demos: {record['episodes']} push-T `{OBS}` expert episodes, {record['frames']} frames "
+        f"of 96x96 RGB, collected with `cot-gym collect`'s code into `{record['minari']}` "
+        f"(Minari, exact arrays: {record['minari_mib']:.1f} MiB), written by "
+        f"`cot-gym export-dataset` as `{record['lerobot']}` (LeRobot v3.0, {record['encoder']}, "
+        f"{record['lerobot_mib']:.1f} MiB) in {record['export_s']:.1f} s. AV1 at LeRobot's "
+        f"settings (crf 30, keyframe every 2 frames) is lossy: mean absolute pixel error "
+        f"{record['frame_error']['mean_abs']:.2f} levels of 255 (99th percentile "
+        f"{record['frame_error']['p99_abs']:.0f}).",
+        "",
+        "## Reading the frames",
+        "",
+        f"Each read builds `agents.data.Demonstrations` (every frame as uint8, what training "
+        f"holds) in a fresh process; median of {record['repeats']} processes. Peak memory is "
+        "the process's peak resident set; the first row imports the same modules and reads "
+        "nothing.",
+        "",
+        "| reader | frames | read s | frames / s | peak RSS MiB | over the baseline MiB |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, label in [("none", "baseline (imports only)"), ("minari", "Minari (HDF5)"),
+                        ("lerobot", "LeRobot v3.0 (AV1 via PyAV)")]:  # fmt: skip
+        r = reads[name]
+        rate = f"{r['frames_per_s']:,.0f}" if r["frames_per_s"] else "-"
+        lines.append(
+            f"| {label} | {r['frames']} | {r['seconds_median']:.2f} | {rate} | "
+            f"{r['peak_rss_mib_median']:.0f} | {r['peak_rss_mib_median'] - base:.0f} |"
+        )
+    lines += [
+        "",
+        f"The frames themselves are {record['frames'] * 96 * 96 * 3 / 2**20:.1f} MiB as uint8. "
+        "Both readers build the training arrays the same way (episodes read one at a time, "
+        "then concatenated once), so memory differs by what each decoder holds while reading.",
+        "",
+        "## Training on the LeRobot folder",
+        "",
+        f"COT (midpoint, NFE 2), the CPU image recipe of `cot-gym train` "
+        f"(`PUSHT_PIXEL_CPU_RECIPE`), {record['steps']} steps, seed {record['seed']}; "
+        f"evaluated in `cot_gym/PushT` ({OBS}) on {record['eval_episodes']} held-out seeds "
+        "with fresh seeded noise per chunk. A reduced budget: this checks that the AV1 "
+        "folder trains an agent that runs in the env, not what the recipe reaches "
+        "(docs/results/pusht_recipe.md).",
+        "",
+        "| trained on | train s | success rate | mean max coverage |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, run in record["training"].items():
+        ev = run["eval"]
+        lines.append(
+            f"| {name} | {run['train_s']:.0f} | {ev['success_rate']:.2f} | {ev['mean_score']:.3f} |"
+        )
+    info = record["training"]["LeRobot v3.0 (AV1)"]["dataset_info"]
+    lines += ["", f"The agent records what it learned from: `dataset_info` gives fps "
+              f"{info['fps']:g} and keys `{info['obs_keys']}`.", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "_read":
+        print(json.dumps(read_once(sys.argv[2], sys.argv[3])))
+        return
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--eval-envs", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--compare-minari", action="store_true")
+    args = parser.parse_args()
+
+    import torch
+
+    from agents.datasets import open_dataset
+    from agents.datasets.video import pick_encoder
+    from cot_gym.export_dataset import export_lerobot
+    from cot_gym.train import ensure_dataset
+
+    torch.set_num_threads(args.threads)
+    minari_path = ensure_dataset("pusht", OBS, f"cot_gym/pusht-{OBS}-io{args.episodes}-v0",
+                                 args.episodes, RUNS / "datasets", progress=False)  # fmt: skip
+    lerobot_path = RUNS / f"lerobot-{OBS}-{args.episodes}"
+    start = time.perf_counter()
+    export_lerobot(str(minari_path), lerobot_path, codec="av1", overwrite=True)
+    export_s = time.perf_counter() - start
+    record: dict[str, Any] = {
+        "machine": describe_machine(),
+        "command": "python benchmarks/datasets_io.py " + " ".join(sys.argv[1:]),
+        "date": time.strftime("%Y-%m-%d"),
+        "episodes": args.episodes, "steps": args.steps, "seed": args.seed,
+        "eval_episodes": args.eval_episodes, "repeats": args.repeats,
+        "minari": repo_relative(minari_path), "lerobot": repo_relative(lerobot_path),
+        "minari_mib": folder_mib(minari_path), "lerobot_mib": folder_mib(lerobot_path),
+        "encoder": pick_encoder("av1"), "export_s": export_s,
+    }  # fmt: skip
+    record["reads"] = measure_reads(minari_path, lerobot_path, args.repeats)
+    record["frames"] = record["reads"]["minari"]["frames"]
+    record["frame_error"] = frame_error(minari_path, lerobot_path)
+    write_json(RESULTS / "datasets.json", record)  # partial results survive a later failure
+    record["training"] = {
+        "LeRobot v3.0 (AV1)": train_and_eval(
+            open_dataset(lerobot_path, obs_keys=KEYS), RUNS / "run-lerobot", args
+        )
+    }
+    if args.compare_minari:
+        record["training"]["Minari (exact frames)"] = train_and_eval(
+            str(minari_path), RUNS / "run-minari", args
+        )
+    write_json(RESULTS / "datasets.json", record)
+    write_atomic(RESULTS / "datasets.md", report(record))
+    print(report(record))
+
+
+if __name__ == "__main__":
+    main()
