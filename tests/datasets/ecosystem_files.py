@@ -264,7 +264,9 @@ def write_dp_pusht_zarr(path: Path, eps: list[dict[str, np.ndarray]], zarr_forma
         "action": np.concatenate([e["action"] for e in eps]).astype(np.float32),
         "n_contacts": np.zeros((n, 1), np.float32),
     }
-    root = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)
+    # Diffusion Policy's image-dataset caches are zipped stores (``*.zarr.zip``).
+    store = zarr.storage.ZipStore(path, mode="w") if path.name.endswith(".zip") else str(path)
+    root = zarr.open_group(store, mode="w", zarr_format=zarr_format)
     data = root.create_group("data")
     for key, value in arrays.items():
         chunks = (min(n, 100), *value.shape[1:])
@@ -273,4 +275,6 @@ def write_dp_pusht_zarr(path: Path, eps: list[dict[str, np.ndarray]], zarr_forma
     meta = root.create_group("meta")
     ends = meta.create_array("episode_ends", shape=(len(eps),), dtype=np.int64)
     ends[:] = np.cumsum(lengths)
+    if not isinstance(store, str):
+        store.close()
     return path

@@ -85,10 +85,11 @@ def test_robomimic_filters_and_env_args(tmp_path: Path) -> None:
         open_dataset(path, filter_key="test")
 
 
-@pytest.mark.parametrize("zarr_format", [2, 3])
-def test_diffusion_policy_pusht_zarr(tmp_path: Path, zarr_format: int) -> None:
+@pytest.mark.parametrize(("zarr_format", "name"), [(2, "pusht.zarr"), (3, "pusht.zarr"),
+                                                   (2, "pusht.zarr.zip")])  # fmt: skip
+def test_diffusion_policy_pusht_zarr(tmp_path: Path, zarr_format: int, name: str) -> None:
     eps = episodes(LENGTHS, state_dim=5)
-    path = write_dp_pusht_zarr(tmp_path / "pusht.zarr", eps, zarr_format)
+    path = write_dp_pusht_zarr(tmp_path / name, eps, zarr_format)
     assert detect_format(path) == "zarr"
     source = open_dataset(path, obs_keys=["img=pixels", "state[:2]=agent_pos"])
     assert source.info["format"] == f"zarr-replay-v{zarr_format}"
