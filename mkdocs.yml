@@ -70,6 +70,7 @@ nav:
       - Diversity: results/diversity.md
       - push-T expert: results/pusht_expert.md
       - Scripted experts: results/experts.md
+      - Datasets (LeRobot AV1 vs Minari): results/datasets.md
   - Reference:
       - Command line: cli.md
       - Agents: api/agents.md
@@ -78,3 +79,4 @@ nav:
       - Policies: api/policies.md
       - Tasks and environments: api/tasks.md
       - Collection and evaluation: api/evaluation.md
+      - Datasets: api/datasets.md
