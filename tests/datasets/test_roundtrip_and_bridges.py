@@ -65,6 +65,9 @@ def test_minari_to_lerobot_av1_keeps_arrays_and_frames(minari_pusht: Path, tmp_p
     info = open_dataset(folder).reader.info
     assert info["features"]["observation.image"]["info"]["video.codec"] == "av1"
     assert (folder / "videos/observation.image/chunk-000/file-000.mp4").is_file()
+    stats = json.loads((folder / "meta/stats.json").read_text())  # LeRobot normalises by these
+    assert np.shape(stats["observation.image"]["mean"]) == (3, 1, 1)
+    assert len(stats["observation.state"]["max"]) == 2 and len(stats["action"]["min"]) == 2
     expected, got = windows(str(minari_pusht)), windows(open_dataset(folder, obs_keys=BACK))
     np.testing.assert_array_equal(got["actions"], expected["actions"])
     np.testing.assert_array_equal(got["obs"]["agent_pos"], expected["obs"]["agent_pos"])
