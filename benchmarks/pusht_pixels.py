@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -101,11 +103,16 @@ def make_agent(obs_encoder_kwargs: dict[str, Any] | None, method: str = "cot", *
         batch_size=PUSHT_PIXEL_CPU_RECIPE["batch_size"],
         learning_rate=PUSHT_PIXEL_CPU_RECIPE["learning_rate"],
         policy_kwargs=recipe_policy_kwargs(obs_encoder_kwargs), device="cpu", seed=0,
-        verbose=0, **extra,
+        verbose=0,
     )  # fmt: skip
+    common.update(extra)
     if method == "dp":
         return DiffusionAgent("CnnUnetPolicy", nfe=20, **common)
     return CotAgent("CnnUnetPolicy", coupling=pusht_recipe.METHODS[method], **common)
+
+
+#: The run method (`pusht_recipe.METHODS`) of each coupling.
+METHOD_OF_COUPLING = {coupling: method for method, coupling in pusht_recipe.METHODS.items()}
 
 
 def phase_times(agent, demos, repeats: int) -> dict[str, float]:
@@ -142,6 +149,8 @@ def profile(args: argparse.Namespace) -> None:
     """Time a training step of each candidate on one thread; write the profile JSON."""
     torch.set_num_threads(1)
     demos = synthetic_demos(args.episodes, args.episode_length)
+    # Other jobs on the machine slow even a one-thread step's CPU time (shared caches, SMT).
+    load_before = os.getloadavg()[0]
     rows = []
     for name, encoder in CANDIDATES.items():
         if args.only and name not in args.only:
@@ -167,6 +176,7 @@ def profile(args: argparse.Namespace) -> None:
     record = {
         "machine": describe_machine(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "load_average": [load_before, os.getloadavg()[0]],
         "batch_size": PUSHT_PIXEL_CPU_RECIPE["batch_size"],
         "n_obs_steps": 2,
         "method": "cot",
@@ -177,6 +187,320 @@ def profile(args: argparse.Namespace) -> None:
     print(f"wrote {path}")
 
 
+#: (coupling, K) rows of the conditions diagnostic, at the recipe's batch and 4x it.
+CONDITION_GRID = [("independent", None), ("ot", None), ("cot", 16), ("cot", 64), ("cot", 256)]
+#: PCA components per frame whose kept variance the diagnostic reports (the agent's: 50).
+PCA_PREFIXES = (8, 16, 32, 50)
+
+
+def variance_kept(pca, frames: np.ndarray) -> dict[str, float]:
+    """Share of ``frames``' variance (about the fitted mean) the first ``k`` components keep,
+    for each ``k`` of :data:`PCA_PREFIXES` up to the fitted number."""
+    centred = frames - pca.mean_
+    total = float((centred**2).sum())
+    kept = {}
+    for k in (k for k in PCA_PREFIXES if k <= len(pca.components_)):
+        scores = centred @ pca.components_[:k].T
+        kept[str(k)] = float((scores**2).sum() / total)  # orthonormal rows: ||proj||^2
+    return kept
+
+
+def conditions(args: argparse.Namespace) -> None:
+    """COT's image conditions on the demos: memory, PCA, clusters, pair lengths."""
+    import tracemalloc
+
+    from agents.cot_agent import _image_frames
+    from agents.data import Demonstrations
+
+    torch.set_num_threads(1)
+    rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # noqa: E731  GiB
+    start = time.perf_counter()
+    rss_before = rss()
+    dataset = pusht_recipe.demo_dataset(OBS, args.episodes, args.pool, Path(args.out) / "datasets")
+    demos = Demonstrations.from_dataset(dataset)
+    memory = {
+        "demos": args.episodes,
+        "frames": len(demos.actions),
+        "pixels_gib": demos.observations["pixels"].nbytes / 2**30,
+        "load_s": time.perf_counter() - start,
+        "peak_rss_gib_before": rss_before,
+        "peak_rss_gib_after_load": rss(),
+    }
+    print(json.dumps(memory), flush=True)
+    first = make_agent(None, "cot")
+    windows = first._setup(demos)
+    tracemalloc.start()
+    begin = time.perf_counter()
+    features = first.condition_features(windows)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    pca = first.image_pca
+    held_out = np.random.default_rng(1).choice(len(demos.actions), args.held_out, replace=False)
+    record: dict[str, Any] = {
+        "machine": describe_machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "memory": memory,
+        "pca": {
+            "components_per_frame": len(pca.components_),
+            "fit_frames": int(min(pca.max_fit_frames, len(demos.actions))),
+            "fit_s": pca.fit_seconds,
+            "fit_and_transform_s": time.perf_counter() - begin,
+            "peak_traced_gib": peak / 2**30,
+            "feature_dim": int(features.shape[1]),
+            "variance_kept_held_out": variance_kept(pca, _image_frames(windows, np.sort(held_out))),
+        },
+    }
+    print(json.dumps(record["pca"]), flush=True)
+    spread = float(((features - features.mean(0)) ** 2).sum())
+    rows = []
+    recipe_batch = PUSHT_PIXEL_CPU_RECIPE["batch_size"]
+    for batch_size in (recipe_batch, 4 * recipe_batch):
+        for coupling, k in CONDITION_GRID:
+            extra = {"n_clusters": k} if k is not None else {}
+            agent = make_agent(None, METHOD_OF_COUPLING[coupling], batch_size=batch_size, **extra)
+            agent.image_pca = pca  # fitted once: the same features for every row
+            agent_windows = agent._setup(demos)
+            fitted, row = None, {"coupling": coupling, "n_clusters": k, "batch_size": batch_size}
+            if coupling == "cot":
+                fitted = agent.discretizer.fit_predict(features)
+                _, counts = np.unique(fitted, axis=0, return_counts=True)
+                p = counts / counts.sum()
+                row.update(
+                    kmeans_s=agent.discretizer.fit_seconds,
+                    within_cluster_variance=float(((features - fitted) ** 2).sum() / spread),
+                    batch_rows_per_cluster=float(1 + (batch_size - 1) * np.sum(p**2)),
+                )
+            builder = agent._batch_builder(agent_windows, fitted)
+            crossing = pusht_recipe.record_crossing_pairs(builder.coupling)
+            costs = []
+            for b in range(args.batches):
+                batch = builder(np.random.default_rng([args.seed, b]))
+                x1 = batch["actions"].reshape(batch_size, -1)
+                x0 = batch["noise"].reshape(batch_size, -1)
+                costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
+            row["pair_cost"] = float(np.mean(costs))
+            row["cross_cluster_pairs"] = float(np.mean(crossing)) if crossing else None
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    record["couplings"] = rows
+    path = Path(args.out) / "conditions.json"
+    write_atomic(path, json.dumps(record, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+#: The issue's targets: COT within 120 minutes of one core (training CPU time).
+TARGET_CPU_MIN = 120
+TARGETS = [("midpoint-2", "coverage", 0.80), ("midpoint-2", "success", 0.40),
+           ("euler-1", "coverage", 0.70)]  # fmt: skip
+#: Columns of the final table: the flows' and Diffusion Policy's samplers.
+FINAL_FLOW = ["euler-1", "midpoint-2", "midpoint-4"]
+FINAL_DP = ["ddim-10", "ddim-20", "ddim-100"]
+
+
+def _cells(scores: dict[str, Any], labels: list[str]) -> list[str]:
+    return [
+        f"{scores[k]['coverage']:.3f} / {scores[k]['success']:.2f}" if k in scores else "—"
+        for k in labels
+    ]
+
+
+def target_lines(runs: list[dict[str, Any]]) -> list[str]:
+    """Per COT run of the main recipe (K = 64): each target met (first checkpoint within
+    the budget that meets it) or the best reached within the budget."""
+    lines = []
+    for r in runs:
+        c = r["config"]
+        if c["method"] != "cot" or c.get("n_clusters") not in (None, 64):
+            continue
+        within = [p for p in r["points"] if p["train_cpu_s"] <= 60 * TARGET_CPU_MIN]
+        for label, metric, goal in TARGETS:
+            scored = [p for p in within if label in p]
+            if not scored:
+                lines.append(f"- {c['name']} s{c['seed']}: no checkpoint yet for {label}")
+                continue
+            met = [p for p in scored if p[label][metric] >= goal]
+            if met:
+                p = met[0]
+                verdict = (f"**met** at step {p['step']} ({p['train_cpu_s'] / 60:.0f} CPU min): "
+                           f"{p[label][metric]:.3f}")  # fmt: skip
+            else:
+                p = max(scored, key=lambda q: q[label][metric])
+                verdict = (f"**not met** within {TARGET_CPU_MIN} CPU min of "
+                           f"{scored[-1]['train_cpu_s'] / 60:.0f} trained so far; best "
+                           f"{p[label][metric]:.3f} at step {p['step']}")  # fmt: skip
+            lines.append(f"- {c['name']} s{c['seed']}, {label} {metric} >= {goal:g}: {verdict}")
+    return lines
+
+
+def _load(record: dict[str, Any]) -> str:
+    """The machine's 1-minute load average before / after a measurement, if recorded."""
+    if "load_average" not in record:
+        return ""
+    before, after = record["load_average"]
+    return f" (1-minute load average {before:.1f} before, {after:.1f} after)"
+
+
+def _committed(path: Path, key: str) -> Any:
+    return json.loads(path.read_text()).get(key) if path.exists() else None
+
+
+def report(args: argparse.Namespace) -> None:
+    """Write ``docs/results/pusht_pixels.{md,json,png}`` from the runs and measurements in
+    ``--out``; a part missing there is kept from the committed JSON."""
+    root, results = Path(args.out), Path(args.results)
+    committed = results / "pusht_pixels.json"
+    runs = pusht_recipe.merge_committed(pusht_recipe.load_runs(root), committed)
+    measured = {}
+    for key in ("profile", "conditions"):
+        path = root / f"{key}.json"
+        measured[key] = (
+            json.loads(path.read_text()) if path.exists() else _committed(committed, key)
+        )
+    write_atomic(committed, json.dumps({"runs": runs, **measured}, indent=2) + "\n")
+    if runs:
+        pusht_recipe._plot(runs, results / "pusht_pixels.png")
+    md = results / "pusht_pixels.md"
+    notes = ""
+    if md.exists() and pusht_recipe.NOTES_MARKER in md.read_text():
+        notes = md.read_text().split(pusht_recipe.NOTES_MARKER, 1)[1]
+    recipe = PUSHT_PIXEL_CPU_RECIPE
+    lines = [
+        "# push-T from pixels on a CPU budget",
+        "",
+        "Written by `python benchmarks/pusht_pixels.py report` from `runs/pusht_pixels` "
+        "(`profile`, `conditions` and the runs of `benchmarks/run_pusht_pixels.sh`). "
+        f"Recipe (`cot_gym.tasks.PUSHT_PIXEL_CPU_RECIPE`): `CnnUnetPolicy` with "
+        f"`policy_kwargs={json.dumps(recipe['policy_kwargs'])}` (the `SmallConvNet` backbone "
+        "of `agents/nets/conv.py`: 4x4 patchify stem, 3x3 stride-2 convolutions, GroupNorm, "
+        "32-keypoint spatial softmax, on a random 84x84 crop of the 96x96 frame; the agent "
+        f"position as a low-dim key), batch {recipe['batch_size']}, lr "
+        f"{recipe['learning_rate']:g}, 2 observation frames, chunks of 16 with 2 executed.",
+        "",
+    ]
+    profile_record = measured["profile"]
+    if profile_record:
+        lines += [
+            "## Training step, one thread",
+            "",
+            f"`python benchmarks/pusht_pixels.py profile`, {profile_record['machine']}, "
+            f"{profile_record['date']}{_load(profile_record)}: COT, batch "
+            f"{profile_record['batch_size']}, "
+            "2 frames per window, a whole `learn` step (batch, coupling, forward, backward, "
+            "AdamW, EMA) on synthetic 96x96 demos; median of the timed steps (CPU time of the "
+            "process, and wall time on a machine shared with other jobs).",
+            "",
+            "| backbone | encoder parameters | all parameters | CPU ms / step | wall ms / step |",
+            "|---|---|---|---|---|",
+        ]
+        for row in profile_record["rows"]:
+            lines.append(
+                f"| {row['candidate']} | {row['encoder_parameters']:,} | {row['parameters']:,} "
+                f"| {row['cpu_ms_median']:.0f} | {row['wall_ms_median']:.0f} |"
+            )
+        phases = next(
+            (r["phases_cpu_ms"] for r in profile_record["rows"] if "phases_cpu_ms" in r), None
+        )
+        if phases:
+            lines += ["", "The recipe's step split (CPU ms, median): "
+                      + ", ".join(f"{k} {v:.1f}" for k, v in phases.items()) + "."]  # fmt: skip
+        lines.append("")
+    cond = measured["conditions"]
+    if cond:
+        mem, pca = cond["memory"], cond["pca"]
+        kept = ", ".join(f"{k}: {v:.3f}" for k, v in pca["variance_kept_held_out"].items())
+        lines += [
+            "## Demos in memory and COT's image conditions",
+            "",
+            f"`python benchmarks/pusht_pixels.py conditions`, {cond['machine']}, {cond['date']}. "
+            f"{mem['demos']} demos = {mem['frames']:,} frames held as uint8: "
+            f"{mem['pixels_gib']:.2f} GiB of pixels; peak resident memory "
+            f"{mem['peak_rss_gib_after_load']:.2f} GiB after reading them "
+            f"({mem['load_s']:.0f} s; the read holds the episodes once more while they are "
+            "concatenated). A run keeps one copy.",
+            "",
+            f"Image PCA: {pca['components_per_frame']} components per frame fitted on "
+            f"{pca['fit_frames']:,} frames in {pca['fit_s']:.1f} s (all frames transformed: "
+            f"{pca['fit_and_transform_s']:.1f} s), peak traced memory "
+            f"{pca['peak_traced_gib']:.2f} GiB; a window's condition features are "
+            f"{pca['feature_dim']}-D (2 frames x {pca['components_per_frame']} + 2 x agent "
+            f"position). Share of held-out frames' pixel variance kept by the first k "
+            f"components: {kept}.",
+            "",
+            "| coupling | K | batch | mean squared pair distance | vs independent "
+            "| batch rows per cluster | condition variance left within clusters "
+            "| pairs across clusters | K-means s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        independent = {r["batch_size"]: r["pair_cost"] for r in cond["couplings"]
+                       if r["coupling"] == "independent"}  # fmt: skip
+        fmt = lambda v, f: "" if v is None else f.format(v)  # noqa: E731
+        for r in cond["couplings"]:
+            cross = r.get("cross_cluster_pairs")
+            cross = None if cross is None else 100 * cross
+            lines.append(
+                f"| {r['coupling']} | {r['n_clusters'] or ''} | {r['batch_size']} | "
+                f"{r['pair_cost']:.2f} | {r['pair_cost'] / independent[r['batch_size']]:.3f} | "
+                f"{fmt(r.get('batch_rows_per_cluster'), '{:.1f}')} | "
+                f"{fmt(r.get('within_cluster_variance'), '{:.3f}')} | "
+                f"{fmt(cross, '{:.1f} %')} | "
+                f"{fmt(r.get('kmeans_s'), '{:.1f}')} |"
+            )
+        lines.append("")
+    if runs:
+        lines += [
+            "## Learning curves",
+            "",
+            "Each run: one process, one torch thread, evaluated at the steps listed on 50 "
+            f"held-out seeds ({pusht_recipe.EVAL_SEED}-{pusht_recipe.EVAL_SEED + 49}), EMA "
+            "weights, fresh seeded noise per chunk; *coverage* = mean of each episode's max "
+            "coverage, *success* = share of episodes above 0.95. CPU minutes are training "
+            "only (evaluation excluded).",
+            "",
+            "![curves](pusht_pixels.png)",
+            "",
+            f"### Targets (COT, within {TARGET_CPU_MIN} training CPU minutes)",
+            "",
+            *target_lines(runs),
+            "",
+            "| run | method | K | step (planned) | train CPU min | NFE 2 (DP: DDIM 20) "
+            "| NFE 1 (DP: DDIM 100) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in runs:
+            c = r["config"]
+            for point in r["points"]:
+                first, second = pusht_recipe._headline(point)
+                lines.append(
+                    f"| {c['name']} | {c['method']} | {c.get('n_clusters') or ''} | "
+                    f"{point['step']} ({c['steps']}) | {point['train_cpu_s'] / 60:.1f} | "
+                    f"{first}: {pusht_recipe._cell(point, first)} | "
+                    f"{second}: {pusht_recipe._cell(point, second)} |"
+                )
+        lines += [
+            "",
+            "## Final table",
+            "",
+            "Each run's latest model on the sampler grid (`python benchmarks/pusht_recipe.py "
+            "samplers --out runs/pusht_pixels`, same 50 seeds), coverage / success; a run not "
+            "graded yet shows its last curve point.",
+            "",
+            "| run | method | step | "
+            + " | ".join(f"flow {k} / DP {d}" for k, d in zip(FINAL_FLOW, FINAL_DP, strict=True))
+            + " |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in runs:
+            c = r["config"]
+            graded = r.get("samplers")
+            scores = graded["scores"] if graded else r["points"][-1]
+            step = graded["step"] if graded else r["points"][-1]["step"]
+            labels = FINAL_DP if c["method"] == "dp" else FINAL_FLOW
+            lines.append(f"| {c['name']} | {c['method']} | {step} | "
+                         + " | ".join(_cells(scores, labels)) + " |")  # fmt: skip
+    write_atomic(md, "\n".join(lines) + "\n\n" + pusht_recipe.NOTES_MARKER + (notes or "\n"))
+    print(md.read_text())
+
+
 #: ``pusht_recipe.py run`` options of this recipe; options given after them win.
 RUN_DEFAULTS = [
     "--obs", OBS, "--policy", "CnnUnetPolicy",
@@ -184,7 +508,7 @@ RUN_DEFAULTS = [
     "--batch-size", str(PUSHT_PIXEL_CPU_RECIPE["batch_size"]),
     "--lr", str(PUSHT_PIXEL_CPU_RECIPE["learning_rate"]),
     "--n-action-steps", "2", "--episodes", "1000", "--pool", "1000",
-    "--steps", "50000", "--eval-every", "5000", "--out", str(RUNS),
+    "--steps", "50000", "--eval-every", "2500", "--out", str(RUNS),
 ]  # fmt: skip
 
 
@@ -203,8 +527,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--phase-repeats", type=int, default=20)
     p.add_argument("--only", nargs="*", default=None, help="candidate names to time")
     p.add_argument("--out", default=str(RUNS))
+    c = sub.add_parser("conditions", help="COT's image PCA + K-means conditions on the demos")
+    c.add_argument("--episodes", type=int, default=1000)
+    c.add_argument("--pool", type=int, default=1000)
+    c.add_argument("--batches", type=int, default=20, help="training batches per coupling")
+    c.add_argument("--held-out", type=int, default=2000, help="frames the variance is read on")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", default=str(RUNS))
+    r = sub.add_parser("report", help="docs/results/pusht_pixels.md from what exists")
+    r.add_argument("--out", default=str(RUNS))
+    r.add_argument("--results", default=str(RESULTS), help="folder the report is written to")
     args = parser.parse_args(argv)
-    {"profile": profile}[args.command](args)
+    {"profile": profile, "conditions": conditions, "report": report}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,55 @@
+"""benchmarks/pusht_pixels.py end to end at toy size: a pixel run, the conditions diagnostic
+and the report regenerated from what the run folder holds."""
+
+import json
+
+from benchmark_test_utils import run_script
+
+SCRIPT = "pusht_pixels.py"
+TINY_NET = {
+    "preset": "tiny",
+    "obs_encoder_kwargs": {
+        "backbone": "small-cnn", "backbone_kwargs": {"widths": [16, 32], "num_keypoints": 4},
+    },
+}  # fmt: skip
+TINY = [
+    "--name", "tiny", "--episodes", "3", "--pool", "3", "--steps", "20", "--eval-every", "10",
+    "--eval-episodes", "2", "--episode-steps", "20", "--batch-size", "8", "--n-clusters", "4",
+    "--policy-kwargs", json.dumps(TINY_NET),
+]  # fmt: skip
+
+
+def test_run_conditions_and_report(tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    run_script(SCRIPT, "run", *TINY, "--out", str(runs), timeout=600)
+    config = json.loads((runs / "tiny" / "cot-s0" / "config.json").read_text())
+    # The recipe's defaults, the caller's options over them.
+    assert (config["obs"], config["policy"], config["n_action_steps"]) == (
+        "pixels_agent_pos", "CnnUnetPolicy", 2,
+    )  # fmt: skip
+    assert (config["steps"], config["batch_size"]) == (20, 8)
+    curve = [json.loads(line) for line in (runs / "tiny" / "cot-s0" / "curve.jsonl").open()]
+    assert [p["step"] for p in curve] == [10, 20]
+
+    run_script(SCRIPT, "conditions", "--episodes", "3", "--pool", "3", "--batches", "1",
+               "--held-out", "50", "--out", str(runs), timeout=600)  # fmt: skip
+    record = json.loads((runs / "conditions.json").read_text())
+    kept = list(record["pca"]["variance_kept_held_out"].values())
+    assert kept == sorted(kept) and 0 < kept[0] and kept[-1] <= 1  # more components, more kept
+    assert record["pca"]["feature_dim"] == 2 * 50 + 2 * 2
+    cot = [r for r in record["couplings"] if r["coupling"] == "cot"]
+    assert {r["n_clusters"] for r in cot} == {16, 64, 256}
+    assert all(0 <= r["within_cluster_variance"] <= 1 for r in cot)
+
+    run_script(SCRIPT, "report", "--out", str(runs), "--results", str(results), timeout=300)
+    report = (results / "pusht_pixels.md").read_text()
+    for heading in ("## Demos in memory", "## Learning curves", "## Final table"):
+        assert heading in report
+    assert "| tiny | cot | 4 | 20 (20) |" in report
+    assert (results / "pusht_pixels.png").stat().st_size > 0
+    saved = json.loads((results / "pusht_pixels.json").read_text())
+    assert [p["step"] for p in saved["runs"][0]["points"]] == [10, 20]
+    # Re-runnable: notes written under the marker survive a regeneration.
+    (results / "pusht_pixels.md").write_text(report + "A note.\n")
+    run_script(SCRIPT, "report", "--out", str(runs), "--results", str(results), timeout=300)
+    assert (results / "pusht_pixels.md").read_text().endswith("A note.\n")
