@@ -104,7 +104,7 @@ class LeRobotReader(FormatReader):
         self.version = version
         self._features = self._read_features(info.get("features", {}))
         self._episodes = self._read_episodes()
-        self._cached: tuple[Path, Any] | None = None
+        self._cached: tuple[Path, Any, set[str]] | None = None
 
     # ------------------------------------------------------------------ metadata
     def _read_features(self, raw: dict[str, Any]) -> dict[str, Feature]:
@@ -175,14 +175,11 @@ class LeRobotReader(FormatReader):
         file = self.path / self.info["data_path"].format(**self._template_fields(episode, "data"))
         if not file.is_file():
             raise FileNotFoundError(f"{self.path}: frame file {file} is missing")
-        wanted = sorted({*columns, "episode_index", "frame_index", "timestamp"})
-        if (
-            self._cached is None
-            or self._cached[0] != file
-            or not set(wanted) <= set(self._cached[1].column_names)
-        ):
+        wanted = {*columns, "episode_index", "frame_index", "timestamp"}
+        if self._cached is None or self._cached[0] != file or not wanted <= self._cached[2]:
             present = set(pq.read_schema(file).names)
-            self._cached = (file, pq.read_table(file, columns=[c for c in wanted if c in present]))
+            table = pq.read_table(file, columns=sorted(wanted & present))
+            self._cached = (file, table, wanted)
         table = self._cached[1]
         table = table.filter(pc.equal(table["episode_index"], int(episode["episode_index"])))
         if "frame_index" in table.column_names:
@@ -201,7 +198,10 @@ class LeRobotReader(FormatReader):
                 out[key] = _png_frames(table[key])
             else:
                 out[key] = _column_array(table[key], feature.shape, feature.dtype)
-        timestamps = table["timestamp"].to_numpy().astype(np.float64)
+        if "timestamp" in table.column_names:
+            timestamps = table["timestamp"].to_numpy().astype(np.float64)
+        else:  # frames on the 1/fps grid
+            timestamps = table["frame_index"].to_numpy() / (self.fps or 30.0)
         for key in keys:
             if self._features[key].kind == "video":
                 out[key] = self._video(episode, key, timestamps)
