@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -51,8 +50,18 @@ def read_once(reader: str, path: str) -> dict[str, Any]:
         demos = Demonstrations.from_dataset(dataset)
         frames = len(demos.observations["pixels"])
     seconds = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    return {"seconds": seconds, "frames": frames, "peak_rss_mib": peak}
+    return {"seconds": seconds, "frames": frames, "peak_rss_mib": peak_rss_mib()}
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory since its exec (``VmHWM``).
+
+    Not ``ru_maxrss``: on Linux that counts the forked copy of the parent before the exec,
+    so a child of a large benchmark process reports the parent's size.
+    """
+    with open("/proc/self/status") as status:
+        line = next(line for line in status if line.startswith("VmHWM:"))
+    return int(line.split()[1]) / 1024  # kB
 
 
 def measure_reads(minari_path: Path, lerobot_path: Path, repeats: int) -> dict[str, Any]:
@@ -131,7 +140,8 @@ def report(record: dict[str, Any]) -> str:
         f"Each read builds `agents.data.Demonstrations` (every frame as uint8, what training "
         f"holds) in a fresh process; median of {record['repeats']} processes. Peak memory is "
         "the process's peak resident set; the first row imports the same modules and reads "
-        "nothing.",
+        "nothing."
+        + (f" Measured again by `{record['reads_command']}`." if "reads_command" in record else ""),
         "",
         "| reader | frames | read s | frames / s | peak RSS MiB | over the baseline MiB |",
         "|---|---:|---:|---:|---:|---:|",
@@ -186,7 +196,22 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--compare-minari", action="store_true")
+    parser.add_argument(
+        "--reads-only",
+        action="store_true",
+        help="measure the reads again and rewrite the report of the last run (its training kept)",
+    )
     args = parser.parse_args()
+    if args.reads_only:
+        record = json.loads((RESULTS / "datasets.json").read_text())
+        record["reads"] = measure_reads(Path(record["minari"]), Path(record["lerobot"]),
+                                        args.repeats)  # fmt: skip
+        record["repeats"] = args.repeats
+        record["reads_command"] = "python benchmarks/datasets_io.py " + " ".join(sys.argv[1:])
+        write_json(RESULTS / "datasets.json", record)
+        write_atomic(RESULTS / "datasets.md", report(record))
+        print(report(record))
+        return
 
     import torch
 
