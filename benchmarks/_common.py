@@ -1,12 +1,16 @@
-"""What the benchmarks share: the machine line every table states, atomic writes, step timing."""
+"""What the benchmarks share: the machine line every table states, repository-relative paths,
+atomic writes of reports (text, JSON, PNG), step timing."""
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import platform
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -79,3 +83,18 @@ def step_times(agent, dataset, warmup: int, measure: int) -> list[float]:
     timer = StepTimer()
     agent.learn(dataset, warmup + measure + 1, callback=timer, progress_bar=False)
     return np.diff(timer.stamps[warmup:]).tolist()
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """`write_atomic` of ``obj`` as indented JSON."""
+    write_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def save_figure(fig: Any, path: Path) -> None:
+    """Save a matplotlib figure as a PNG atomically (a temp file, then a rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    plt.close(fig)
+    write_atomic(path, buffer.getvalue())

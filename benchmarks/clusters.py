@@ -70,22 +70,20 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine, repo_relative, write_atomic
-from scipy.spatial.distance import cdist
-from success_vs_nfe import (
+from _common import describe_machine, repo_relative, save_figure, write_atomic, write_json
+from _runs import (
     SHARED_SETTINGS,
     Budget,
-    compare,
     demo_dataset,
     evaluate_sampler,
     kept_demos,
     label_of,
     make_run_agent,
     run_all,
-    save_figure,
     train_run,
-    write_json,
 )
+from _stats import compare
+from scipy.spatial.distance import cdist
 
 from agents.flow.coupling import ConditionalOTCoupling, Coupling, OTCoupling
 from cot_gym.tasks import STATE_LEARNING_RATE, STATE_POLICY, get_task

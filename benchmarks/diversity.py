@@ -56,18 +56,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from _common import describe_machine, repo_relative, write_atomic
-from pusht_recipe import demo_episodes
-from pusht_recipe import main as pusht_recipe_main
-from success_vs_nfe import (
+from _common import describe_machine, repo_relative, save_figure, write_atomic, write_json
+from _runs import (
     METHODS,
     SHARED_SETTINGS,
     demo_dataset,
     label_of,
-    save_figure,
     train_run,
-    write_json,
 )
+from pusht_recipe import demo_episodes
+from pusht_recipe import main as pusht_recipe_main
 
 from cot_gym.envs.pusht import GOAL_POSE
 from cot_gym.tasks import get_task

@@ -64,47 +64,40 @@ and its ``results/`` folder, never ``docs/results`` unless ``--results`` names i
 from __future__ import annotations
 
 import argparse
-import io
 import json
-import multiprocessing
 import os
-import re
 import shutil
-import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from _common import describe_machine, repo_relative, write_atomic
+from _common import describe_machine, repo_relative, write_json
+from _nfe_report import RECORDS_KEY, STEM, VERDICT_METHODS, plot_task, write_markdown
+from _runs import (
+    FLOW_SAMPLERS,
+    METHODS,
+    SHARED_SETTINGS,
+    Budget,
+    demo_dataset,
+    evaluate_sampler,
+    kept_demos,
+    label_of,
+    resolved_network,
+    run_all,
+    samplers_of,
+    shared_settings,
+    train_run,
+)
+from _stats import compare, spread
 
 from cot_gym.tasks import get_task
 from cot_gym.train import (
     EVAL_SEED,
-    RUN_RECORD,
     TrainSettings,
-    _train,
-    ensure_dataset,
-    evaluate_agent,
     load_agent,
-    make_agent,
-    resume_training,
-    train_agent,
 )
-
-
-@dataclass(frozen=True)
-class Budget:
-    """Demos collected (expert episodes, seeds 0 ..), gradient steps and, where the task's
-    own would not fit the CPU, the batch size (None: the task's) of one run."""
-
-    demos: int
-    steps: int
-    batch_size: int | None = None
-
 
 #: Default budget per benchmark task (see the module docstring for the CPU minutes).
 TASKS = {
@@ -133,208 +126,13 @@ QUICK_EVAL_EPISODES = 2
 #: chunk are 150 predictions, DDIM 100's 15,000 network calls an episode).
 QUICK_EPISODE_STEPS = 40
 DEFAULT_EVAL_EPISODES = 50
-#: ``--methods`` keys (those of `cot_gym.train.METHODS`) -> the names the tables use.
-METHODS = {"cfm": "CFM", "ot": "OT-CFM", "cot": "COT", "dp": "DP"}
-FLOW_SAMPLERS = (("euler", 1), ("euler", 2), ("midpoint", 2), ("midpoint", 4), ("midpoint", 10))
-DP_SAMPLERS = (("ddim", 2), ("ddim", 4), ("ddim", 10), ("ddim", 20), ("ddim", 100))
-#: Table columns: a heading and, per kind of method, the sampler shown there.
-COLUMNS = (
-    ("NFE 1 Euler", {"flow": "euler-1"}),
-    ("NFE 2 Euler", {"flow": "euler-2"}),
-    ("NFE 2 midpoint / DDIM", {"flow": "midpoint-2", "dp": "ddim-2"}),
-    ("NFE 4 midpoint / DDIM", {"flow": "midpoint-4", "dp": "ddim-4"}),
-    ("NFE 10 midpoint / DDIM", {"flow": "midpoint-10", "dp": "ddim-10"}),
-    ("DDIM 20", {"dp": "ddim-20"}),
-    ("DDIM 100", {"dp": "ddim-100"}),
-)
-#: Tasks whose headline comparisons the report states in words.
-VERDICT_TASKS = ("pusht", "pointmaze-medium")
-#: Sub-envs stepped together in one process: one batched predict call serves them all.
-EVAL_ENVS = 10
-CHECKPOINT_EVERY = 5000
 RUN_FILE = "evals.json"
-#: The key under which the report's JSON keeps the run records it was built from.
-RECORDS_KEY = "runs"
-STEM = "success_vs_nfe"
 
 
 def task_and_mode(task: str) -> tuple[str, str]:
     """The registry task and observation mode a benchmark task trains and evaluates on."""
     name, obs_mode = OBS_VARIANTS.get(task, (task, None))
     return name, obs_mode or get_task(name).default_obs_mode
-
-
-def samplers_of(method: str) -> tuple[tuple[str, int], ...]:
-    """The (solver, NFE) grid a method is evaluated on."""
-    return DP_SAMPLERS if method == "dp" else FLOW_SAMPLERS
-
-
-def label_of(solver: str, nfe: int) -> str:
-    """A sampler's name in records and tables, e.g. ``"midpoint-2"``."""
-    return f"{solver}-{nfe}"
-
-
-def write_json(path: Path, obj: Any) -> None:
-    """`write_atomic` of ``obj`` as indented JSON."""
-    write_atomic(path, json.dumps(obj, indent=2) + "\n")
-
-
-def save_figure(fig: Any, path: Path) -> None:
-    """Save a matplotlib figure as a PNG atomically (a temp file, then a rename) and close it."""
-    import matplotlib.pyplot as plt
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    plt.close(fig)
-    write_atomic(path, buffer.getvalue())
-
-
-def demo_dataset(task: str, obs_mode: str, demos: int, root: Path) -> Path:
-    """The folder of ``demos`` expert episodes of ``task`` under ``root``, collected once.
-
-    Collection goes to a private folder renamed into place when complete, so a killed
-    collection is never mistaken for a dataset and two processes never write one folder.
-    """
-    dataset_id = f"cot_gym/{task}-{obs_mode}-n{demos}-v0"
-    folder = root / dataset_id
-    if folder.is_dir():
-        return folder
-    root.mkdir(parents=True, exist_ok=True)
-    private = Path(tempfile.mkdtemp(dir=root, prefix=".collecting-"))
-    try:
-        collected = ensure_dataset(
-            task, obs_mode, dataset_id=dataset_id, episodes=demos, root=private, progress=False
-        )
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.rename(collected, folder)
-        except OSError:  # another process finished the same dataset first: use theirs
-            if not folder.is_dir():
-                raise
-    finally:
-        shutil.rmtree(private, ignore_errors=True)
-    return folder
-
-
-def kept_demos(folder: Path) -> int:
-    """Episodes in a dataset folder (the expert's successful ones)."""
-    import minari
-
-    return minari.MinariDataset(folder / "data").total_episodes
-
-
-def make_run_agent(settings: TrainSettings, agent_kwargs: dict[str, Any] | None = None):
-    """`cot_gym.train.make_agent`'s agent for ``settings``, with ``agent_kwargs`` (agent
-    settings `TrainSettings` lacks, e.g. COT's ``gamma``) replacing its config's."""
-    agent = make_agent(settings)
-    if not agent_kwargs:
-        return agent
-    config = replace(agent.config, **agent_kwargs)
-    return type(agent)(config=config, device=settings.device)
-
-
-def train_run(
-    settings: TrainSettings,
-    dataset: Path,
-    run_dir: Path,
-    agent_kwargs: dict[str, Any] | None = None,
-) -> float | None:
-    """Train ``run_dir/model.zip`` unless it exists; returns this call's training CPU seconds.
-
-    A run with checkpoints but no model was killed: it continues from its last checkpoint
-    (the CPU seconds returned are then those after the resumption). Returns None when the
-    model was already there (nothing was trained). ``agent_kwargs`` go to
-    `make_run_agent` and are kept in ``train.json`` beside the settings.
-
-    Raises:
-        SystemExit: If ``run_dir`` holds a run of other settings or another dataset.
-    """
-    record_path = run_dir / RUN_RECORD
-    if record_path.exists():
-        record = json.loads(record_path.read_text())
-        if (
-            record["settings"] != asdict(settings)
-            or record["dataset"] != str(dataset)
-            or record.get("agent_kwargs", {}) != (agent_kwargs or {})
-        ):
-            raise SystemExit(
-                f"{run_dir} holds a run with other settings or demos than asked for "
-                f"({record['settings']}, {record.get('agent_kwargs', {})}, "
-                f"{record['dataset']}); delete it or pass another --out"
-            )
-    if (run_dir / "model.zip").exists():
-        return None
-    start = time.process_time()
-    checkpoints = sorted(
-        (run_dir / "checkpoints").glob("model_*_steps.zip"),
-        key=lambda p: int(re.findall(r"\d+", p.name)[0]),
-    )
-    if checkpoints and record_path.exists():
-        resume_training(checkpoints[-1], progress=False)
-    else:
-        every = CHECKPOINT_EVERY if settings.steps > CHECKPOINT_EVERY else 0
-        if agent_kwargs:
-            # train_agent's run, with the agent make_run_agent builds (resume_training
-            # continues it from a checkpoint, whose config holds agent_kwargs).
-            record = {"settings": asdict(settings), "dataset": str(dataset),
-                      "checkpoint_every": every, "resumed_from": [],
-                      "agent_kwargs": agent_kwargs}  # fmt: skip
-            write_json(record_path, record)
-            agent = make_run_agent(settings, agent_kwargs)
-            _train(agent, settings.steps, dataset, run_dir, record, False, None)
-        else:
-            train_agent(settings, dataset, run_dir, checkpoint_every=every, progress=False)
-    # The checkpoints served only a resumption; the finished model replaces them.
-    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
-    return time.process_time() - start
-
-
-def evaluate_sampler(
-    model: Path,
-    task: str,
-    obs_mode: str,
-    solver: str,
-    nfe: int,
-    episodes: int,
-    trace: bool,
-    episode_steps: int | None = None,
-) -> dict[str, Any]:
-    """Evaluate the saved agent at one sampler; the record `evals.json` keeps for it.
-
-    ``trace=False`` samples step by step instead of through the traced sampler graph (the
-    same chunks within 1e-5): tracing a 100-step DDIM graph takes longer than the few
-    chunks a quick evaluation samples. ``episode_steps`` ends episodes sooner than the
-    task's time limit.
-    """
-    agent = load_agent(model, device="cpu")
-    agent.fast_predict = trace
-    if solver != "ddim":
-        agent.solver = solver
-    agent.nfe = nfe
-    spec = get_task(task)
-    if episode_steps is not None:
-        spec = replace(spec, max_episode_steps=min(episode_steps, spec.max_episode_steps))
-    result = evaluate_agent(
-        agent, spec, obs_mode, episodes, n_envs=EVAL_ENVS, seed=EVAL_SEED, vectorization="sync"
-    )
-    by_coverage = result.score_name is not None
-    scores = [e.score if by_coverage else e.max_reward for e in result.episodes]
-    return {
-        "solver": solver,
-        "nfe": nfe,
-        "n_episodes": result.n_episodes,
-        "first_seed": EVAL_SEED,
-        "success": result.success_rate,
-        "score_name": f"mean max {result.score_name}" if by_coverage else "mean max reward",
-        "score": float(np.mean(scores)),
-        "trajectory_variance": result.trajectory_variance,
-        "mean_length": result.mean_length,
-        "episode_success": [e.success for e in result.episodes],
-        "episode_score": scores,
-        "episode_length": [e.length for e in result.episodes],
-        "wall_s": result.wall_s,
-        "evaluated_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-    }
 
 
 def run_one(
@@ -478,34 +276,6 @@ def recipe_settings() -> dict[str, Any]:
     }  # fmt: skip
 
 
-def resolved_network(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """``policy_kwargs`` with a ``preset`` expanded into its settings (lists for tuples)."""
-    from agents.config import UNET_PRESETS
-
-    kwargs = dict(policy_kwargs or {})
-    preset = kwargs.pop("preset", None)
-    merged = {**(UNET_PRESETS[preset] if preset is not None else {}), **kwargs}
-    return json.loads(json.dumps(merged))
-
-
-def run_all(units: list[tuple[Any, ...]], jobs: int, fn: Any = None) -> None:
-    """``fn(*unit)`` (default `run_one`) for every unit, in this process (``jobs=1``) or in
-    ``jobs`` worker processes of one torch thread each (``fn`` must then be a module-level
-    function). Stopping the workers takes stopping their process group."""
-    fn = fn or run_one
-    if jobs == 1:
-        for unit in units:
-            fn(*unit)
-        return
-    # Spawned, not forked: a forked child inherits torch's OpenMP state and can hang.
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        jobs, mp_context=context, initializer=torch.set_num_threads, initargs=(1,)
-    ) as pool:
-        for future in as_completed([pool.submit(fn, *unit) for unit in units]):
-            future.result()
-
-
 # --------------------------------------------------------------------------------- report
 def load_runs(out: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
     """Every cached run under ``out`` as ``{task: {method: [run, ...]}}``, seeds in order."""
@@ -529,46 +299,9 @@ def pooled(runs: list[dict[str, Any]], label: str, metric: str) -> list[float]:
     ]
 
 
-def spread(values: list[float | None]) -> dict[str, Any] | None:
-    """Mean, standard deviation and count of the values present; None where none is."""
-    present = [v for v in values if v is not None]
-    if not present:
-        return None
-    return {"mean": float(np.mean(present)), "std": float(np.std(present)), "n": len(present)}
-
-
 def cell(runs: list[dict[str, Any]], label: str, key: str) -> dict[str, Any] | None:
     """`spread` over training seeds of one record entry at ``label``."""
     return spread([r["evals"][label][key] for r in runs if label in r["evals"]])
-
-
-def compare(a: list[float], b: list[float]) -> dict[str, Any]:
-    """Whether per-episode values ``a`` average above, below or level with ``b``.
-
-    "Level" ("matches") means the means differ by at most two standard errors of the
-    difference (sample variances of the episodes, the seeds pooled).
-    """
-    diff = float(np.mean(a) - np.mean(b))
-    se = float(np.sqrt(np.var(a, ddof=1) / len(a) + np.var(b, ddof=1) / len(b)))
-    if abs(diff) <= 2 * se or diff == 0:
-        verdict = "matches"
-    else:
-        verdict = "above" if diff > 0 else "below"
-    return {
-        "a": float(np.mean(a)),
-        "b": float(np.mean(b)),
-        "diff": diff,
-        "two_se": 2 * se,
-        "verdict": verdict,
-    }
-
-
-#: The two methods each headline comparison of `task_verdicts` needs.
-VERDICT_METHODS = {
-    "cot_nfe2_vs_dp_ddim20": ("cot", "dp"),
-    "cot_nfe2_vs_cfm_nfe4": ("cot", "cfm"),
-    "ot_vs_cot": ("ot", "cot"),
-}
 
 
 def task_verdicts(methods: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
@@ -594,26 +327,6 @@ def task_verdicts(methods: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
         if row is not None:
             out["ot_vs_cot"][label] = row
     return out
-
-
-#: The agent settings every method of a task must share to be compared.
-SHARED_SETTINGS = (
-    "policy",
-    "policy_kwargs",
-    "batch_size",
-    "learning_rate",
-    "horizon",
-    "n_obs_steps",
-    "n_action_steps",
-    "ema",
-)
-
-
-def shared_settings(agent: dict[str, Any]) -> dict[str, Any]:
-    """A run's :data:`SHARED_SETTINGS`, its network's preset expanded (`resolved_network`)."""
-    shared = {k: agent[k] for k in SHARED_SETTINGS}
-    shared["policy_kwargs"] = resolved_network(shared["policy_kwargs"])
-    return shared
 
 
 def task_notes(
@@ -724,230 +437,6 @@ def summarise(runs: dict[str, dict[str, list[dict[str, Any]]]]) -> dict[str, Any
             "verdicts": task_verdicts(methods),
         }
     return tasks
-
-
-def _fmt(c: dict[str, Any] | None, digits: int) -> str:
-    if c is None:
-        return "-"
-    text = f"{c['mean']:.{digits}f}"
-    return text + (f" ± {c['std']:.{digits}f}" if c["n"] > 1 else "")
-
-
-def _comparison(name: str, rows: dict[str, Any], score_name: str) -> str:
-    parts = []
-    for metric, r in rows.items():
-        what = "success" if metric == "success" else score_name
-        parts.append(
-            f"{what} {r['a']:.3f} vs {r['b']:.3f} (difference {r['diff']:+.3f}, "
-            f"2 SE {r['two_se']:.3f}: {r['verdict']})"
-        )
-    verdicts = {r["verdict"] for r in rows.values()}
-    answer = "no" if "below" in verdicts else "yes, above" if "above" in verdicts else "yes"
-    return f"- {name}: **{answer}** — " + "; ".join(parts) + "."
-
-
-def verdict_lines(task: str, t: dict[str, Any] | None) -> list[str]:
-    """The plain-words answers for one of :data:`VERDICT_TASKS`."""
-    if t is None:
-        return [f"### {task}", "", "Not run.", ""]
-    v, score = t["verdicts"], t["score_name"]
-    lines = [f"### {task}", ""]
-    if t["notes"]:
-        lines += ["Caveat: " + "; ".join(t["notes"]) + ".", ""]
-    carried = t.get("carried_methods", {})
-
-    def why_not(pair: tuple[str, str]) -> str:
-        if set(pair) <= set(t["methods"]) and set(pair) & set(carried):
-            names = " and ".join(METHODS[m] for m in pair if m in carried)
-            return f"{names} carried over from an earlier report without its episodes"
-        return "a run is missing"
-
-    for key, name in (
-        ("cot_nfe2_vs_dp_ddim20", "COT at NFE 2 (midpoint) matches DP at DDIM 20"),
-        ("cot_nfe2_vs_cfm_nfe4", "COT at NFE 2 (midpoint) matches CFM at NFE 4 (midpoint)"),
-    ):
-        lines.append(
-            _comparison(name, v[key], score)
-            if v[key]
-            else f"- {name}: not computed ({why_not(VERDICT_METHODS[key])})."
-        )
-    if not v["ot_vs_cot"]:
-        lines.append(f"- OT-CFM below COT: not computed ({why_not(VERDICT_METHODS['ot_vs_cot'])}).")
-    else:
-        for metric in ("success", "score"):
-            below = [lab for lab, r in v["ot_vs_cot"].items() if r[metric]["verdict"] == "below"]
-            above = [lab for lab, r in v["ot_vs_cot"].items() if r[metric]["verdict"] == "above"]
-            what = "success" if metric == "success" else score
-            lines.append(
-                f"- OT-CFM below COT on {what}: **{'yes' if below else 'no'}** — below at "
-                f"{len(below)} of {len(v['ot_vs_cot'])} samplers ({', '.join(below) or 'none'}),"
-                f" above at {len(above)} ({', '.join(above) or 'none'}), level elsewhere."
-            )
-    return [*lines, ""]
-
-
-def by_date(carried: dict[str, str]) -> dict[str, list[str]]:
-    """``{method: report date}`` -> ``{report date: [method, ...]}``, in order."""
-    out: dict[str, list[str]] = {}
-    for method, date in carried.items():
-        out.setdefault(date, []).append(method)
-    return out
-
-
-def write_markdown(results: dict[str, Any], path: Path) -> None:
-    """The report: machine and budgets, the verdicts, and per task the tables and plot."""
-    c = results["config"]
-    lines = [
-        "# Success vs NFE: CFM, OT-CFM, COT and Diffusion Policy",
-        "",
-        f"Written by `python benchmarks/success_vs_nfe.py report` on {c['date']} from the runs "
-        f"cached under `{c['out']}` and the run records kept in this report's JSON twin (key "
-        f"`{RECORDS_KEY}`; trained {c['trained'][0]} to {c['trained'][1]}). "
-        f"Machine: {'; '.join(c['machines'])}. Each run: one "
-        "process, one torch thread, batches built in-process. Every method of a task trains "
-        "on the same demos with the same network, batch, learning rate and steps (the task's "
-        "`agent_settings`, via `cot_gym.train.make_agent`); CFM = coupling `independent`, "
-        "OT-CFM = `ot`, COT = `cot`, DP = `DiffusionAgent`. Evaluation: held-out reset seeds "
-        f"from {EVAL_SEED}, fresh seeded noise per chunk, EMA weights; flows at Euler NFE 1 "
-        "and 2 and midpoint NFE 2, 4, 10, DP at DDIM 2, 4, 10, 20, 100. Cells: mean over "
-        "training seeds (± their standard deviation when there are several). Score: push-T "
-        "mean max coverage, otherwise mean max reward. Trajectory variance: of the executed "
-        "actions normalised to [-1, 1]; episode length in env steps.",
-        "",
-    ]
-    not_run = [task for task in TASKS if task not in results["tasks"]]
-    gaps = [f"not run: {', '.join(not_run)}"] if not_run else []
-    gaps += [
-        f"{task}: {', '.join(t['notes'])}" for task, t in results["tasks"].items() if t["notes"]
-    ]
-    if gaps:
-        lines += ["**Not the full benchmark:** " + "; ".join(gaps) + ".", ""]
-    lines += [
-        "## Headline comparisons",
-        "",
-        "Computed from the numbers below, episodes of all training seeds pooled: *matches* = "
-        "the means differ by at most two standard errors of the difference, *above* / "
-        "*below* = by more. COT matches a reference (*yes*) unless it is below it on success "
-        "or on the score; OT-CFM is below COT at a sampler where it is *below* on that metric.",
-        "",
-    ]
-    for task in VERDICT_TASKS:
-        lines += verdict_lines(task, results["tasks"].get(task))
-    for task, t in results["tasks"].items():
-        a = t["agent"]
-        network = a["policy"] + (f" {a['policy_kwargs']}" if a["policy_kwargs"] else "")
-        all_seeds = sorted({s for seeds in t["seeds"].values() for s in seeds})
-        lines += [
-            f"## {task} ({t['obs_mode']} observations)",
-            "",
-            f"{t['demos']} demos (expert seeds 0-{t['demos_collected'] - 1}, successful ones "
-            f"kept), {t['steps']} steps of batch {a['batch_size']}, `{network}`, lr "
-            f"{a['learning_rate']:g}, chunks of {a['horizon']} actions from "
-            f"{a['n_obs_steps']} observations ({a['n_action_steps']} executed); training "
-            f"seeds {all_seeds}; "
-            f"{', '.join(map(str, t['eval_episodes']))} evaluation episodes per sampler."
-            + (
-                " Trained by `benchmarks/pusht_recipe.py` and taken over with `import-recipe`"
-                " (the same settings; evaluated here): "
-                + ", ".join(f"{run} from `{src}`" for run, src in t["imported"].items())
-                + "."
-                if t["imported"]
-                else ""
-            )
-            + (
-                f" **Carried over from the report of {t['carried_from']}**: its run records"
-                " were not kept, so these are that report's numbers, not recomputed."
-                if "carried_from" in t
-                else ""
-            )
-            + "".join(
-                f" **{', '.join(METHODS[m] for m in ms)} carried over from the report of "
-                f"{date}**: those run records were not kept, so their rows are that report's "
-                "numbers (same demos, steps and settings), not recomputed."
-                for date, ms in by_date(t.get("carried_methods", {})).items()
-            ),
-            "",
-            f"![{task}]({STEM}_{task}.png)",
-            "",
-        ]
-        for title, key, digits in (
-            ("Success rate", "success", 2),
-            (t["score_name"].capitalize(), "score", 3),
-            ("Trajectory variance", "trajectory_variance", 1),
-            ("Mean episode length [env steps]", "mean_length", 0),
-        ):
-            extra = " train CPU min |" if key == "success" else ""
-            lines += [
-                f"{title}:",
-                "",
-                "| method |" + extra + "".join(f" {h} |" for h, _ in COLUMNS),
-                "|---|" + ("---|" if extra else "") + "---|" * len(COLUMNS),
-            ]
-            for m, row in t["methods"].items():
-                kind = "dp" if m == "dp" else "flow"
-                cells = [
-                    _fmt(row["samplers"][by[kind]][key], digits) if kind in by else ""
-                    for _, by in COLUMNS
-                ]
-                first = f" {_fmt(row['train_cpu_min'], 1)} |" if extra else ""
-                lines.append(f"| {METHODS[m]} |{first}" + "".join(f" {x} |" for x in cells))
-            lines.append("")
-    write_atomic(path, "\n".join(lines))
-
-
-def plot_task(task: str, t: dict[str, Any], path: Path) -> None:
-    """Success and score vs NFE (log x) for one task, one line per method; PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for i, (m, row) in enumerate(t["methods"].items()):
-        color = f"C{i}"
-        # The line follows each method's main schedule; flows' Euler NFE 2 is a lone marker.
-        line = [label_of(*s) for s in samplers_of(m) if s != ("euler", 2)]
-        for ax, key in zip(axes, ("success", "score"), strict=True):
-            points = [(row["samplers"][lab][key], int(lab.rsplit("-", 1)[1])) for lab in line]
-            points = [(c["mean"], nfe) for c, nfe in points if c is not None]
-            if points:
-                ax.plot(
-                    [n for _, n in points],
-                    [v for v, _ in points],
-                    "o:" if m == "dp" else "o-",
-                    color=color,
-                    label=METHODS[m],
-                )
-            euler2 = row["samplers"].get("euler-2", {}).get(key)
-            if euler2 is not None:
-                ax.plot(
-                    [2],
-                    [euler2["mean"]],
-                    "s",
-                    mfc="none",
-                    color=color,
-                    label=f"{METHODS[m]} Euler 2",
-                )
-    for ax, name in zip(axes, ("success rate", t["score_name"]), strict=True):
-        ax.set_xscale("log")
-        ax.set_xticks([1, 2, 4, 10, 20, 100], ["1", "2", "4", "10", "20", "100"])
-        ax.set_xlabel("network evaluations per chunk (NFE)")
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3)
-    axes[0].set_ylim(-0.03, 1.03)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"{task}: {t['demos']} demos, {t['steps']} steps{plot_caveat(t['notes'])}")
-    fig.tight_layout()
-    save_figure(fig, path)
-
-
-def plot_caveat(notes: list[str]) -> str:
-    """A plot title's short form of `task_notes`: what kind of caveat the report states."""
-    if any(n.startswith("quick mode") for n in notes):
-        return " (quick mode)"
-    if any(n.startswith("partial") for n in notes):
-        return " (partial: see the report)"
-    return " (caveats: see the report)" if notes else ""
 
 
 def kept_runs(previous: dict[str, Any]) -> dict[str, dict[str, list[dict[str, Any]]]]:
@@ -1103,7 +592,7 @@ def report(out: Path, results_dir: Path) -> None:
     }
     results_dir.mkdir(parents=True, exist_ok=True)
     write_json(json_path, results)
-    write_markdown(results, results_dir / f"{STEM}.md")
+    write_markdown(results, results_dir / f"{STEM}.md", list(TASKS))
     for task, t in results["tasks"].items():
         png = results_dir / f"{STEM}_{task}.png"
         if "carried_from" not in t or not png.exists():
@@ -1170,7 +659,7 @@ def main(argv: list[str] | None = None) -> None:
                 # Collected here, once, before any run of the task needs the demos.
                 demo_dataset(*task_and_mode(task), budget.demos, out / "datasets")
             units += todo
-        run_all(units, args.jobs)
+        run_all(units, args.jobs, run_one)
     report(out, results)
 
 
