@@ -34,50 +34,64 @@ Every ratio is computed from numbers of the same run. Writes ``docs/results/spee
 ``speed.json``. ``--smoke`` runs every section with tiny counts (a check, not a result);
 ``--quick`` runs the inference sections only (latency, backends, optimiser, contention),
 writing ``speed_quick.md``.
+
+This file holds the inference sections (1); the training side (2-5) is `_speed_training.py`,
+the shapes, networks and timers they share `_speed_setup.py`, the report `_speed_report.py`.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
-import tracemalloc
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
-from _common import describe_machine, step_times
+from _common import describe_machine, step_times, write_atomic
+from _speed_report import markdown, ratios
+from _speed_setup import (
+    ACT_DIM,
+    CONTENTION_MODES,
+    HAVE_ORT,
+    HORIZON,
+    IMAGE_NET,
+    LOWDIM_NETS,
+    N_ACT,
+    N_OBS,
+    OBS_DIM,
+    PCA_FRAMES,
+    call_times,
+    chunk_spaces,
+    image_episodes,
+    lowdim_episodes,
+    make_agent,
+    summary,
+)
+from _speed_training import (
+    coupling_overhead_section,
+    data_section,
+    pca_child,
+    pca_section,
+    training_section,
+)
 
-from agents import CotAgent, DiffusionAgent
+from agents import CotAgent
 from agents.common.base_agent import BaseAgent
 from agents.common.ema import EMA
 from agents.common.inference import ChunkSampler, freeze_for_cpu, trace_sampler
 from agents.common.observations import flatten_obs
 from agents.common.threads import predict_threads_for, torch_threads
-from agents.data import Demonstrations, WindowDataset
-from agents.diffusion_agent import DiffusionBatchBuilder
-from agents.flow.batches import FlowBatchBuilder
-from agents.flow.conditions import ConditionDiscretizer
-from agents.flow.coupling import make_coupling
 
-HORIZON, N_OBS, N_ACT, OBS_DIM, ACT_DIM, IMAGE = 16, 2, 8, 5, 2, 96
-LOWDIM_NETS = {
-    "MLP": ("MlpPolicy", {}),
-    "U-Net cpu": ("UnetPolicy", {"preset": "cpu"}),
-    "U-Net dp": ("UnetPolicy", {"preset": "dp"}),
-}
-IMAGE_NET = ("CnnUnetPolicy", {"preset": "cpu", "obs_encoder_kwargs": {"crop_shape": (84, 84)}})
 #: (method, solver, nfe); DP's "solver" is DDIM.
 SAMPLERS = [
     ("COT", "euler", 1),
@@ -86,85 +100,13 @@ SAMPLERS = [
     ("DP", "ddim", 10),
     ("DP", "ddim", 100),
 ]
-#: Issue 12's per-chunk targets (ms, batch 1, fast path) by (network, method, NFE).
-TARGETS_MS = {
-    ("MLP", "COT", 1): 1.0,
-    ("MLP", "COT", 2): 1.0,
-    ("U-Net cpu", "COT", 1): 3.0,
-    ("U-Net cpu", "COT", 2): 5.0,
-    ("U-Net dp", "COT", 2): 40.0,
-}
-PCA_FRAMES, PCA_LIMIT_BYTES = 25_000, 2 * 1024**3
-HAVE_ORT = importlib.util.find_spec("onnxruntime") is not None
 #: (row key, fast_predict, predict_backend) of each timed predict path.
 PREDICT_PATHS = [("eager", False, "torchscript"), ("fast", True, "torchscript")] + (
     [("onnxruntime", True, "onnxruntime")] if HAVE_ORT else []
 )
 
 
-# ---------------------------------------------------------------------------- data
-def lowdim_episodes(n_episodes: int, length: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
-    """Smooth random-walk episodes: states ``(length + 1, 5)``, actions ``(length, 2)``."""
-    rng = np.random.default_rng(seed)
-    episodes = []
-    for _ in range(n_episodes):
-        actions = np.cumsum(rng.normal(0, 0.1, (length, ACT_DIM)), axis=0)
-        states = np.cumsum(rng.normal(0, 0.1, (length + 1, OBS_DIM)), axis=0)
-        episodes.append(
-            {"observations": states.astype(np.float32), "actions": actions.astype(np.float32)}
-        )
-    return episodes
-
-
-def image_episodes(n_episodes: int, length: int, seed: int = 0) -> list[dict[str, Any]]:
-    """Episodes with a uint8 96x96 RGB camera and a 2-D agent position."""
-    rng = np.random.default_rng(seed)
-    episodes = lowdim_episodes(n_episodes, length, seed)
-    for episode in episodes:
-        pixels = rng.integers(0, 256, (length + 1, IMAGE, IMAGE, 3), dtype=np.uint8)
-        episode["observations"] = {"image": pixels, "agent_pos": episode["observations"][:, :2]}
-    return episodes
-
-
-def chunk_spaces(images: bool) -> tuple[gym.Space, gym.spaces.Box]:
-    """A chunk env's spaces: ``predict`` then maps an obs window to a whole chunk."""
-    state = gym.spaces.Box(-np.inf, np.inf, (N_OBS, 2 if images else OBS_DIM), np.float32)
-    obs: gym.Space = state
-    if images:
-        pixels = gym.spaces.Box(0, 255, (N_OBS, IMAGE, IMAGE, 3), np.uint8)
-        obs = gym.spaces.Dict({"image": pixels, "agent_pos": state})
-    return obs, gym.spaces.Box(-np.inf, np.inf, (HORIZON, ACT_DIM), np.float32)
-
-
-def make_agent(method: str, policy: str, policy_kwargs: dict, **kwargs: Any) -> BaseAgent:
-    """COT (``coupling`` in kwargs, default "cot") or DP agent of push-T's chunk shapes."""
-    common = dict(
-        horizon=HORIZON,
-        n_obs_steps=N_OBS,
-        n_action_steps=N_ACT,
-        policy_kwargs=policy_kwargs,
-        device="cpu",
-        seed=0,
-        verbose=0,
-    )
-    if method == "DP":
-        return DiffusionAgent(policy, **common, **kwargs)
-    return CotAgent(policy, **common, **kwargs)
-
-
 # ---------------------------------------------------------------------------- measures
-def call_times(fn: Any, calls: int, warmup: int = 2) -> list[float]:
-    """Wall seconds of ``calls`` calls of ``fn()`` after ``warmup`` calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(calls):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
-
-
 def predict_latency(agent: BaseAgent, window: Any, calls: int, warmup: int = 2) -> list[float]:
     """Wall seconds of ``calls`` batch-1 ``predict`` calls on one obs window (after warm-up)."""
     chunk, _ = agent.predict(window)
@@ -202,14 +144,6 @@ def exported_onnx_latency(agent: BaseAgent, window: Any, calls: int, folder: Pat
         return session.run(["chunks"], {**feed, "noise": noise})[0][0]
 
     return call_times(call, calls)
-
-
-def summary(times: list[float]) -> dict[str, float]:
-    return {
-        "median_ms": 1e3 * float(np.median(times)),
-        "p95_ms": 1e3 * float(np.percentile(times, 95)),
-        "n": len(times),
-    }
 
 
 def latency_section(name: str, policy: str, kwargs: dict, dataset: list, calls: dict) -> list:
@@ -427,15 +361,6 @@ def hardware_section(repeats: int) -> dict[str, Any]:
     return out
 
 
-CONTENTION_MODES = {
-    "before: torch defaults": "all cores' threads for both, OpenMP's default wait policy",
-    "after: library defaults": (
-        "predict_threads='auto' (1 thread for this network), OMP_WAIT_POLICY=PASSIVE, learn warns"
-    ),
-    "after + torch.set_num_threads(1)": "what the oversubscription warning advises",
-}
-
-
 @contextmanager
 def busy_loops(n: int) -> Iterator[int]:
     """Run the block beside ``n`` busy-loop processes (one core each); yields ``n``."""
@@ -594,143 +519,7 @@ def threads_section(calls: int) -> list:
     return rows
 
 
-def training_section(
-    name: str,
-    policy: str,
-    kwargs: dict,
-    dataset: list,
-    batch: int,
-    warmup: int,
-    measure: int,
-    methods: tuple[str, ...] = ("COT", "DP"),
-) -> list:
-    rows = []
-    for method in methods:
-        agent = make_agent(method, policy, kwargs, batch_size=batch, num_workers=1)
-        stats = summary(step_times(agent, dataset, warmup, measure))
-        rows.append({"network": name, "method": method, "batch": batch, **stats})
-        print(f"  train {name:10s} {method} batch {batch}: {stats}", flush=True)
-    return rows
-
-
-def coupling_overhead_section(dataset: list, rounds: int, warmup: int, measure: int) -> dict:
-    """Median "cpu" U-Net step per (coupling, num_workers), runs alternating couplings."""
-    policy, kwargs = LOWDIM_NETS["U-Net cpu"]
-    times: dict[str, list[float]] = {}
-    for _ in range(rounds):
-        for workers in (1, 0):
-            for coupling in ("independent", "cot"):
-                agent = make_agent(
-                    "COT", policy, kwargs, coupling=coupling, batch_size=256, num_workers=workers
-                )
-                key = f"{coupling}, num_workers={workers}"
-                times.setdefault(key, []).extend(step_times(agent, dataset, warmup, measure))
-    out = {key: summary(t) for key, t in times.items()}
-    for key, stats in out.items():
-        print(f"  coupling {key}: {stats}", flush=True)
-    return out
-
-
-def data_section(dataset: list, images: list, builds: int) -> list:
-    """Samples/s of the batch builders, in the calling process."""
-    demos = Demonstrations.from_dataset(dataset)
-    windows = WindowDataset(demos, HORIZON, N_OBS, N_ACT)
-    conditions = ConditionDiscretizer(64).fit_predict(windows.lowdim_condition_features())
-    image_windows = WindowDataset(Demonstrations.from_dataset(images), HORIZON, N_OBS, N_ACT)
-    builders = {
-        "FlowBatchBuilder, cot coupling (batch 256)": (
-            FlowBatchBuilder(windows, make_coupling("cot"), conditions, 256),
-            256,
-        ),
-        "FlowBatchBuilder, independent (batch 256)": (
-            FlowBatchBuilder(windows, make_coupling("independent"), None, 256),
-            256,
-        ),
-        "DiffusionBatchBuilder (batch 256)": (DiffusionBatchBuilder(windows, 100, 256), 256),
-        "FlowBatchBuilder, images 96x96, independent (batch 64)": (
-            FlowBatchBuilder(image_windows, make_coupling("independent"), None, 64),
-            64,
-        ),
-    }
-    rows = []
-    for name, (build, batch) in builders.items():
-        build(np.random.default_rng(0))
-        start = time.perf_counter()
-        for b in range(builds):
-            build(np.random.default_rng([1, b]))
-        seconds = (time.perf_counter() - start) / builds
-        rows.append({"builder": name, "batch_ms": 1e3 * seconds, "samples_per_s": batch / seconds})
-        print(f"  data {name}: {rows[-1]}", flush=True)
-    return rows
-
-
-def peak_rss_bytes() -> int:
-    """This process's peak resident set size (``VmHWM``).
-
-    Not ``getrusage``'s ``ru_maxrss``: Linux keeps that across ``exec``, so a subprocess
-    would report its parent's peak.
-    """
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError("no VmHWM in /proc/self/status")
-
-
-def pca_child(n_frames: int) -> None:
-    """Encode ``n_frames`` synthetic 96x96x3 frames as `CotAgent` does; print JSON stats.
-
-    ``CotAgent.condition_features``: fit the image PCA on a frame subsample, then encode every
-    frame in blocks, as the first `learn` on an image dataset does (before K-means).
-    """
-    rng = np.random.default_rng(0)
-    images = np.empty((n_frames, IMAGE, IMAGE, 3), np.uint8)
-    for lo in range(0, n_frames, 1000):  # filled in blocks: no full-size int64 temporary
-        images[lo : lo + 1000] = rng.integers(0, 256, images[lo : lo + 1000].shape, np.uint8)
-    length = 100
-    demos = Demonstrations(  # built directly: from_dataset would concatenate a second copy
-        observations={"image": images},
-        actions=rng.normal(size=(n_frames, ACT_DIM)).astype(np.float32),
-        episode_ends=np.arange(length, n_frames + 1, length),
-    )
-    windows = WindowDataset(demos, HORIZON, N_OBS, N_ACT)
-    agent = make_agent("COT", *IMAGE_NET, pca_components=50)
-    rss_before = peak_rss_bytes()
-    tracemalloc.start()
-    start = time.perf_counter()
-    features = agent.condition_features(windows)
-    total = time.perf_counter() - start
-    _, traced_peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    stats = {
-        "frames": n_frames,
-        "dataset_bytes": images.nbytes,
-        "fit_frames": min(n_frames, agent.image_pca.max_fit_frames),
-        "components": agent.image_pca.n_components,
-        "feature_dim": features.shape[1],
-        "fit_s": agent.image_pca.fit_seconds,
-        "fit_and_encode_s": total,
-        "rss_before_fit_bytes": rss_before,
-        "peak_rss_bytes": peak_rss_bytes(),
-        "traced_peak_bytes": traced_peak,
-    }
-    print(json.dumps(stats))
-
-
-def pca_section(n_frames: int) -> dict:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    out = subprocess.run(
-        [sys.executable, __file__, "--pca-child", str(n_frames)],
-        check=True,
-        capture_output=True,
-        text=True,
-        env=env,
-    )
-    stats = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"  pca: {stats}", flush=True)
-    return stats
-
-
-# ---------------------------------------------------------------------------- report
+# ---------------------------------------------------------------------------- run
 def machine() -> dict[str, Any]:
     return {
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -739,386 +528,6 @@ def machine() -> dict[str, Any]:
         "torch_threads": torch.get_num_threads(),
         "load_average_start": os.getloadavg()[0],
     }
-
-
-def best_path(row: dict) -> str:
-    """The fastest of the row's fast paths (TorchScript, ONNX Runtime) by median."""
-    paths = [p for p in ("fast", "onnxruntime") if p in row]
-    return min(paths, key=lambda p: row[p]["median_ms"])
-
-
-def ratios(results: dict) -> dict[str, Any]:
-    rows = {(r["network"], r["method"], r["nfe"]): r for r in results["latency"]}
-    lat = {key: r["fast"]["median_ms"] for key, r in rows.items()}
-    out: dict[str, Any] = {
-        "dp100_over_cot2": {
-            net: lat[(net, "DP", 100)] / lat[(net, "COT", 2)]
-            for net, _, _ in lat
-            if (net, "COT", 2) in lat
-        },
-        "eager_over_fast": {
-            f"{r['network']}, {r['method']} {r['solver']} {r['nfe']}": r["eager"]["median_ms"]
-            / r["fast"]["median_ms"]
-            for r in results["latency"]
-        },
-        "best_over_target": {
-            f"{net}, COT NFE {nfe}": {
-                "path": (path := best_path(rows[(net, method, nfe)])),
-                "ratio": rows[(net, method, nfe)][path]["median_ms"] / target,
-            }
-            for (net, method, nfe), target in TARGETS_MS.items()
-            if (net, method, nfe) in rows
-        },
-    }
-    speedup = min(out["dp100_over_cot2"][net] for net in LOWDIM_NETS)
-    out["checks"] = {
-        "COT NFE 2 >= 10x faster per chunk than DP NFE 100 (MLP, U-Net cpu and dp)": speedup >= 10,
-        "fast path faster than eager on every row": min(out["eager_over_fast"].values()) > 1,
-    }
-    if HAVE_ORT:
-        out["fast_over_onnxruntime"] = {
-            f"{r['network']}, {r['method']} {r['solver']} {r['nfe']}": r["fast"]["median_ms"]
-            / r["onnxruntime"]["median_ms"]
-            for r in results["latency"]
-        }
-        out["checks"]["ONNX Runtime faster than TorchScript on every U-Net row"] = (
-            min(v for k, v in out["fast_over_onnxruntime"].items() if "U-Net" in k) > 1
-        )
-    out["checks"]["every issue-12 target met on the best fast path"] = all(
-        v["ratio"] <= 1 for v in out["best_over_target"].values()
-    )
-    if "training" in results:
-        train = {(r["network"], r["method"]): r["median_ms"] for r in results["training"]}
-        coupling = {k: v["median_ms"] for k, v in results["coupling_overhead"].items()}
-        cot_builder = results["data"][0]["samples_per_s"]
-        out["coupling_overhead"] = {
-            f"num_workers={w}": coupling[f"cot, num_workers={w}"]
-            / coupling[f"independent, num_workers={w}"]
-            - 1
-            for w in (1, 0)
-        }
-        # Both at batch 256: samples/s of the builder over samples/s of the step.
-        out["data_over_step"] = {
-            net: cot_builder * train[(net, "COT")] / 1e3 / 256 for net in LOWDIM_NETS
-        }
-        out["checks"].update(
-            {
-                "COT coupling adds < 10% to the cpu U-Net step (num_workers=1)": (
-                    out["coupling_overhead"]["num_workers=1"] < 0.10
-                ),
-                "data pipeline >= 10x the training step's samples/s (default dp U-Net)": (
-                    out["data_over_step"]["U-Net dp"] >= 10
-                ),
-                "image PCA fit peak RSS < 2 GB": (
-                    results["pca"]["peak_rss_bytes"] < PCA_LIMIT_BYTES
-                ),
-            }
-        )
-    return out
-
-
-def _ms(stats: dict | None) -> str:
-    return "" if stats is None else f"{stats['median_ms']:.2f} / {stats['p95_ms']:.2f}"
-
-
-def markdown(results: dict) -> str:
-    m, r, cfg = results["machine"], results["ratios"], results["config"]
-    # The benchmark's own process keeps about one core busy: load beyond that is others'.
-    # The contention section's busy loops load the machine for a minute after it; with
-    # --quick it is the last section, so the reading before it is the end's.
-    end = m["load_average_end"]
-    if cfg["quick"] and "load_average_before_contention" in m:
-        end = m["load_average_before_contention"]
-    shared = m["load_average_start"] > 1.5 or end > 1.5
-    mode = " **(--smoke: tiny counts, not a result)**" if cfg["smoke"] else ""
-    mode += " (--quick: inference sections only)" if cfg["quick"] else ""
-    lines = [
-        "# Speed: COT Policy vs Diffusion Policy on CPU",
-        "",
-        f"Machine: {m['description']}; {m['date_utc']}. "
-        f"1-min load average {m['load_average_start']:.1f} at the start, "
-        f"{end:.1f} at the end"
-        + (" of the sections before the contention one" if end != m["load_average_end"] else "")
-        + (
-            ": **the machine was shared with other jobs during the run**, so absolute times "
-            "are inflated and noisy; read the ratios between rows of this run."
-            if shared
-            else "."
-        ),
-        "",
-        "Synthetic data with push-T's shapes: chunks of 16 x 2-D actions, obs windows of 2 "
-        "frames (a 5-D state, or a 96x96 RGB camera + 2-D agent position); 8 actions "
-        "executed per chunk. Generated by `python benchmarks/speed.py`"
-        + mode
-        + f"; wall time {results['wall_s'] / 60:.1f} min. The process runs "
-        f"{m['torch_threads']} torch thread(s) (`--threads`); `predict` runs with the "
-        'library default `predict_threads="auto"` (`agents.common.threads`: one torch '
-        "thread; ONNX Runtime every core from 20M parameters, its threads not spinning).",
-        "",
-        "## Checks",
-        "",
-        *[f"- [{'x' if ok else ' '}] {name}" for name, ok in r["checks"].items()],
-        "",
-        "## Issue 12's targets (best fast path, median per chunk, batch 1)",
-        "",
-        "| row | target ms | path | measured / target |",
-        "|---|---:|---|---:|",
-        *[
-            f"| {net}, {method} NFE {nfe} | {target:.0f} | {PATH_NAMES[best['path']]} | "
-            f"{best['ratio']:.2f} |"
-            for (net, method, nfe), target in TARGETS_MS.items()
-            if (best := r["best_over_target"].get(f"{net}, COT NFE {nfe}")) is not None
-        ],
-        "",
-        "## Predict latency per chunk (batch 1, warm, CPU)",
-        "",
-        "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
-        "unnormalisation) on the eager path (`agent.fast_predict = False`), the default fast "
-        "path (the fixed-NFE sampler traced to one TorchScript graph, "
-        "`agents.common.inference`) and the ONNX Runtime fast path "
-        '(`agent.predict_backend = "onnxruntime"`, `agents.common.onnx_runtime`), and the '
-        "`agent.export` artifacts called on the same window (numpy to tensors included): "
-        "`policy.pt` under torch, `policy.onnx` in an ONNX Runtime session (one thread). "
-        "Cells: median / p95 ms per chunk. Per env step = the best fast path's median / 8 "
-        "executed actions.",
-        "",
-        "| network | method | sampler | NFE | eager | fast (TorchScript) | fast (ONNX Runtime) "
-        "| exported .pt | exported .onnx | eager / best | per env step ms | calls |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for row in results["latency"]:
-        best = row[best_path(row)]["median_ms"]
-        lines.append(
-            f"| {row['network']} | {row['method']} | {row['solver']} | {row['nfe']} | "
-            f"{_ms(row['eager'])} | {_ms(row['fast'])} | {_ms(row.get('onnxruntime'))} | "
-            f"{_ms(row.get('exported'))} | {_ms(row.get('exported_onnx'))} | "
-            f"{row['eager']['median_ms'] / best:.2f}x | {best / N_ACT:.3f} | {row['fast']['n']} |"
-        )
-    lines += [
-        "",
-        "DP NFE 100 / COT NFE 2 per chunk (TorchScript fast path, median): "
-        + ", ".join(f"{net} **{x:.0f}x**" for net, x in r["dp100_over_cot2"].items())
-        + ". With images the ResNet-18 encoder runs once per chunk whatever the NFE, which "
-        "bounds the ratio.",
-        "",
-        *hardware_markdown(results),
-        "## Sampler graph backends (midpoint NFE 2, batch 1)",
-        "",
-        "The `ChunkSampler` module (normalise, encode, 2 network calls, unnormalise) called "
-        "directly under `torch.inference_mode`. First call: tracing / compilation included "
-        "for `torch.compile` (the trace itself is done before). Max |diff| against the eager "
-        "module. The plain trace is what `predict` and `export` use: exact, built in under a "
-        "second, sharing the live weights (so learning and `load_state_dict` reach it "
-        "without a rebuild) and running on plain torch. `freeze` copies the weights into the "
-        "graph (a rebuild after every weight change); `freeze_for_cpu` (freeze, then "
-        "`torch.jit.optimize_for_inference`: oneDNN convolutions) is what `predict` runs for "
-        "image policies on the CPU, where the ResNet-18 encoder gains from it (the images rows "
-        "of the latency table); on these 1-D networks it is its own row; "
-        "`torch.compile` needs a C++ toolchain "
-        "and its first call is the build; `torch.jit.script` does not compile these "
-        "networks as written. ONNX Runtime runs the same graph exported to ONNX (the "
-        "optional `onnx` extra), after `agents.common.onnx_graph.optimize_for_cpu` "
-        "rewrites its 1-D convolutions as 1 x k 2-D ones (ONNX Runtime's blocked kernels) "
-        "and Mish's Softplus as one Exp; the exporter's graph unrewritten is its own row. "
-        "Its session holds a copy of the weights, so `predict` rebuilds it after every "
-        "weight change.",
-        "",
-        "| network | backend | median ms | p95 ms | first call s | max abs diff |",
-        "|---|---|---:|---:|---:|---:|",
-    ]
-    for row in results["backends"]:
-        if "note" in row:
-            lines.append(f"| {row['network']} | {row['backend']} | {row['note']} | | | |")
-        else:
-            lines.append(
-                f"| {row['network']} | {row['backend']} | {row['median_ms']:.3f} | "
-                f"{row['p95_ms']:.3f} | {row['first_call_s']:.2f} | {row['max_abs_diff']:.1e} |"
-            )
-    lines += [
-        "",
-        "## Optimiser step and EMA update (one update on random gradients)",
-        "",
-        "`agents` builds AdamW with `fused=True` (CPU and CUDA) and updates the EMA with one "
-        "`torch._foreach_lerp_`; the loss is read once per log interval, not every step "
-        "(no per-step device sync on CUDA). Seeded CPU training stays bit-reproducible "
-        "(`tests/agents/test_reproducibility.py`).",
-        "",
-        "| network | update | median ms | p95 ms | calls |",
-        "|---|---|---:|---:|---:|",
-        *[
-            f"| {row['network']} | {row['update']} | {row['median_ms']:.3f} | "
-            f"{row['p95_ms']:.3f} | {row['n']} |"
-            for row in results["optimizer"]
-        ],
-        "",
-        "## Contention defaults, before / after",
-        "",
-        'Each mode in a fresh process: batch-1 `predict` of the "cpu" U-Net at midpoint NFE '
-        "2, and the MLP's training step (batch 256, batches built in-process), with no extra "
-        "load and with one busy-loop process per core started by the benchmark (the machine's "
-        "own load comes on top). Modes: "
-        + "; ".join(f"**{k}**: {v}" for k, v in CONTENTION_MODES.items())
-        + ". Cells: median / p95 ms.",
-        "",
-        "| busy loops | mode | torch threads | predict ms / chunk | train ms / step |",
-        "|---:|---|---:|---:|---:|",
-        *[
-            f"| {row['busy_loops']} | {row['mode']} | {row['torch_threads']} | "
-            f"{_ms(row['predict'])} | {_ms(row['train'])} |"
-            for row in results["contention"]
-        ],
-        "",
-    ]
-    if "threads" in results:
-        lines += threads_markdown(results["threads"])
-    if "training" in results:
-        lines += training_markdown(results)
-    return "\n".join(lines)
-
-
-def threads_markdown(rows: list[dict]) -> list[str]:
-    """The predict-threads table: idle and busy cells side by side per configuration."""
-    cells: dict[tuple, dict[int, dict]] = {}
-    for row in rows:
-        key = (row["network"], row["backend"], row["threads"], row["spinning"], row["auto"])
-        cells.setdefault(key, {})[row["busy_loops"]] = row
-    busy = max((row["busy_loops"] for row in rows), default=0)
-    lines = [
-        "## Predict threads per network",
-        "",
-        "Batch-1 `predict` at midpoint NFE 2 (the process's torch threads raised to the core "
-        "count for this section, so `predict_threads` is what limits them), on the idle "
-        f"machine and beside {busy} busy-loop processes (one per core). *auto*: the count "
-        '`predict_threads="auto"` picks for that network. ONNX Runtime rows are the '
-        "library's session (spin-waiting off when it has several threads) unless marked "
-        "*spinning* (ONNX Runtime's default, timed on the session directly). Cells: median / "
-        "p95 ms per chunk.",
-        "",
-        f"| network | backend | threads | idle | {busy} busy loops |",
-        "|---|---|---:|---:|---:|",
-    ]
-    for (network, backend, threads, spinning, auto), by_busy in cells.items():
-        name = {"torchscript": "TorchScript", "onnxruntime": "ONNX Runtime"}[backend]
-        name += ", spinning" if spinning else ""
-        mark = " (auto)" if auto else ""
-        idle, loaded = by_busy.get(0), by_busy.get(busy)
-        lines.append(
-            f"| {network} | {name} | {threads}{mark} | {_ms(idle)} | "
-            f"{_ms(loaded) if busy else '-'} |"
-        )
-    return [*lines, ""]
-
-
-PATH_NAMES = {"fast": "TorchScript", "onnxruntime": "ONNX Runtime"}
-
-
-def hardware_markdown(results: dict) -> list[str]:
-    """How far the best batch-1 forward is from this core's compute and memory floors."""
-    hw = results["hardware"]
-    euler1 = {
-        r["network"]: r[best_path(r)]["median_ms"]
-        for r in results["latency"]
-        if (r["method"], r["nfe"]) == ("COT", 1)
-    }
-    lines = [
-        "## How close to the hardware (one core, batch 1)",
-        "",
-        f"This core: {hw['bandwidth_gb_s']:.1f} GB/s memory bandwidth (a 256 MiB numpy copy, "
-        f"read + write) and {hw['matmul_gflop_s']:.0f} GFLOP/s float32 matmul (1024^3 "
-        "`torch.mm`, one thread). A batch-1 forward must at least do its FLOPs at that rate "
-        "(compute floor) and, when its weights exceed the last-level cache, read every "
-        "weight from memory once (memory floor). The measured column is the whole Euler-1 "
-        "chunk on the best fast path (one forward plus normalisation, encoder and "
-        "unnormalisation).",
-        "",
-        "| network | parameters | weights MB | MFLOP / forward | compute floor ms "
-        "| memory floor ms | measured Euler-1 chunk ms | measured / max floor |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for name, net in hw["networks"].items():
-        compute_ms = net["flops"] / (hw["matmul_gflop_s"] * 1e9) * 1e3
-        memory_ms = net["weight_bytes"] / (hw["bandwidth_gb_s"] * 1e9) * 1e3
-        measured = euler1.get(name)
-        ratio = "" if measured is None else f"{measured / max(compute_ms, memory_ms):.1f}x"
-        lines.append(
-            f"| {name} | {net['parameters']:,} | {net['weight_bytes'] / 1e6:.1f} | "
-            f"{net['flops'] / 1e6:.1f} | {compute_ms:.3f} | {memory_ms:.3f} | "
-            f"{'' if measured is None else f'{measured:.3f}'} | {ratio} |"
-        )
-    return [*lines, ""]
-
-
-def training_markdown(results: dict) -> list[str]:
-    """The training, coupling, data and PCA sections of the report."""
-    r, cfg = results["ratios"], results["config"]
-    lines = [
-        "## Training step (median wall time between consecutive `learn` steps)",
-        "",
-        "Batches built in one DataLoader worker (`num_workers=1`); EMA on. Images: "
-        '`CnnUnetPolicy` with the **"cpu" U-Net preset** (down_dims 64/128/256) and one '
-        "ResNet-18 (GroupNorm) on 84x84 crops; DP's image network (`dp-image`) does not "
-        "train in useful time on this CPU.",
-        "",
-        "| network | method | batch | median ms / step | p95 ms | steps | samples/s |",
-        "|---|---|---:|---:|---:|---:|---:|",
-    ]
-    for row in results["training"]:
-        lines.append(
-            f"| {row['network']} | {row['method']} | {row['batch']} | {row['median_ms']:.1f} | "
-            f"{row['p95_ms']:.1f} | {row['n']} | {row['batch'] / row['median_ms'] * 1e3:.0f} |"
-        )
-    lines += [
-        "",
-        '## COT coupling overhead on the "cpu" U-Net step (batch 256)',
-        "",
-        f"Runs alternate between couplings ({cfg['coupling_rounds']} rounds), so load drift "
-        "hits both alike.",
-        "",
-        "| coupling | median ms / step | p95 ms | steps |",
-        "|---|---:|---:|---:|",
-    ]
-    for key, stats in results["coupling_overhead"].items():
-        lines.append(f"| {key} | {stats['median_ms']:.1f} | {stats['p95_ms']:.1f} | {stats['n']} |")
-    lines += [
-        "",
-        "COT vs independent: "
-        + ", ".join(f"{k} **{v:+.1%}**" for k, v in r["coupling_overhead"].items())
-        + " (in a worker the assignment overlaps the optimiser step).",
-        "",
-        "## Data pipeline (one process)",
-        "",
-        "| builder | ms / batch | samples/s |",
-        "|---|---:|---:|",
-    ]
-    for row in results["data"]:
-        lines.append(f"| {row['builder']} | {row['batch_ms']:.2f} | {row['samples_per_s']:,.0f} |")
-    lines += [
-        "",
-        "COT builder samples/s over the COT training step's samples/s (batch 256): "
-        + ", ".join(f"{net} **{x:.1f}x**" for net, x in r["data_over_step"].items())
-        + ".",
-        "",
-        "## Image PCA of the COT conditions (synthetic 96x96x3 uint8 frames)",
-        "",
-    ]
-    pca = results["pca"]
-    gib = 1024**3
-    lines += [
-        "| frames | dataset (uint8) | frames in fit | components | fit s | fit + encode all s |"
-        " RSS before | peak RSS | traced peak |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        f"| {pca['frames']:,} | {pca['dataset_bytes'] / gib:.2f} GiB | {pca['fit_frames']:,} | "
-        f"{pca['components']} | {pca['fit_s']:.1f} | {pca['fit_and_encode_s']:.1f} | "
-        f"{pca['rss_before_fit_bytes'] / gib:.2f} GiB | {pca['peak_rss_bytes'] / gib:.2f} GiB | "
-        f"{pca['traced_peak_bytes'] / gib:.2f} GiB |",
-        "",
-        "`CotAgent.condition_features` (randomised-SVD PCA on a frame subsample, then every "
-        "frame encoded in blocks of 1024), in a fresh subprocess with one BLAS thread. Peak "
-        "RSS (`VmHWM`) is the whole process: Python, torch, the uint8 dataset itself; the "
-        "traced peak is what the encoding allocated through numpy (tracemalloc).",
-        "",
-    ]
-    return lines
 
 
 def main() -> None:
@@ -1219,10 +628,9 @@ def main() -> None:
     results["machine"]["load_average_end"] = os.getloadavg()[0]
     results["wall_s"] = time.perf_counter() - start
     results["ratios"] = ratios(results)
-    args.out.mkdir(parents=True, exist_ok=True)
     name = "speed_smoke" if smoke else "speed_quick" if quick else "speed"
-    (args.out / f"{name}.json").write_text(json.dumps(results, indent=2) + "\n")
-    (args.out / f"{name}.md").write_text(markdown(results))
+    write_atomic(args.out / f"{name}.json", json.dumps(results, indent=2) + "\n")
+    write_atomic(args.out / f"{name}.md", markdown(results))
     print(markdown(results))
 
 
