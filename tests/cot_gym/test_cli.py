@@ -16,7 +16,7 @@ from cot_gym.cli import HelpFormatter, build_parser, main
 from cot_gym.quickstart import _probe_step_s, _steps_in_budget, _train_all
 from cot_gym.train import TrainSettings, load_agent
 
-SUBCOMMAND_NAMES = ["collect", "train", "eval", "export", "bench", "quickstart"]
+SUBCOMMAND_NAMES = ["collect", "train", "eval", "export", "export-dataset", "bench", "quickstart"]
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
