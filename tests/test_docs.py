@@ -50,3 +50,10 @@ def test_readme_links_resolve_to_files_of_the_repository():
     assert local, "the README links to no file of the repository"
     missing = [t for t in local if not (ROOT / t).exists()]
     assert not missing, f"README links to missing files: {missing}"
+
+
+def test_the_results_index_links_every_results_file():
+    index = (ROOT / "docs" / "results.md").read_text()
+    linked = {Path(t).name for t in LINK.findall(index) if t.startswith("results/")}
+    files = {p.name for p in (ROOT / "docs" / "results").glob("*.md")}
+    assert files <= linked, f"docs/results.md does not list {sorted(files - linked)}"
