@@ -41,6 +41,7 @@ from cot_gym.dataset_bridge import add_dataset_options, is_other_format
 from cot_gym.export_dataset import add_export_dataset_command
 from cot_gym.quickstart import add_quickstart_command
 from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
+from cot_gym.wrappers.async_chunk import JOINS
 
 __all__ = ["SUBCOMMANDS", "USER_ERRORS", "build_parser", "main"]
 
@@ -393,14 +394,43 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--gif", default=None, help="write a GIF of 3 rollouts to this path")
     parser.add_argument(
+        "--delay",
+        type=_delay_arg,
+        default=None,
+        help="evaluate asynchronously: the env keeps stepping while a chunk is computed, which "
+        "arrives DELAY control steps later (an int), or each call's measured wall time at the "
+        "task's control rate ('measured'); 0 reproduces the synchronous run (default: none)",
+    )
+    parser.add_argument(
+        "--join",
+        choices=JOINS,
+        default="switch",
+        help="with --delay: how a new chunk joins the executing one: switch, ensemble "
+        "(temporal ensembling), rtc (Real-Time Chunking's guided inpainting), best_of_n (8 "
+        "drawn, the closest to the executing one kept)",
+    )
+    parser.add_argument(
         "--json", default=None, help="results JSON path (default: <model>.eval.json beside it)"
     )
     parser.set_defaults(func=_eval)
 
 
+def _delay_arg(text: str) -> int | str:
+    """``--delay``: ``"measured"`` or a whole number of control steps (checked by evaluate)."""
+    if text == "measured":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--delay must be an int >= 0 (control steps) or 'measured', got {text!r}"
+        ) from None
+
+
 def _eval(args: argparse.Namespace) -> int:
     from cot_gym.tasks import get_task
     from cot_gym.train import evaluate_agent, load_agent
+    from cot_gym.wrappers import AsyncExecution
 
     overrides = _sampler_overrides(args)
     spec = get_task(args.task)
@@ -409,9 +439,14 @@ def _eval(args: argparse.Namespace) -> int:
     agent.fast_predict = args.backend != "eager"
     if agent.fast_predict:
         agent.predict_backend = args.backend
+    if args.delay is None and args.join != "switch":
+        raise ValueError(f"--join {args.join} applies to asynchronous runs: give --delay too")
+    asynchronous = {} if args.delay is None else {
+        "delay": args.delay, "execution": AsyncExecution(join=args.join)
+    }  # fmt: skip
     result = evaluate_agent(
         agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif,
-        deterministic=args.deterministic,
+        deterministic=args.deterministic, **asynchronous,
     )  # fmt: skip
     model = Path(args.model)
     _print_eval(result, _label(agent), Path(args.json or model.with_suffix(".eval.json")))

@@ -90,7 +90,8 @@ def evaluate(
             only Pillow, ``.mp4`` needs ``imageio-ffmpeg``.
         n_video_episodes: Episodes in the video.
         video_fps: Frames per second of the video.
-        tv_max_iter: DBA iterations for the trajectory variance.
+        tv_max_iter: DBA iterations for the trajectory variance; 0 skips it (None in the
+            result: its first call in a process compiles the DTW code, minutes on a CPU).
         vectorization: ``"async"`` (subprocesses, one per sub-env) or ``"sync"``.
         context: Multiprocessing start method of the subprocesses. The default,
             ``"forkserver"``, starts them clean: a forked child inherits the parent's OpenGL
@@ -223,7 +224,8 @@ def _summarise(
     episodes = tuple(run.results[i] for i in range(len(run.seeds)))
     low, high = _action_bounds(envs.single_action_space)
     trajectories = [normalize_actions(a, low, high) for a in run.actions]
-    tv = trajectory_variance(trajectories, tv_max_iter) if len(trajectories) > 1 else None
+    measure_tv = len(trajectories) > 1 and tv_max_iter > 0
+    tv = trajectory_variance(trajectories, tv_max_iter) if measure_tv else None
     call_ms, step_ms = np.array(run.call_ms), np.array(run.step_ms)
     return EvalResult(
         task=name,

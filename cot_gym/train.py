@@ -342,9 +342,12 @@ def evaluate_agent(
     n_gif_episodes: int = 3,
     deterministic: bool = False,
     vectorization: str = "async",
+    delay: int | str | None = None,
+    execution: Any = None,
 ) -> EvalResult:
     """``cot_gym.evaluate.evaluate`` of ``task`` (a name or a `TaskSpec`) on seeds ``seed ..
-    seed + episodes - 1``.
+    seed + episodes - 1``; ``delay`` and ``execution`` (an `AsyncExecution`) run it
+    asynchronously, as `cot_gym.evaluate.evaluate` documents.
 
     The one place the CLI calls the evaluation harness. The initial noise is drawn afresh for
     every chunk (seeded by the agent, so a run repeats), as Diffusion Policy evaluates:
@@ -365,6 +368,8 @@ def evaluate_agent(
         video_path=gif,
         n_video_episodes=n_gif_episodes if gif is not None else 0,
         vectorization=vectorization,
+        delay=delay,
+        execution=execution,
     )
 
 

@@ -3,9 +3,10 @@
 - `SimulatedRuntime` (evaluation): an SB3-style policy over raw env observations, for any
   number of sub-envs. A requested chunk is computed at once and joins ``delay`` steps
   later; with a fixed delay the executed actions depend only on the seeds, not on the
-  machine. With ``delay="measured"`` each call's wall time becomes the delay, in control
-  steps at ``control_hz``: ``d = ceil(latency * control_hz)`` (a chunk ready after the tick
-  at which its observation was taken is first used at the next tick).
+  machine; a chunk that such a delay would deliver after its last row is not computed (it
+  could not change what runs). With ``delay="measured"`` each call's wall time becomes the
+  delay, in control steps at ``control_hz``: ``d = ceil(latency * control_hz)`` (a chunk
+  ready after the tick at which its observation was taken is first used at the next tick).
 - `ThreadedRuntime` (a robot): ``act(obs)`` once per control tick; the policy runs in a
   background thread while the caller keeps stepping. With a fixed delay the chunk joins
   exactly ``delay`` ticks after its request (``act`` waits for it if it is late), so both
@@ -178,6 +179,7 @@ class SimulatedRuntime:
         self.policy, self.control_hz = policy, control_hz
         self.latencies_ms: list[float] = []
         self.delays: list[int] = []
+        self._dead_chunk: np.ndarray | None = None
 
     def _scheduler(self) -> ChunkScheduler:
         p = self.policy
@@ -203,8 +205,18 @@ class SimulatedRuntime:
                 scheduler.reset()
             scheduler.observe(_env_obs(observation, i))
             request = scheduler.request(expected)
-            if request is not None:
-                requests.append((i, request))
+            if request is None:
+                continue
+            if (
+                scheduler.started
+                and expected is not None
+                and expected > scheduler.last_reachable_delay
+            ):
+                # Every row would be in the past on arrival: it cannot change what runs, so
+                # it is not computed (a 100-step DDIM chunk costs seconds).
+                scheduler.deliver(self._dead_chunk, expected)
+                continue
+            requests.append((i, request))
         if requests:
             begin = time.perf_counter()
             chunks = compute_chunks(self.policy, [r for _, r in requests], self.execution,
@@ -215,6 +227,7 @@ class SimulatedRuntime:
             self.delays.append(delay)
             for (i, _), chunk in zip(requests, chunks, strict=True):
                 state[i].deliver(chunk, delay)
+            self._dead_chunk = np.zeros_like(chunks[0])
         return np.stack([s.act() for s in state]), state
 
 

@@ -167,3 +167,12 @@ def test_latency_to_steps_counts_started_control_periods():
     assert steps_for(0.03, 10) == 1
     assert steps_for(0.3, 10) == 3  # not 4 from 0.3 * 10 = 3.0000000000000004
     assert steps_for(0.31, 10) == 4
+
+
+def test_a_chunk_that_would_arrive_dead_is_not_computed():
+    source = StampedSource()
+    runtime, state = SimulatedRuntime(source, H - TO + 1), None
+    for t in range(12):
+        action, state = runtime.predict(np.array([[float(t)]]), state, np.array([t == 0]))
+    assert source.calls == 1  # the first chunk only; the held action runs on
+    assert action[0, 0] == pytest.approx(0.01 + (TO - 1) + (E - 1))  # row of the last step run

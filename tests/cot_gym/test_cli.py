@@ -282,3 +282,18 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
         agent = CotAgent.load(tmp_path / label.lower() / "model.zip")
         assert agent.coupling_name == coupling and agent.num_timesteps == 6
     assert (tmp_path / "cot_rollouts.gif").stat().st_size > 0
+
+
+def test_eval_with_a_delay_records_it_and_rejects_bad_ones(trained, capsys):
+    model, out = trained / "run" / "model.zip", trained / "eval_delay.json"
+    argv = ["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1",
+            "--delay", "3", "--join", "ensemble", "--json", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "delay [steps] median" in capsys.readouterr().out
+    realtime = json.loads(out.read_text())["realtime"]
+    assert realtime["execution"]["join"] == "ensemble" and set(realtime["delays"]) == {3}
+    with pytest.raises(SystemExit):
+        main(["eval", "--model", str(model), "--delay", "-1"])
+    assert "delay must be an int >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--model", str(model), "--delay", "soon"])

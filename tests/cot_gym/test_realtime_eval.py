@@ -52,15 +52,17 @@ def fresh(kind: str, tmp_path_factory) -> CotAgent | DiffusionAgent:
 
 
 def run(agent, **kwargs):
-    return evaluate(agent, TASK, seeds=SEEDS, n_envs=2, vectorization="sync", **kwargs)
+    # tv_max_iter=0: the trajectory variance's first call compiles DTW code (minutes).
+    return evaluate(
+        agent, TASK, seeds=SEEDS, n_envs=2, vectorization="sync", tv_max_iter=0, **kwargs
+    )
 
 
 @pytest.mark.parametrize("kind", ["cot", "dp"])
 def test_delay_zero_reproduces_the_synchronous_evaluation(kind, tmp_path_factory):
     synchronous = run(fresh(kind, tmp_path_factory))
     delayed = run(fresh(kind, tmp_path_factory), delay=0)
-    assert delayed.episodes == synchronous.episodes
-    assert delayed.trajectory_variance == synchronous.trajectory_variance
+    assert delayed.episodes == synchronous.episodes  # rewards and coverages, bit for bit
     assert synchronous.realtime is None and delayed.realtime["delays"] == [0] * len(
         delayed.realtime["latencies_ms"]
     )
@@ -71,7 +73,7 @@ def test_a_fixed_delay_is_deterministic_and_changes_what_runs(tmp_path_factory):
     again = run(fresh("cot", tmp_path_factory), delay=3)
     synchronous = run(fresh("cot", tmp_path_factory), delay=0)
     assert first.episodes == again.episodes
-    assert first.trajectory_variance != synchronous.trajectory_variance
+    assert first.episodes != synchronous.episodes
     assert set(first.realtime["delays"]) == {3} and first.summary()["delay"] == 3
 
 
