@@ -389,13 +389,15 @@ def report(args: argparse.Namespace) -> None:
             "AdamW, EMA) on synthetic 96x96 demos; median of the timed steps (CPU time of the "
             "process, and wall time on a machine shared with other jobs).",
             "",
-            "| backbone | encoder parameters | all parameters | CPU ms / step | wall ms / step |",
-            "|---|---|---|---|---|",
+            "| backbone | encoder parameters | all parameters | CPU ms / step | fastest step, "
+            "CPU ms | wall ms / step |",
+            "|---|---|---|---|---|---|",
         ]
         for row in profile_record["rows"]:
             lines.append(
                 f"| {row['candidate']} | {row['encoder_parameters']:,} | {row['parameters']:,} "
-                f"| {row['cpu_ms_median']:.0f} | {row['wall_ms_median']:.0f} |"
+                f"| {row['cpu_ms_median']:.0f} | {row['cpu_ms_min']:.0f} "
+                f"| {row['wall_ms_median']:.0f} |"
             )
         phases = next(
             (r["phases_cpu_ms"] for r in profile_record["rows"] if "phases_cpu_ms" in r), None
