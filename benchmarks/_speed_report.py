@@ -61,6 +61,18 @@ def ratios(results: dict) -> dict[str, Any]:
     out["checks"]["every issue-12 target met on the best fast path"] = all(
         v["ratio"] <= 1 for v in out["best_over_target"].values()
     )
+    if "defaults" in results:
+        d = results["defaults"]
+        out["checks"].update(
+            {
+                "default path, U-Net cpu COT NFE 2: <= 6x a matmul of the same FLOPs": (
+                    d["unet_cpu_cot2_default_ms"] <= 6 * d["matmul_ms"]
+                ),
+                "default path, U-Net dp: per network call <= an eager 2-thread forward": (
+                    d["dp_default_per_call_ms"] <= d["dp_eager_forward_2_threads_ms"]
+                ),
+            }
+        )
     if "training" in results:
         train = {(r["network"], r["method"]): r["median_ms"] for r in results["training"]}
         coupling = {k: v["median_ms"] for k, v in results["coupling_overhead"].items()}
@@ -91,12 +103,38 @@ def ratios(results: dict) -> dict[str, Any]:
     return out
 
 
+def defaults_markdown(results: dict) -> list[str]:
+    """Issue 26's targets for the default path (absent from runs before it had one)."""
+    if "defaults" not in results:
+        return []
+    d = results["defaults"]
+    return [
+        "## The default path (what `predict` does with no settings; issue 26's targets)",
+        "",
+        "| reference | default path ms | reference ms | default / reference | target |",
+        "|---|---:|---:|---:|---:|",
+        f"| U-Net cpu, COT midpoint NFE 2 chunk vs `torch.mm` {d['matmul_n']}^3 (same FLOPs), "
+        f"1 thread | {d['unet_cpu_cot2_default_ms']:.2f} | {d['matmul_ms']:.2f} | "
+        f"{d['unet_cpu_cot2_default_ms'] / d['matmul_ms']:.2f}x | <= 6x |",
+        f"| U-Net dp, per network call (COT NFE 2 chunk / 2) vs an eager batch-1 forward, "
+        f"2 torch threads | {d['dp_default_per_call_ms']:.2f} | "
+        f"{d['dp_eager_forward_2_threads_ms']:.2f} | "
+        f"{d['dp_default_per_call_ms'] / d['dp_eager_forward_2_threads_ms']:.2f}x | <= 1x |",
+        "",
+        "The eager forward is the computation an eager PyTorch Diffusion Policy (LeRobot's, for "
+        "one) runs per denoising step on the same network; LeRobot itself pins an older torch "
+        "and is not installed here.",
+        "",
+    ]
+
+
 def _ms(stats: dict | None) -> str:
     return "" if stats is None else f"{stats['median_ms']:.2f} / {stats['p95_ms']:.2f}"
 
 
 def markdown(results: dict) -> str:
     m, r, cfg = results["machine"], results["ratios"], results["config"]
+    has_default = all("default" in row for row in results["latency"])
     # The benchmark's own process keeps about one core busy: load beyond that is others'.
     # The contention section's busy loops load the machine for a minute after it; with
     # --quick it is the last section, so the reading before it is the end's.
@@ -144,6 +182,7 @@ def markdown(results: dict) -> str:
             if (best := r["best_over_target"].get(f"{net}, COT NFE {nfe}")) is not None
         ],
         "",
+        *defaults_markdown(results),
         "## Predict latency per chunk (batch 1, warm, CPU)",
         "",
         "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
@@ -156,14 +195,23 @@ def markdown(results: dict) -> str:
         "Cells: median / p95 ms per chunk. Per env step = the best fast path's median / 8 "
         "executed actions.",
         "",
-        "| network | method | sampler | NFE | eager | fast (TorchScript) | fast (ONNX Runtime) "
+        "| network | method | sampler | NFE | "
+        + ("default (backend) | " if has_default else "")
+        + "eager | fast (TorchScript) | fast (ONNX Runtime) "
         "| exported .pt | exported .onnx | eager / best | per env step ms | calls |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---:|"
+        + ("---:|" if has_default else "")
+        + "---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in results["latency"]:
         best = row[best_path(row)]["median_ms"]
+        default = (
+            f"{_ms(row['default'])} ({row['default_backend'].split(': ')[-1]}) | "
+            if has_default
+            else ""
+        )
         lines.append(
-            f"| {row['network']} | {row['method']} | {row['solver']} | {row['nfe']} | "
+            f"| {row['network']} | {row['method']} | {row['solver']} | {row['nfe']} | {default}"
             f"{_ms(row['eager'])} | {_ms(row['fast'])} | {_ms(row.get('onnxruntime'))} | "
             f"{_ms(row.get('exported'))} | {_ms(row.get('exported_onnx'))} | "
             f"{row['eager']['median_ms'] / best:.2f}x | {best / N_ACT:.3f} | {row['fast']['n']} |"

@@ -101,9 +101,11 @@ SAMPLERS = [
     ("DP", "ddim", 100),
 ]
 #: (row key, fast_predict, predict_backend) of each timed predict path.
-PREDICT_PATHS = [("eager", False, "torchscript"), ("fast", True, "torchscript")] + (
-    [("onnxruntime", True, "onnxruntime")] if HAVE_ORT else []
-)
+PREDICT_PATHS = [
+    ("default", True, "auto"),
+    ("eager", False, "torchscript"),
+    ("fast", True, "torchscript"),
+] + ([("onnxruntime", True, "onnxruntime")] if HAVE_ORT else [])
 
 
 # ---------------------------------------------------------------------------- measures
@@ -178,6 +180,7 @@ def latency_section(name: str, policy: str, kwargs: dict, dataset: list, calls: 
                 agent.fast_predict, agent.predict_backend = fast, backend
                 row[path] = summary(predict_latency(agent, window, n_calls))
                 assert agent.last_nfe == nfe
+            row["default_backend"] = "auto: " + _resolved(agent)
             agent.predict_backend = "torchscript"
             # The artifacts are the fast paths' graphs: timed for the few-NFE rows only.
             if method == "COT":
@@ -192,6 +195,45 @@ def latency_section(name: str, policy: str, kwargs: dict, dataset: list, calls: 
             rows.append(row)
             print(f"  latency {name:10s} {method} {solver:8s} NFE {nfe:3d}: {row}", flush=True)
     return rows
+
+
+def _resolved(agent: BaseAgent) -> str:
+    agent.predict_backend = "auto"
+    return agent.resolved_predict_backend
+
+
+def defaults_section(latency: list, hardware: dict, repeats: int) -> dict[str, Any]:
+    """The default path against two references timed in this process (issue 26's targets).
+
+    - U-Net cpu, COT midpoint NFE 2, batch 1, one thread: the default ``predict`` of one chunk
+      against a square float32 ``torch.mm`` of the same FLOPs (two forwards), one thread.
+    - U-Net dp (Diffusion Policy's 63.5M network): the default path's time per network call
+      (the COT midpoint-2 chunk / 2) against one eager batch-1 forward of the same network with
+      two torch threads, which is what an eager PyTorch implementation of Diffusion Policy
+      (LeRobot's, say) runs per denoising step; LeRobot itself is not installed here (it pins
+      an older torch), so this is the same computation, not its code.
+    """
+    from agents.nets.unet1d import ConditionalUnet1D
+
+    rows = {(r["network"], r["method"], r["nfe"]): r for r in latency}
+    chunk_flops = 2 * hardware["networks"]["U-Net cpu"]["flops"]
+    n = round((chunk_flops / 2) ** (1 / 3))
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    with torch_threads(1):
+        mm_ms = 1e3 * float(np.median(call_times(lambda: torch.mm(a, b), repeats * 20)))
+    net = ConditionalUnet1D.from_preset("dp", ACT_DIM, N_OBS * OBS_DIM).eval()
+    inputs = (torch.zeros(1, HORIZON, ACT_DIM), torch.zeros(1), torch.zeros(1, N_OBS * OBS_DIM))
+    with torch_threads(2), torch.no_grad():
+        forward_ms = 1e3 * float(np.median(call_times(lambda: net(*inputs), repeats)))
+    out = {
+        "matmul_n": n,
+        "matmul_ms": mm_ms,
+        "unet_cpu_cot2_default_ms": rows[("U-Net cpu", "COT", 2)]["default"]["median_ms"],
+        "dp_eager_forward_2_threads_ms": forward_ms,
+        "dp_default_per_call_ms": rows[("U-Net dp", "COT", 2)]["default"]["median_ms"] / 2,
+    }
+    print(f"  defaults {out}", flush=True)
+    return out
 
 
 def backend_section(dataset: list, calls: int, compile_: bool) -> list:
@@ -582,6 +624,9 @@ def main() -> None:
     results["latency"] += latency_section("images, U-Net cpu", *IMAGE_NET, images, calls)
     print("hardware", flush=True)
     results["hardware"] = hardware_section(3 if smoke else 10)
+    results["defaults"] = defaults_section(
+        results["latency"], results["hardware"], 3 if smoke else 10
+    )
     print("backends", flush=True)
     results["backends"] = backend_section(lowdim, config["calls"], config["compile"])
     print("optimiser", flush=True)
