@@ -1,5 +1,6 @@
 """What the benchmarks share: the machine line every table states, repository-relative paths,
-atomic writes of reports (text, JSON, PNG), step timing."""
+atomic writes of reports (text, JSON, PNG) and the hand-written notes they keep, step timing
+and peak memory."""
 
 from __future__ import annotations
 
@@ -66,6 +67,18 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         raise
 
 
+def peak_rss_bytes() -> int:
+    """This process's peak resident set size (``VmHWM``).
+
+    Not ``getrusage``'s ``ru_maxrss``: Linux keeps that across ``exec``, so a subprocess
+    would report its parent's peak.
+    """
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")
+
+
 class StepTimer(BaseCallback):
     """Records the wall-clock time at the end of every training step."""
 
@@ -83,6 +96,14 @@ def step_times(agent, dataset, warmup: int, measure: int) -> list[float]:
     timer = StepTimer()
     agent.learn(dataset, warmup + measure + 1, callback=timer, progress_bar=False)
     return np.diff(timer.stamps[warmup:]).tolist()
+
+
+def kept_notes(path: Path, marker: str) -> str:
+    """The text below ``marker`` in an existing report at ``path``: notes written by hand,
+    which a rewrite of the report keeps. A newline where there is no report or no marker."""
+    if path.exists() and marker in (text := path.read_text()):
+        return text.split(marker, 1)[1] or "\n"
+    return "\n"
 
 
 def write_json(path: Path, obj: Any) -> None:

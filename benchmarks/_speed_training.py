@@ -12,7 +12,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
-from _common import step_times
+from _common import peak_rss_bytes, step_times
 from _speed_setup import (
     ACT_DIM,
     HORIZON,
@@ -103,18 +103,6 @@ def data_section(dataset: list, images: list, builds: int) -> list:
         rows.append({"builder": name, "batch_ms": 1e3 * seconds, "samples_per_s": batch / seconds})
         print(f"  data {name}: {rows[-1]}", flush=True)
     return rows
-
-
-def peak_rss_bytes() -> int:
-    """This process's peak resident set size (``VmHWM``).
-
-    Not ``getrusage``'s ``ru_maxrss``: Linux keeps that across ``exec``, so a subprocess
-    would report its parent's peak.
-    """
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError("no VmHWM in /proc/self/status")
 
 
 def pca_child(n_frames: int) -> None:

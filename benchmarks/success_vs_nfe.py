@@ -93,11 +93,7 @@ from _runs import (
 from _stats import compare, spread
 
 from cot_gym.tasks import get_task
-from cot_gym.train import (
-    EVAL_SEED,
-    TrainSettings,
-    load_agent,
-)
+from cot_gym.train import EVAL_SEED, TrainSettings, load_agent
 
 #: Default budget per benchmark task (see the module docstring for the CPU minutes).
 TASKS = {
@@ -252,7 +248,7 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
             "obs_mode": "keypoints", "demos_collected": config["pool"],
             "demos": config["episodes"], "steps": budget.steps, "quick": False,
             "train_cpu_s": curve[-1]["train_cpu_s"], "machine": config["machine"],
-            "trained_at": config["date"], "imported_from": str(run_dir),
+            "trained_at": config["date"], "imported_from": repo_relative(run_dir),
             "agent": asdict(agent.config), "evals": {},
         })  # fmt: skip
         tmp = target / ".model.zip.importing"
