@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -124,7 +125,8 @@ def report(record: dict[str, Any]) -> str:
         "# Users' own data: push-T pixel demos as a LeRobot v3.0 folder (AV1)",
         "",
         f"Machine: {record['machine']}. Written by `benchmarks/datasets_io.py` "
-        f"({record['command']}); {record['date']}.",
+        f"({record['command']}); {record['date']}."
+        + (f" {record['note']}" if record.get("note") else ""),
         "",
         f"Demos: {record['episodes']} push-T `{OBS}` expert episodes, {record['frames']} frames "
         f"of 96x96 RGB, collected with `cot-gym collect`'s code into `{record['minari']}` "
@@ -157,8 +159,10 @@ def report(record: dict[str, Any]) -> str:
     lines += [
         "",
         f"The frames themselves are {record['frames'] * 96 * 96 * 3 / 2**20:.1f} MiB as uint8. "
-        "Both readers build the training arrays the same way (episodes read one at a time, "
-        "then concatenated once), so memory differs by what each decoder holds while reading.",
+        "Both readers build the training arrays the same way: `Demonstrations` keeps each "
+        "episode's arrays until it concatenates them into one, and both are alive at that "
+        "moment, so either peaks near twice the frames' size over the baseline. What the video "
+        "reader adds (PyAV's decoder, the parquet table) is the difference between the rows.",
         "",
         "## Training on the LeRobot folder",
         "",
@@ -167,7 +171,8 @@ def report(record: dict[str, Any]) -> str:
         f"evaluated in `cot_gym/PushT` ({OBS}) on {record['eval_episodes']} held-out seeds "
         "with fresh seeded noise per chunk. A reduced budget: this checks that the AV1 "
         "folder trains an agent that runs in the env, not what the recipe reaches "
-        "(docs/results/pusht_recipe.md).",
+        "(docs/results/pusht_recipe.md). One seed each: a difference of a few hundredths "
+        "needs more seeds to read.",
         "",
         "| trained on | train s | success rate | mean max coverage |",
         "|---|---:|---:|---:|",
@@ -237,6 +242,8 @@ def main() -> None:
         "minari_mib": folder_mib(minari_path), "lerobot_mib": folder_mib(lerobot_path),
         "encoder": pick_encoder("av1"), "export_s": export_s,
     }  # fmt: skip
+    # Other jobs on a shared machine slow every row alike; the load says how busy it was.
+    record["note"] = f"1-minute load average at the start: {os.getloadavg()[0]:.1f}."
     record["reads"] = measure_reads(minari_path, lerobot_path, args.repeats)
     record["frames"] = record["reads"]["minari"]["frames"]
     record["frame_error"] = frame_error(minari_path, lerobot_path)
