@@ -101,6 +101,42 @@ def _as_array(value: Any, name: str) -> np.ndarray:
         ) from None
 
 
+class _Rows:
+    """One key's rows, episode after episode. With ``capacity`` (the total a reader knows
+    from its episode index) they are written into one array allocated once; without it they
+    are gathered and concatenated at the end, when both copies are alive at once."""
+
+    def __init__(self, capacity: int | None) -> None:
+        self.capacity, self.filled = capacity, 0
+        self.parts: list[np.ndarray] = []
+        self.buffer: np.ndarray | None = None
+
+    @property
+    def row_shape(self) -> tuple[int, ...] | None:
+        """The per-step shape of the rows so far (None before the first)."""
+        first = self.buffer if self.buffer is not None else (self.parts or [None])[0]
+        return None if first is None else first.shape[1:]
+
+    def append(self, value: np.ndarray) -> None:
+        if self.capacity is None:
+            self.parts.append(value)
+            return
+        if self.buffer is None:
+            self.buffer = np.empty((self.capacity, *value.shape[1:]), value.dtype)
+        end = self.filled + len(value)
+        if end > self.capacity:
+            raise ValueError(
+                f"the dataset's episode index counts {self.capacity} steps, its episodes hold more"
+            )
+        self.buffer[self.filled : end] = value
+        self.filled = end
+
+    def array(self) -> np.ndarray:
+        if self.capacity is None:
+            return np.concatenate(self.parts)
+        return self.buffer[: self.filled]
+
+
 @dataclass
 class Demonstrations:
     """Episodes concatenated along time.
@@ -123,13 +159,15 @@ class Demonstrations:
         ``info`` (its format, fps and keys), which a list or Minari dataset leaves empty."""
         dataset = _open_other_format(dataset)
         info = dict(getattr(dataset, "info", {}))
+        capacity = None
         if hasattr(dataset, "iter_episodes"):
             episodes = dataset.iter_episodes(min_length)
+            capacity = dataset.total_steps(min_length)
         else:
             episodes = _resolve(dataset)
             if not episodes:
                 raise ValueError("the dataset holds no episodes")
-        obs_parts: dict[str, list[np.ndarray]] = {}
+        obs_parts: dict[str, _Rows] = {}
         act_parts: list[np.ndarray] = []
         lengths: list[int] = []
         for i, episode in enumerate(episodes):
@@ -155,7 +193,7 @@ class Demonstrations:
                 for key, value in flat.items()
             }
             if i == 0:
-                obs_parts = {key: [] for key in obs}
+                obs_parts = {key: _Rows(capacity) for key in obs}
             elif set(obs) != set(obs_parts):
                 raise KeyError(
                     f"episode {i} has observation keys {sorted(obs)}, episode 0 has "
@@ -170,11 +208,11 @@ class Demonstrations:
                         f"{steps} actions; expected {steps} or {steps + 1}"
                     )
                 check_values(f"episode {i}: observation {key!r}", value[:steps])
-                ref = obs_parts[key][0] if obs_parts[key] else None
-                if ref is not None and value.shape[1:] != ref.shape[1:]:
+                ref = obs_parts[key].row_shape
+                if ref is not None and value.shape[1:] != ref:
                     raise ValueError(
                         f"episode {i}: observation {key!r} has per-step shape {value.shape[1:]},"
-                        f" earlier episodes {ref.shape[1:]}"
+                        f" earlier episodes {ref}"
                     )
                 obs_parts[key].append(value[:steps])
             if act_parts and actions.shape[1] != act_parts[0].shape[1]:
@@ -187,7 +225,7 @@ class Demonstrations:
         if not lengths:
             raise ValueError(f"the dataset holds no episodes: {dataset}")
         return cls(
-            observations={k: np.concatenate(v) for k, v in obs_parts.items()},
+            observations={k: v.array() for k, v in obs_parts.items()},
             actions=np.concatenate(act_parts),
             episode_ends=np.cumsum(lengths),
             info=info,

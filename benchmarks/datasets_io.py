@@ -159,10 +159,11 @@ def report(record: dict[str, Any]) -> str:
     lines += [
         "",
         f"The frames themselves are {record['frames'] * 96 * 96 * 3 / 2**20:.1f} MiB as uint8. "
-        "Both readers build the training arrays the same way: `Demonstrations` keeps each "
-        "episode's arrays until it concatenates them into one, and both are alive at that "
-        "moment, so either peaks near twice the frames' size over the baseline. What the video "
-        "reader adds (PyAV's decoder, the parquet table) is the difference between the rows.",
+        "The LeRobot reader knows each episode's length from its episode index, so "
+        "`Demonstrations` writes the decoded frames into one array allocated once (one episode "
+        "decoded at a time besides it); a Minari dataset's episodes are kept until they are "
+        "concatenated, when both copies are alive, hence about twice the frames' size. Read "
+        "times move with the machine's load between runs; compare rows of one run.",
         "",
         "## Training on the LeRobot folder",
         "",

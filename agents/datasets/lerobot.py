@@ -150,6 +150,10 @@ class LeRobotReader(FormatReader):
     def episode_names(self) -> list[str]:
         return [f"episode {int(r['episode_index'])}" for r in self._episodes]
 
+    @property
+    def episode_lengths(self) -> list[int]:
+        return [int(r["length"]) for r in self._episodes]
+
     def default_obs_keys(self) -> list[str]:
         return [f"{k}={_obs_name(k)}" for k in self._features if k.startswith("observation.")]
 

@@ -56,6 +56,11 @@ class FormatReader(ABC):
     def episode_names(self) -> list[str]:
         """One name per episode, in reading order, as the format names them (``demo_3``)."""
 
+    @property
+    @abstractmethod
+    def episode_lengths(self) -> list[int]:
+        """Steps of each episode, from the layout's index (no frames read)."""
+
     @abstractmethod
     def default_obs_keys(self) -> list[str]:
         """The observation key specs (`agents.datasets.keys`) used when none are given."""

@@ -55,6 +55,7 @@ class RobomimicReader(FormatReader):
             metadata: dict[str, Any] = {"filters": masks, "filter": filter_key}
             if "env_args" in data.attrs:
                 metadata["env_args"] = json.loads(_text(data.attrs["env_args"]))
+            self._lengths = [int(data[d]["actions"].shape[0]) for d in demos]
             first = data[demos[0]] if demos else None
             self._features = _features(first) if first is not None else {}
         super().__init__(path, "robomimic", _fps(metadata.get("env_args")), metadata)
@@ -67,6 +68,10 @@ class RobomimicReader(FormatReader):
     @property
     def episode_names(self) -> list[str]:
         return list(self._demos)
+
+    @property
+    def episode_lengths(self) -> list[int]:
+        return list(self._lengths)
 
     def default_obs_keys(self) -> list[str]:
         return [f"{k}={k.removeprefix('obs/')}" for k in self._features if k.startswith("obs/")]

@@ -197,6 +197,11 @@ class DatasetSource:
             total += int(np.prod(probe.shape[1:]))
         return total
 
+    def total_steps(self, min_length: int = 1) -> int:
+        """Steps of the episodes `iter_episodes` keeps, from the index (nothing decoded): so
+        `agents.data.Demonstrations` allocates each key's array once."""
+        return sum(n for n in self.reader.episode_lengths if n >= min_length)
+
     def episode(self, index: int) -> dict[str, Any]:
         """Episode ``index``: ``{"observations": {name: array}, "actions": (T, A) float32}``."""
         name = self.reader.episode_names[index]

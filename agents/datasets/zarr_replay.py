@@ -79,6 +79,10 @@ class ZarrReplayReader(FormatReader):
     def episode_names(self) -> list[str]:
         return [f"episode {i}" for i in range(len(self._ends))]
 
+    @property
+    def episode_lengths(self) -> list[int]:
+        return np.diff(self._ends, prepend=0).tolist()
+
     def default_obs_keys(self) -> list[str]:
         return [k for k in self._features if k != "action"]
 

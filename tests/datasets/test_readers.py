@@ -129,3 +129,39 @@ def test_a_path_alone_is_recognised_with_the_formats_defaults(tmp_path: Path) ->
     assert demos.info["format"] == "zarr-replay-v3"
     assert sorted(demos.observations) == ["img", "keypoint", "n_contacts", "state"]
     assert demos.image_keys == ["img"] and demos.episode_ends.tolist() == [5, 12, 18]
+
+
+def test_demonstrations_from_a_reader_equal_those_from_its_episodes(tmp_path: Path) -> None:
+    from agents.data import Demonstrations
+
+    path = write_robomimic(tmp_path / "d.hdf5", episodes([3, 9, 6, 8]))
+    source = open_dataset(path)
+    assert source.total_steps(min_length=4) == 23  # the index's count, nothing decoded
+    with pytest.warns(UserWarning, match="dropped 1 of 4"):
+        direct = Demonstrations.from_dataset(source, min_length=4)  # into arrays sized once
+    listed = Demonstrations.from_dataset(
+        [e for e in source.iter_episodes() if len(e["actions"]) >= 4]
+    )
+    assert direct.episode_ends.tolist() == listed.episode_ends.tolist() == [9, 15, 23]
+    for key, value in listed.observations.items():
+        np.testing.assert_array_equal(direct.observations[key], value)
+
+
+def test_an_episode_index_that_undercounts_is_an_error(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from agents.data import Demonstrations
+
+    folder = write_lerobot_v3(tmp_path / "ds", episodes([5, 6]), codec=None)
+    index = folder / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(index)
+    pq.write_table(table.set_column(table.schema.get_field_index("length"), "length",
+                                    pa_lengths([2, 2])), index)  # fmt: skip
+    with pytest.raises(ValueError, match="episode index counts 4 steps, its episodes hold more"):
+        Demonstrations.from_dataset(open_dataset(folder))
+
+
+def pa_lengths(values: list[int]):
+    import pyarrow as pa
+
+    return pa.array(values, pa.int64())
