@@ -60,6 +60,7 @@ nav:
       - results.md
       - Success vs NFE: results/success_vs_nfe.md
       - push-T recipe: results/pusht_recipe.md
+      - push-T from pixels: results/pusht_pixels.md
       - push-T coupling diagnostics: results/pusht_recipe_couplings.md
       - Toy (paper Table 5): results/toy.md
       - Speed: results/speed.md
