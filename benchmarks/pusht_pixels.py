@@ -325,8 +325,8 @@ def target_lines(runs: list[dict[str, Any]]) -> list[str]:
                            f"{p[label][metric]:.3f}")  # fmt: skip
             else:
                 p = max(scored, key=lambda q: q[label][metric])
-                verdict = (f"**not met** within {TARGET_CPU_MIN} CPU min of "
-                           f"{scored[-1]['train_cpu_s'] / 60:.0f} trained so far; best "
+                verdict = (f"**not met** ({scored[-1]['train_cpu_s'] / 60:.0f} of "
+                           f"{TARGET_CPU_MIN} CPU min trained so far); best "
                            f"{p[label][metric]:.3f} at step {p['step']}")  # fmt: skip
             lines.append(f"- {c['name']} s{c['seed']}, {label} {metric} >= {goal:g}: {verdict}")
     return lines
@@ -455,8 +455,9 @@ def report(args: argparse.Namespace) -> None:
             "Each run: one process, one torch thread, evaluated at the steps listed on 50 "
             f"held-out seeds ({pusht_recipe.EVAL_SEED}-{pusht_recipe.EVAL_SEED + 49}), EMA "
             "weights, fresh seeded noise per chunk; *coverage* = mean of each episode's max "
-            "coverage, *success* = share of episodes above 0.95. CPU minutes are training "
-            "only (evaluation excluded).",
+            "coverage, *success* = share of episodes above 0.95. Training CPU minutes include "
+            "the run's one-off demo read and COT's condition fit, not the "
+            "evaluations.",
             "",
             "![curves](pusht_pixels.png)",
             "",
