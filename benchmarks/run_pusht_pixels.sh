@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The push-T pixel learning curves, one run after another on one core: COT, CFM, Diffusion
-# Policy, then COT at K = 16 and 256. A run that stopped is resumed from its checkpoint and a
-# finished one skipped, so the same command restarts the chain wherever it was:
+# Policy, then COT at K = 16 and 256, each graded on the sampler grid when it finishes and
+# docs/results/pusht_pixels.md regenerated. A run that stopped is resumed from its
+# checkpoint and a finished one skipped, so the same command restarts the chain wherever it
+# was:
 #
 #   nohup benchmarks/run_pusht_pixels.sh > runs/pusht_pixels/chain.log 2>&1 &
 #
@@ -48,5 +50,9 @@ for entry in "${CHAIN[@]}"; do
   # shellcheck disable=SC2086  # options are words
   nice -n 10 python benchmarks/pusht_pixels.py run --name "$name" --method "$method" \
     ${options:-} "${resume[@]}" "$@"
+  # The finished model on the whole sampler grid (Euler 1 / midpoint 2 / 4, DDIM 10 / 20 /
+  # 100), then the report regenerated from everything so far.
+  nice -n 10 python benchmarks/pusht_recipe.py samplers --out "$RUNS" --runs "$name/$method-s0"
+  python benchmarks/pusht_pixels.py report > /dev/null
 done
 echo "$(date -u +%FT%TZ) chain done"
