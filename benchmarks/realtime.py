@@ -233,7 +233,9 @@ def size_latencies(quick: bool) -> dict[str, dict[str, Any]]:
             ("ddim-20", dp, None, 20), ("ddim-100", dp, None, 100),
         ]:  # fmt: skip
             set_sampler(agent, solver, nfe)
-            eager_only(agent, nfe, quick)
+            # DDIM eagerly: graphs of 10-100 unrolled calls of the 63.5M U-Net take minutes
+            # to build (eager is what a user gets before any graph exists).
+            agent.fast_predict = not quick and solver is not None
             repeats = 2 if quick or (preset == "dp" and nfe >= 20) else 7
             row[label] = median_ms(lambda a=agent, w=window: a.predict_chunks(w), repeats)
         print(f"size {preset}: {json.dumps({k: round(v, 1) for k, v in row.items()})}", flush=True)
@@ -388,8 +390,9 @@ def report(data: dict[str, Any], out: Path, stem: str) -> None:
         lines += [
             "",
             "Chunk latency (ms, batch 1) of the U-Net sizes users train, untrained weights "
-            "(latency does not depend on them), the default path except DDIM 100 (eager: its "
-            "100-call graph takes minutes to build); in brackets the delay at 10 Hz:",
+            "(latency does not depend on them): the flows on the default path, DDIM eagerly "
+            "(graphs of its 10-100 unrolled calls take minutes to build for the 63.5M U-Net); "
+            "in brackets the delay at 10 Hz:",
             "",
             "| preset | parameters | euler-1 | midpoint-2 | midpoint-4 | ddim-10 | ddim-20 | "
             "ddim-100 |",
@@ -428,6 +431,23 @@ def report(data: dict[str, Any], out: Path, stem: str) -> None:
                 cell = f"{points[d]['coverage']:.3f} / {points[d]['success']:.2f}"
                 cells.append(f"**{cell}**" if d == measured[label] else cell)
             lines.append(f"| {label} | {join} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## At each method's own delay",
+        "",
+        "Each joining at the delay its own request costs here (`rtc`'s backward pass and "
+        "`best_of_n`'s batch make a request slower than `switch`'s):",
+        "",
+        "| sampler | join | own d | coverage / success there |",
+        "|---|---|---|---|",
+    ]
+    for label, lat in data["latency_ms"].items():
+        for join in ALL_JOINS:
+            own = steps_for(lat[join] / 1e3, CONTROL_HZ)
+            hit = [r for r in rows if (r["sampler"], r["join"], r["delay"]) == (label, join, own)]
+            if any(r["sampler"] == label and r["join"] == join for r in rows):
+                cell = f"{hit[0]['coverage']:.3f} / {hit[0]['success']:.2f}" if hit else "not run"
+                lines.append(f"| {label} | {join} | {own} | {cell} |")
     lines += ["", "## Does COT keep its d = 0 success up to d = 4?", ""]
     for label in ("COT midpoint-2", "COT euler-1"):
         for join in ("rtc", "best_of_n"):
@@ -529,7 +549,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     agents, budgets = quick_agents() if args.quick else load_agents(Path(args.models))
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
-    resumed = state_path.exists() and not args.quick
+    resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
     data["latency_ms"] = latency_table(agents, args.quick, data["latency_ms"])
     if not data["sizes"] and not args.no_sizes:

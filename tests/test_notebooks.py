@@ -21,6 +21,7 @@ def test_notebooks_are_found():
         "diversity.ipynb",
         "nfe_sweep.ipynb",
         "quickstart.ipynb",
+        "realtime.ipynb",
     ]
 
 
@@ -53,7 +54,9 @@ def test_notebook_runs_at_ci_budget(path, tmp_path, monkeypatch):
     if path.stem == "couplings":
         assert sum("image/png" in o.data for o in images) == 2, "pairings and transport figures"
         assert all((run / f"moons-{c}.zip").is_file() for c in ("independent", "ot", "cot"))
-    if path.stem in ("diversity", "nfe_sweep"):  # they plot the committed results
+    if path.stem == "realtime":  # curves from the committed results, a rollout under delay
+        assert sum("image/png" in o.data for o in images) == 3, "curves, frames, pusher paths"
+    if path.stem in ("diversity", "nfe_sweep", "realtime"):  # they plot the committed results
         assert not run.exists()
     if path.stem == "diversity":
         assert sum("image/png" in o.data for o in images) == 3, "maze and push-T bars, paths"

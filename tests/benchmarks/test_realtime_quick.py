@@ -2,9 +2,11 @@
 
 import json
 
+import pytest
 from benchmark_test_utils import run_script
 
 
+@pytest.mark.slow  # about 3 CPU minutes: three agents, five samplers, 30 evaluations
 def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path):
     run_script("realtime.py", "--quick", "--out", str(tmp_path))
     data = json.loads((tmp_path / "realtime_quick.json").read_text())
