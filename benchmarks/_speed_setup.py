@@ -108,3 +108,10 @@ def summary(times: list[float]) -> dict[str, float]:
         "p95_ms": 1e3 * float(np.percentile(times, 95)),
         "n": len(times),
     }
+
+
+def predict_latency(agent: BaseAgent, window: Any, calls: int, warmup: int = 2) -> list[float]:
+    """Wall seconds of ``calls`` batch-1 ``predict`` calls on one obs window (after warm-up)."""
+    chunk, _ = agent.predict(window)
+    assert chunk.shape == (HORIZON, ACT_DIM)
+    return call_times(lambda: agent.predict(window), calls, warmup)
