@@ -72,6 +72,7 @@ nav:
       - push-T expert: results/pusht_expert.md
       - Scripted experts: results/experts.md
       - Datasets (LeRobot AV1 vs Minari): results/datasets.md
+      - Real-time control: results/realtime.md
   - Reference:
       - Command line: cli.md
       - Agents: api/agents.md
