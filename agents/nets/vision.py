@@ -13,6 +13,7 @@ network `agents.nets.conv.SmallConvNet` (``"small-cnn"``).
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping, Sequence
 from math import prod
 from typing import Any
@@ -91,6 +92,13 @@ class MultiImageObsEncoder(nn.Module):
         if backbone_kwargs and backbone == "resnet18":
             raise ValueError(
                 f"the resnet18 backbone takes no settings, got {dict(backbone_kwargs)}"
+            )
+        settings = [p for p in inspect.signature(_BACKBONES[backbone]).parameters][1:]
+        unknown = sorted(set(backbone_kwargs or {}) - set(settings))
+        if unknown:
+            raise ValueError(
+                f"backbone_kwargs {unknown} are not settings of {backbone!r}; expected some "
+                f"of {settings}"
             )
         if "obs" not in shape_meta:
             raise ValueError(f"shape_meta needs an 'obs' entry, got keys {list(shape_meta)}")

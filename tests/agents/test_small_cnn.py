@@ -74,6 +74,8 @@ def test_encoder_with_small_cnn_output_dim_and_errors() -> None:
         MultiImageObsEncoder(SHAPE_META, n_obs_steps=2, backbone="vgg")
     with pytest.raises(ValueError, match="resnet18 backbone takes no settings"):
         MultiImageObsEncoder(SHAPE_META, 2, backbone_kwargs={"widths": (16,)})
+    with pytest.raises(ValueError, match=r"\['width'\] are not settings of 'small-cnn'"):
+        MultiImageObsEncoder(SHAPE_META, 2, backbone="small-cnn", backbone_kwargs={"width": 8})
 
 
 def test_agent_with_small_cnn_trains_saves_and_loads(tmp_path) -> None:
