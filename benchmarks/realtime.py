@@ -373,7 +373,9 @@ def report(data: dict[str, Any], out: Path, stem: str) -> None:
         "Median wall time of one chunk request at batch 1 (default `predict` path, one torch "
         "thread, while other jobs shared the 2 cores: treat them as upper bounds; `rtc` "
         "always runs eagerly, it needs gradients), and the delay at 10 Hz, "
-        "`d = ceil(latency / 100 ms)`:",
+        "`d = ceil(latency / 100 ms)`. On a shared machine they vary several-fold between "
+        "calls of this script (the rtc and best_of_n rows most); the fixed-d cells below do "
+        "not depend on them:",
         "",
         "| sampler | path | switch / ensemble ms | rtc ms | best_of_n (8) ms | d (switch) | "
         "d (rtc) |",

@@ -120,3 +120,11 @@ def test_threaded_runtime_executes_the_simulated_actions(kind, join, tmp_path_fa
                 obs, *_ = env.step(action)
         actions[name] = np.stack(executed)
     np.testing.assert_array_equal(actions["simulated"], actions["threaded"])
+
+
+def test_every_task_states_its_control_rate():
+    from cot_gym.tasks import list_tasks
+
+    rates = {name: get_task(name).control_hz for name in list_tasks()}
+    assert rates["pusht"] == 10.0 and rates["fetch-push"] == 25.0
+    assert all(rate is not None and rate > 0 for rate in rates.values()), rates
