@@ -60,6 +60,9 @@ def test_ddim_spends_exactly_nfe_steps_at_dp_step_indices(monkeypatch: pytest.Mo
         return net_forward(sample, timestep, global_cond)
 
     monkeypatch.setattr(agent.inference_model, "forward", spy)
+    # A TorchScript trace calls the network once per step; ONNX export then checks the graph
+    # against an eager run, which would count every step twice.
+    agent.predict_backend = "torchscript"
     obs = np.zeros((2, 3), np.float32)
     # DDIM 100 on the eager path: tracing its 100 unrolled calls would take a minute here.
     for nfe, fast in ((1, True), (2, True), (4, True), (20, True), (100, False)):

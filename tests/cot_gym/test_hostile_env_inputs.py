@@ -223,7 +223,7 @@ CLI_CASES = {
     ),
     "bad-option-value": (
         lambda tmp: ["train", "--steps", "0"],
-        "cot-gym train: error: argument --steps: expected an integer >= 1, got 0",
+        "cot-gym train: error: argument --steps: expected an integer >= 1, got '0'",
     ),
     "unknown-benchmark": (lambda tmp: ["bench", "nope"], "cot-gym bench: error: unknown benchmark"),
 }
