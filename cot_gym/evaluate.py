@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
 from cot_gym.eval_results import EpisodeResult, EvalResult, results_table
+from cot_gym.suites.rendering import render_frame
 from cot_gym.tasks import TaskSpec, default_is_success, get_task
 from cot_gym.trajectory_variance import normalize_actions, trajectory_variance
 from cot_gym.wrappers.async_chunk import AsyncExecution
@@ -382,7 +383,7 @@ class _Rollouts:
             return
         if isinstance(self.envs, gym.vector.SyncVectorEnv):
             # Render only the recorded envs: a frame costs more than a step.
-            frames = {i: self.envs.envs[i].render() for i in slots}
+            frames = {i: render_frame(self.envs.envs[i]) for i in slots}
         else:
             frames = dict(enumerate(self.envs.call("render")))
         for i in slots:
