@@ -100,8 +100,11 @@ def onnx_bytes(
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", UserWarning)
+        # The wrapper in eval mode too: the exporter restores the exported module's mode
+        # afterwards, and a wrapper left in training mode would switch the agent's network
+        # (random crops included) to training for every later eager call.
         torch.onnx.export(
-            _PositionalSampler(sampler.eval()),
+            _PositionalSampler(sampler).eval(),
             inputs,
             buffer,
             input_names=names,

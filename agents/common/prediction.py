@@ -6,9 +6,10 @@ the normalisers change; ``agent.fast_predict = False`` runs the eager path. The 
 ``agent.predict_backend``:
 
 - ``"auto"`` (default): ``"onnxruntime"`` on the CPU, where it is the fastest path, provided its
-  first result for each graph equals the eager sampler's within `AUTO_ONNX_TOLERANCE` (checked
-  when the graph is built; otherwise ``"torchscript"``, with a warning); ``"torchscript"``
-  on other devices. Seeded predictions are reproducible per backend, not across them.
+  first result for each graph equals the eager sampler's within `AUTO_ONNX_TOLERANCE`
+  normalised action units (checked when the graph is built; otherwise ``"torchscript"``, with
+  a warning); ``"torchscript"`` on other devices. Seeded predictions are reproducible per
+  backend, not across them.
 - ``"torchscript"``: the sampler traced to one TorchScript graph
   (`agents.common.inference`), sharing the live weights; its results equal the eager path's
   bit for bit. Image policies on the CPU run it frozen and optimised for inference
@@ -62,9 +63,10 @@ if TYPE_CHECKING:
 #: Where the fast path's graph runs (see the module docstring).
 PREDICT_BACKENDS = ("auto", "torchscript", "onnxruntime")
 
-#: How far ``"auto"`` lets ONNX Runtime's first chunks stray from the eager sampler's (absolute,
-#: in env units, after a relative 1e-4), before it settles on TorchScript instead.
-AUTO_ONNX_TOLERANCE = 1e-4
+#: How far ``"auto"`` lets ONNX Runtime's first chunks stray from the eager sampler's, in
+#: normalised action units (the demos' action range spans 2): 1e-3 is 0.05 % of the range,
+#: far below any controller's resolution, and above float32 rounding through a deep network.
+AUTO_ONNX_TOLERANCE = 1e-3
 
 #: Suffixes `PredictionMixin.export` writes: TorchScript ones, then ONNX.
 TORCHSCRIPT_SUFFIXES = (".pt", ".pth", ".torchscript")
@@ -102,13 +104,22 @@ def onnxruntime_available() -> bool:
 
 
 def _agrees(
-    graph: OnnxSampler, sampler: ChunkSampler, obs: dict[str, torch.Tensor], noise: torch.Tensor
+    agent: BaseAgent,
+    graph: OnnxSampler,
+    sampler: ChunkSampler,
+    obs: dict[str, torch.Tensor],
+    noise: torch.Tensor,
 ) -> bool:
-    """Whether the ONNX graph's chunks match the eager sampler's on these inputs."""
+    """Whether the ONNX graph's chunks match the eager sampler's on these inputs.
+
+    Compared in normalised action units, so the test means the same for actions in metres or
+    in pixels.
+    """
     with torch.no_grad():
         eager = sampler(obs, noise).cpu().numpy()
     fast = graph({k: v.cpu().numpy() for k, v in obs.items()}, noise.cpu().numpy())
-    return bool(np.allclose(fast, eager, rtol=1e-4, atol=AUTO_ONNX_TOLERANCE))
+    normalize = agent.action_normalizer.normalize
+    return bool(np.max(np.abs(normalize(fast) - normalize(eager))) <= AUTO_ONNX_TOLERANCE)
 
 
 class PredictionMixin:
@@ -349,7 +360,7 @@ class PredictionMixin:
                 for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
                     del self._traced_samplers[key]
                 graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
-                if self.predict_backend == "auto" and not _agrees(graph, sampler, obs, noise):
+                if self.predict_backend == "auto" and not _agrees(self, graph, sampler, obs, noise):
                     warnings.warn(
                         "predict_backend='auto': ONNX Runtime's chunks differ from the eager "
                         f"sampler's by more than {AUTO_ONNX_TOLERANCE}; using TorchScript",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -99,3 +101,29 @@ def test_agent_with_small_cnn_trains_saves_and_loads(tmp_path) -> None:
     after, _ = loaded.predict(obs, deterministic=True)
     assert before.shape == (3, 2) and np.isfinite(before).all()
     np.testing.assert_array_equal(before, after)
+
+
+def test_the_default_cpu_path_is_onnxruntime_and_leaves_the_network_in_eval_mode() -> None:
+    # A random crop in training mode makes every eager call differ: building the ONNX graph
+    # must not leave the network training (the exporter restores its wrapper's mode).
+    policy_kwargs = {
+        **PUSHT_PIXEL_CPU_RECIPE["policy_kwargs"],
+        "preset": "tiny",
+        "obs_encoder_kwargs": {"backbone": "small-cnn", "crop_shape": (12, 12),
+                               "backbone_kwargs": {"widths": (16, 32), "patch": 2}},
+    }  # fmt: skip
+    agent = make_agent(CotAgent, "CnnUnetPolicy", batch_size=8, policy_kwargs=policy_kwargs)
+    agent.learn(random_episodes(images=True), 2, progress_bar=False)
+    rng = np.random.default_rng(2)
+    obs = {
+        "image": rng.integers(0, 256, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
+        "state": rng.normal(size=(2, 3)).astype(np.float32),
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fall back to TorchScript
+        fast, _ = agent.predict(obs, deterministic=True)
+    assert [key[2] for key in agent._traced_samplers] == ["onnxruntime"]
+    network = agent.ema.averaged if agent.ema is not None else agent.policy
+    assert not any(m.training for m in network.modules())
+    agent.fast_predict = False
+    np.testing.assert_allclose(fast, agent.predict(obs, deterministic=True)[0], atol=1e-4)
