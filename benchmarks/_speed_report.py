@@ -186,7 +186,14 @@ def markdown(results: dict) -> str:
         "## Predict latency per chunk (batch 1, warm, CPU)",
         "",
         "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
-        "unnormalisation) on the eager path (`agent.fast_predict = False`), the default fast "
+        "unnormalisation) on "
+        + (
+            "the default path (nothing set: `predict_backend=\"auto\"`, in brackets the "
+            "backend it chose), "
+            if has_default
+            else ""
+        )
+        + "the eager path (`agent.fast_predict = False`), the TorchScript fast "
         "path (the fixed-NFE sampler traced to one TorchScript graph, "
         "`agents.common.inference`) and the ONNX Runtime fast path "
         '(`agent.predict_backend = "onnxruntime"`, `agents.common.onnx_runtime`), and the '
