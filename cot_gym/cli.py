@@ -460,8 +460,9 @@ def _add_export(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Load an agent and write its policy at its (or the given) solver and NFE as a file "
             "that runs without cot-gym: --out ending in .onnx gives an ONNX model for "
-            "onnxruntime (inputs obs.<key> and noise, output chunks), any "
-            "other suffix a TorchScript file for torch.jit.load. Normalisation is inside both."
+            "onnxruntime (inputs obs.<key> and noise, output chunks), .pt (or .pth, "
+            ".torchscript) a TorchScript file for torch.jit.load; any other suffix is refused. "
+            "Normalisation is inside both."
         ),
         formatter_class=HelpFormatter,
     )

@@ -16,6 +16,14 @@ from agents.nets.conv import SmallConvNet, SpatialSoftmax
 from agents.nets.vision import _BACKBONES, MultiImageObsEncoder
 from cot_gym.tasks import PUSHT_PIXEL_CPU_RECIPE
 
+#: The CPU recipe's policy at a test's size: tiny U-Net, a 2-width small-cnn on a 12x12 crop.
+TINY_SMALL_CNN_KWARGS = {
+    **PUSHT_PIXEL_CPU_RECIPE["policy_kwargs"],
+    "preset": "tiny",
+    "obs_encoder_kwargs": {"backbone": "small-cnn", "crop_shape": (12, 12),
+                           "backbone_kwargs": {"widths": (16, 32), "patch": 2}},
+}  # fmt: skip
+
 SHAPE_META = {"obs": {"pixels": {"shape": (3, 96, 96), "type": "rgb"},
                       "agent_pos": {"shape": (2,)}}}  # fmt: skip
 
@@ -81,12 +89,7 @@ def test_encoder_with_small_cnn_output_dim_and_errors() -> None:
 
 
 def test_agent_with_small_cnn_trains_saves_and_loads(tmp_path) -> None:
-    policy_kwargs = {
-        **PUSHT_PIXEL_CPU_RECIPE["policy_kwargs"],
-        "preset": "tiny",
-        "obs_encoder_kwargs": {"backbone": "small-cnn", "crop_shape": (12, 12),
-                               "backbone_kwargs": {"widths": (16, 32), "patch": 2}},
-    }  # fmt: skip
+    policy_kwargs = TINY_SMALL_CNN_KWARGS
     agent = make_agent(CotAgent, "CnnUnetPolicy", batch_size=8, policy_kwargs=policy_kwargs)
     agent.learn(random_episodes(images=True), 3, progress_bar=False)
     assert isinstance(agent.policy.obs_encoder.backbones["image"], SmallConvNet)
@@ -106,12 +109,7 @@ def test_agent_with_small_cnn_trains_saves_and_loads(tmp_path) -> None:
 def test_the_default_cpu_path_is_onnxruntime_and_leaves_the_network_in_eval_mode() -> None:
     # A random crop in training mode makes every eager call differ: building the ONNX graph
     # must not leave the network training (the exporter restores its wrapper's mode).
-    policy_kwargs = {
-        **PUSHT_PIXEL_CPU_RECIPE["policy_kwargs"],
-        "preset": "tiny",
-        "obs_encoder_kwargs": {"backbone": "small-cnn", "crop_shape": (12, 12),
-                               "backbone_kwargs": {"widths": (16, 32), "patch": 2}},
-    }  # fmt: skip
+    policy_kwargs = TINY_SMALL_CNN_KWARGS
     agent = make_agent(CotAgent, "CnnUnetPolicy", batch_size=8, policy_kwargs=policy_kwargs)
     agent.learn(random_episodes(images=True), 2, progress_bar=False)
     rng = np.random.default_rng(2)
