@@ -18,7 +18,9 @@ import torch
 from agents import CotAgent
 from cot_gym.cli import main
 
-STEPS, EVERY = 200, 10
+#: A step of this tiny model takes milliseconds: the kill lands in the first quarter of the
+#: run, so hundreds of steps (seconds, even on a loaded CI machine) are still to go then.
+STEPS, EVERY = 1000, 10
 
 
 def train_argv(root: Path, out: str) -> list[str]:
@@ -60,8 +62,8 @@ def uninterrupted(tmp_path_factory) -> Path:
 def test_a_killed_run_resumed_from_its_last_checkpoint_ends_identical(uninterrupted):
     root, run = uninterrupted, uninterrupted / "killed"
     rng = random.Random()
-    # Checkpoints written before the kill; at least half the run is still to go then.
-    kill_after = rng.randint(1, STEPS // EVERY // 2)
+    # Checkpoints written before the kill; three quarters of the run are still to go then.
+    kill_after = rng.randint(1, STEPS // EVERY // 4)
     killed = cli(train_argv(root, "killed"))
     deadline = time.monotonic() + 300
     while len(checkpoints(run)) < kill_after and killed.poll() is None:
