@@ -153,13 +153,19 @@ def write_markdown(results: dict[str, Any], path: Path, planned: Sequence[str]) 
             f"## {task} ({t['obs_mode']} observations)",
             "",
             f"{t['demos']} demos (expert seeds 0-{t['demos_collected'] - 1}, successful ones "
-            f"kept), {t['steps']} steps of batch {a['batch_size']}, `{network}`, lr "
+            f"kept), {t['steps']} steps"
+            + (
+                f" (of a {a['lr_schedule_steps']:,}-step learning-rate schedule)"
+                if a.get("lr_schedule_steps")
+                else ""
+            )
+            + f" of batch {a['batch_size']}, `{network}`, lr "
             f"{a['learning_rate']:g}, chunks of {a['horizon']} actions from "
             f"{a['n_obs_steps']} observations ({a['n_action_steps']} executed); training "
             f"seeds {all_seeds}; "
             f"{', '.join(map(str, t['eval_episodes']))} evaluation episodes per sampler."
             + (
-                " Trained by `benchmarks/pusht_recipe.py` and taken over with `import-recipe`"
+                " Trained as a learning curve's runs and taken over with `import-recipe`"
                 " (the same settings; evaluated here): "
                 + ", ".join(f"{run} from `{src}`" for run, src in t["imported"].items())
                 + "."

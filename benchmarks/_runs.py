@@ -41,11 +41,15 @@ from cot_gym.train import (
 @dataclass(frozen=True)
 class Budget:
     """Demos collected (expert episodes, seeds 0 ..), gradient steps and, where the task's
-    own would not fit the CPU, the batch size (None: the task's) of one run."""
+    own would not fit the CPU, the batch size (None: the task's) of one run; with
+    ``schedule_steps``, the run is the first ``steps`` of a learning-rate schedule that
+    many steps long (a learning curve's run stopped early), else the schedule ends at
+    ``steps``."""
 
     demos: int
     steps: int
     batch_size: int | None = None
+    schedule_steps: int | None = None
 
 
 #: ``--methods`` keys (those of `cot_gym.train.METHODS`) -> the names the tables use.
@@ -254,11 +258,13 @@ SHARED_SETTINGS = (
     "n_obs_steps",
     "n_action_steps",
     "ema",
+    "lr_schedule_steps",
 )
 
 
 def shared_settings(agent: dict[str, Any]) -> dict[str, Any]:
     """A run's :data:`SHARED_SETTINGS`, its network's preset expanded (`resolved_network`)."""
-    shared = {k: agent[k] for k in SHARED_SETTINGS}
+    # Records written before a setting was shared lack it: they ran with its default, None.
+    shared = {k: agent.get(k) for k in SHARED_SETTINGS}
     shared["policy_kwargs"] = resolved_network(shared["policy_kwargs"])
     return shared

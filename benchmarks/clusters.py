@@ -467,7 +467,7 @@ def summarise_task(task: str, runs: dict[str, dict[str, Any]]) -> dict[str, Any]
 
 
 def _shared(agent: dict[str, Any]) -> dict[str, Any]:
-    return {k: agent[k] for k in SHARED_SETTINGS}
+    return {k: agent.get(k) for k in SHARED_SETTINGS}
 
 
 def report(out: Path, results_dir: Path, batches: int) -> None:

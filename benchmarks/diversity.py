@@ -193,7 +193,7 @@ def evaluate_model(
         "nfe": nfe,
         "n_episodes": len(episodes),
         "model_step": agent.num_timesteps,
-        "agent": {k: config[k] for k in SHARED_SETTINGS},
+        "agent": {k: config.get(k) for k in SHARED_SETTINGS},
         "success": float(np.mean([e["success"] for e in episodes])),
         "shares": shares_of(labels, part.names),
         "trajectory_variance": trajectory_variance(

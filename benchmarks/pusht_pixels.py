@@ -272,13 +272,7 @@ def conditions(args: argparse.Namespace) -> None:
                 )
             builder = agent._batch_builder(agent_windows, fitted)
             crossing = pusht_recipe.record_crossing_pairs(builder.coupling)
-            costs = []
-            for b in range(args.batches):
-                batch = builder(np.random.default_rng([args.seed, b]))
-                x1 = batch["actions"].reshape(batch_size, -1)
-                x0 = batch["noise"].reshape(batch_size, -1)
-                costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
-            row["pair_cost"] = float(np.mean(costs))
+            row["pair_cost"] = pusht_recipe.mean_pair_cost(builder, args.batches, args.seed)
             row["cross_cluster_pairs"] = float(np.mean(crossing)) if crossing else None
             rows.append(row)
             print(json.dumps(row), flush=True)

@@ -318,6 +318,18 @@ def record_crossing_pairs(coupling: Any) -> list[float]:
     return shares
 
 
+def mean_pair_cost(builder: Any, batches: int, seed: int) -> float:
+    """Mean ``||x0 - x1||^2`` over ``batches`` training batches of ``builder`` (seeded
+    ``[seed, b]``): how far apart the (noise, chunk) pairs its coupling builds are."""
+    costs = []
+    for b in range(batches):
+        batch = builder(np.random.default_rng([seed, b]))
+        x1 = batch["actions"].reshape(len(batch["actions"]), -1)
+        x0 = batch["noise"].reshape(len(batch["noise"]), -1)
+        costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
+    return float(np.mean(costs))
+
+
 def coupling_costs(args: argparse.Namespace) -> None:
     """Mean ``||x0 - x1||^2`` of the pairs each coupling builds on the recipe's demos.
 
@@ -338,12 +350,7 @@ def coupling_costs(args: argparse.Namespace) -> None:
         windows = agent._setup(demos)
         builder = agent._batch_builder(windows, agent._prepare_training(windows))
         crossing = record_crossing_pairs(builder.coupling)
-        costs = []
-        for b in range(args.batches):
-            batch = builder(np.random.default_rng([args.seed, b]))
-            x1 = batch["actions"].reshape(batch_size, -1)
-            x0 = batch["noise"].reshape(batch_size, -1)
-            costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
+        cost = mean_pair_cost(builder, args.batches, args.seed)
         sharing = residual = None
         if builder.conditions is not None:
             # The condition variance the clusters leave unexplained: how unlike one another
@@ -360,7 +367,7 @@ def coupling_costs(args: argparse.Namespace) -> None:
                 "coupling": coupling,
                 "n_clusters": k if coupling == "cot" else None,
                 "batch_size": batch_size,
-                "pair_cost": float(np.mean(costs)),
+                "pair_cost": cost,
                 "batch_per_cluster": sharing,
                 "within_cluster_variance": residual,
                 "cross_cluster_pairs": float(np.mean(crossing)) if crossing else None,

@@ -2,7 +2,7 @@
 
 For each task (push-T with keypoint observations, PointMaze Medium, Fetch push, Meta-World
 push, pick-place and assembly, each in its default low-dim observation mode, and push-T on
-pixels at a reduced budget), every method
+pixels), every method
 trains on the same demos with the same network, batch, learning rate and number of steps:
 the task's own recipe (`cot_gym.tasks.TaskSpec.agent_settings`: on push-T the ``"small"``
 ``UnetPolicy``, lr 5e-4, batch 64; elsewhere ``MlpPolicy``, width 256, 3 blocks, lr 1e-3,
@@ -26,10 +26,11 @@ Default budgets (one process, one torch thread, batches built in-process):
   (about an hour of one core per method there: the task's budget is the recipe's);
 - the other tasks: 200 demos and 30,000 steps of the MLP, under half an hour per method;
 - ``pusht-pixels``: push-T on camera frames plus the agent's position (``pixels_agent_pos``)
-  through the task's pixel network (``CnnUnetPolicy``: ResNet-18 encoder per frame, the
-  "cpu" U-Net) with COT's conditions from the image PCA, at a reduced, stated budget of
-  100 demos and 500 steps of batch 32 (a step costs about 2 s of one core; the report
-  marks these numbers as a pipeline check, not a comparison);
+  through the task's CPU image recipe (`cot_gym.tasks.PUSHT_PIXEL_CPU_RECIPE`: the
+  ``small-cnn`` encoder per frame, the "small" U-Net, batch 64) with COT's conditions from
+  the image PCA: 1000 demos and the first 15,000 steps of a 50,000-step schedule, the
+  runs of ``benchmarks/pusht_pixels.py`` (``import-recipe --tasks pusht-pixels``; about
+  half an hour of one core per method);
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second; a seed whose
   record the results JSON keeps at the same budget is not trained again, see below).
 
@@ -45,10 +46,11 @@ core each; separate invocations for different tasks or methods may share ``--out
 cached runs and the run records the previous JSON twin kept (key ``runs``: every record a
 report shows, episodes included), so a table survives a deleted cache or runs trained on
 another machine; a cached run replaces the kept record of its (task, method, seed).
-``import-recipe`` takes the finished runs of ``pusht_recipe.py`` (same demos, network,
-batch, lr and steps as this script's push-T runs; refused otherwise) as this script's
-push-T runs, so an hour of training per method is not spent twice; their records name
-where they came from, and a ``run`` evaluates them like any other.
+``import-recipe`` takes the learning-curve runs of ``pusht_recipe.py`` (push-T) or
+``pusht_pixels.py`` (``--tasks pusht-pixels``) at this script's steps (same demos, network,
+batch, lr and schedule; refused otherwise) as this script's runs of the task, so an hour of
+training per method is not spent twice; their records name where they came from, and a
+``run`` evaluates them like any other.
 ``--quick`` runs the whole pipeline on tiny budgets (push-T and PointMaze Medium, 3 demos,
 20 steps, 2 evaluation episodes of at most 40 env steps) into ``runs/success_vs_nfe_quick``
 and its ``results/`` folder, never ``docs/results`` unless ``--results`` names it
@@ -58,6 +60,7 @@ and its ``results/`` folder, never ``docs/results`` unless ``--results`` names i
     python benchmarks/success_vs_nfe.py --tasks pusht --methods cot dp --seeds 2
     python benchmarks/success_vs_nfe.py report                 # tables and plots only
     python benchmarks/success_vs_nfe.py import-recipe          # pusht_recipe.py's push-T runs
+    python benchmarks/success_vs_nfe.py import-recipe --tasks pusht-pixels
     python benchmarks/success_vs_nfe.py --quick --out /tmp/q   # minutes, for CI
 """
 
@@ -95,6 +98,9 @@ from _stats import compare, spread
 from cot_gym.tasks import get_task
 from cot_gym.train import EVAL_SEED, TrainSettings, load_agent
 
+#: push-T pixels: the learning curves' runs of `benchmarks/pusht_pixels.py` (a 50,000-step
+#: schedule), taken at the step where every method's curve was recorded.
+PIXEL_STEPS, PIXEL_SCHEDULE_STEPS = 15_000, 50_000
 #: Default budget per benchmark task (see the module docstring for the CPU minutes).
 TASKS = {
     "pusht": Budget(demos=1000, steps=30_000),
@@ -103,15 +109,14 @@ TASKS = {
     "mw-push": Budget(demos=200, steps=30_000),
     "mw-pick-place": Budget(demos=200, steps=30_000),
     "mw-assembly": Budget(demos=200, steps=30_000),
-    "pusht-pixels": Budget(demos=100, steps=500, batch_size=32),
+    "pusht-pixels": Budget(demos=1000, steps=PIXEL_STEPS, schedule_steps=PIXEL_SCHEDULE_STEPS),
 }
 #: Benchmark tasks that are a registry task in another observation mode than its first.
 OBS_VARIANTS = {"pusht-pixels": ("pusht", "pixels_agent_pos")}
-#: Tasks whose default budget is far below what the method needs, and why.
-REDUCED_BUDGETS = {
-    "pusht-pixels": "a reduced budget: a pixel training step (ResNet-18 encoder, batch 32) "
-    "costs about 2 s of one CPU core, so these runs show that the pixel pipeline works "
-    "end to end, not how the methods compare once trained",
+#: Where `import-recipe` takes each task's runs from by default, and the script that ran them.
+RECIPE_RUNS = {
+    "pusht": ("runs/pusht_recipe/unet1m-d1000-x2", "benchmarks/pusht_recipe.py"),
+    "pusht-pixels": ("runs/pusht_pixels/cnn-d1000", "benchmarks/pusht_pixels.py"),
 }
 QUICK_TASKS = ("pusht", "pointmaze-medium")
 QUICK_BUDGET = Budget(demos=3, steps=20)
@@ -158,7 +163,8 @@ def run_one(
         device="cpu",
         num_workers=0,
     )
-    train_cpu_s = train_run(settings, dataset, run_dir)
+    schedule = {} if budget.schedule_steps is None else {"lr_schedule_steps": budget.schedule_steps}
+    train_cpu_s = train_run(settings, dataset, run_dir, agent_kwargs=schedule)
     if train_cpu_s is not None:
         print(f"trained {task} {run_dir.name} in {train_cpu_s / 60:.1f} CPU min", flush=True)
     path = run_dir / RUN_FILE
@@ -200,23 +206,25 @@ def run_one(
         )
 
 
-def import_recipe(recipe: Path, out: Path) -> list[Path]:
-    """Take `pusht_recipe.py`'s finished push-T runs under ``recipe`` as this script's.
+def import_recipe(task: str, recipe: Path, out: Path) -> list[Path]:
+    """Take the finished learning-curve runs of ``task`` under ``recipe`` as this script's.
 
-    A recipe run trained with this script's push-T settings (`recipe_settings`: the task's
-    demos, network, batch, lr, chunking and steps; no time or coupling-batch options; all
-    its steps done) *is* the run this script would train: its ``model.zip`` is copied to
-    ``out/pusht/<method>-s<seed>/`` with an ``evals.json`` header that names where it came
-    from (``imported_from``) and its training CPU time from the recipe's curve; the
-    evaluations are then this script's own.
-    A method already under ``out`` is left alone, a run short of its steps (or not yet
-    saved) is skipped by name, so a folder where runs still train can be imported from,
-    and a run of other settings is refused.
+    push-T's come from `pusht_recipe.py`, push-T pixels' from `pusht_pixels.py`
+    (:data:`RECIPE_RUNS`). A run trained with this script's settings for the task
+    (`recipe_settings`: the task's demos, network, batch, lr, chunking and schedule; no
+    time or coupling-batch options) whose saved model is at the budget's steps *is* the
+    run this script would train: its ``model.zip`` is copied to ``out/<task>/<method>-s<seed>/``
+    with an ``evals.json`` header that names where it came from (``imported_from``) and its
+    training CPU time from the run's curve; the evaluations are then this script's own.
+    A method already under ``out`` is left alone, a run at another step (or not yet saved)
+    is skipped by name, so a folder where runs still train can be imported from, and a run
+    of other settings is refused.
     """
     import agents
 
-    budget, needed = TASKS["pusht"], recipe_settings()
-    network = resolved_network(get_task("pusht").agent_settings()["policy_kwargs"])
+    budget, needed = TASKS[task], recipe_settings(task)
+    name, obs_mode = task_and_mode(task)
+    network = resolved_network(get_task(name).agent_settings(obs_mode, cpu=True)["policy_kwargs"])
     imported = []
     for config_path in sorted(recipe.glob("*-s*/config.json")):
         run_dir = config_path.parent
@@ -228,8 +236,8 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
             if config.get(key) is not None:
                 differ[key] = config[key]
         if differ:
-            raise SystemExit(f"{run_dir} is not this script's push-T run: (saved, needed) {differ}")
-        target = out / "pusht" / run_dir.name
+            raise SystemExit(f"{run_dir} is not this script's {task} run: (saved, needed) {differ}")
+        target = out / task / run_dir.name
         if (target / "model.zip").exists():
             continue
         if not (run_dir / "model.zip").exists():
@@ -237,17 +245,18 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
             continue
         agent = agents.load(run_dir / "model.zip", device="cpu")
         if agent.num_timesteps != budget.steps:
-            # Still training (or stopped early): its model is not this script's run yet.
+            # Still training (or stopped elsewhere): its model is not this script's run.
             print(f"skipped {run_dir}: at step {agent.num_timesteps} of {budget.steps}", flush=True)
             continue
         curve = [json.loads(line) for line in (run_dir / "curve.jsonl").read_text().splitlines()]
+        at_budget = next(p for p in curve if p["step"] == budget.steps)
         target.mkdir(parents=True, exist_ok=True)
         # The header first: a model.zip without it would be taken for an unrecorded run.
         write_json(target / RUN_FILE, {
-            "task": "pusht", "method": config["method"], "seed": config["seed"],
-            "obs_mode": "keypoints", "demos_collected": config["pool"],
+            "task": task, "method": config["method"], "seed": config["seed"],
+            "obs_mode": obs_mode, "demos_collected": config["pool"],
             "demos": config["episodes"], "steps": budget.steps, "quick": False,
-            "train_cpu_s": curve[-1]["train_cpu_s"], "machine": config["machine"],
+            "train_cpu_s": at_budget["train_cpu_s"], "machine": config["machine"],
             "trained_at": config["date"], "imported_from": repo_relative(run_dir),
             "agent": asdict(agent.config), "evals": {},
         })  # fmt: skip
@@ -259,16 +268,18 @@ def import_recipe(recipe: Path, out: Path) -> list[Path]:
     return imported
 
 
-def recipe_settings() -> dict[str, Any]:
-    """The `pusht_recipe.py run` arguments of this script's push-T run (all but the network)."""
-    task, budget = get_task("pusht"), TASKS["pusht"]
-    agent = task.agent_settings()
+def recipe_settings(task: str) -> dict[str, Any]:
+    """The learning-curve script's ``run`` arguments of this script's ``task`` run (all but
+    the network): its ``steps`` are the schedule's length."""
+    name, obs_mode = task_and_mode(task)
+    budget = TASKS[task]
+    agent = get_task(name).agent_settings(obs_mode, cpu=True)
     return {
-        "obs": task.default_obs_mode, "episodes": budget.demos, "pool": budget.demos,
-        "steps": budget.steps, "policy": agent["policy"], "batch_size": agent["batch_size"],
-        "lr": agent["learning_rate"], "horizon": agent["horizon"],
-        "n_obs_steps": agent["n_obs_steps"], "n_action_steps": agent["n_action_steps"],
-        "lr_warmup_steps": None, "n_clusters": None,
+        "obs": obs_mode, "episodes": budget.demos, "pool": budget.demos,
+        "steps": budget.schedule_steps or budget.steps, "policy": agent["policy"],
+        "batch_size": agent["batch_size"], "lr": agent["learning_rate"],
+        "horizon": agent["horizon"], "n_obs_steps": agent["n_obs_steps"],
+        "n_action_steps": agent["n_action_steps"], "lr_warmup_steps": None, "n_clusters": None,
     }  # fmt: skip
 
 
@@ -350,8 +361,6 @@ def task_notes(
             f"quick mode (tiny budgets, episodes of at most {QUICK_EPISODE_STEPS} env steps):"
             " these numbers say nothing about the methods"
         )
-    elif task in REDUCED_BUDGETS:
-        notes.append(REDUCED_BUDGETS[task])
     elif (
         default is not None
         and any(demos < default.demos or steps < default.steps for _, demos, steps in budgets)
@@ -403,7 +412,7 @@ def summarise(runs: dict[str, dict[str, list[dict[str, Any]]]]) -> dict[str, Any
             "demos": first["demos"],
             "demos_collected": first["demos_collected"],
             "steps": first["steps"],
-            "agent": {k: first["agent"][k] for k in SHARED_SETTINGS},
+            "agent": {k: first["agent"].get(k) for k in SHARED_SETTINGS},
             "eval_episodes": sorted(
                 {
                     e["n_episodes"]
@@ -461,6 +470,8 @@ def kept_record_covers(
     ):
         return False
     if budget.batch_size is not None and record["agent"]["batch_size"] != budget.batch_size:
+        return False
+    if record["agent"].get("lr_schedule_steps") != budget.schedule_steps:
         return False
     for solver, nfe in samplers_of(method):
         entry = record["evals"].get(label_of(solver, nfe), {})
@@ -604,10 +615,13 @@ def main(argv: list[str] | None = None) -> None:
         choices=["run", "report", "import-recipe"],
         default="run",
         help="run: train, evaluate, then report (default); report: tables only; "
-        "import-recipe: take pusht_recipe.py's finished push-T runs (--recipe) as this "
-        "script's (then `run --tasks pusht` evaluates them)",
+        "import-recipe: take the learning-curve runs of --tasks (pusht: pusht_recipe.py's, "
+        "pusht-pixels: pusht_pixels.py's; --recipe) as this script's (then `run --tasks "
+        "TASK` evaluates them)",
     )
-    parser.add_argument("--recipe", default="runs/pusht_recipe/unet1m-d1000-x2")
+    parser.add_argument(
+        "--recipe", default=None, help="import-recipe's runs folder (default: the task's)"
+    )
     parser.add_argument("--tasks", nargs="+", choices=list(TASKS), default=None)
     parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     parser.add_argument("--seeds", type=int, default=1, help="training seeds 0 .. N-1")
@@ -628,7 +642,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     torch.set_num_threads(1)
     if args.command == "import-recipe":
-        import_recipe(Path(args.recipe), out)
+        tasks = args.tasks or ["pusht"]
+        if not set(tasks) <= set(RECIPE_RUNS):
+            parser.error(f"import-recipe takes the tasks {list(RECIPE_RUNS)}, got {tasks}")
+        if len(tasks) > 1 and args.recipe:
+            parser.error("--recipe names one task's runs folder: import one task at a time")
+        for task in tasks:
+            import_recipe(task, Path(args.recipe or RECIPE_RUNS[task][0]), out)
         return
     if args.command == "run":
         tasks = args.tasks or (list(QUICK_TASKS) if args.quick else list(TASKS))
