@@ -19,7 +19,9 @@ class HelpFormatter(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         required_positional = not action.option_strings and action.nargs is None
-        if "default:" in text or action.default is argparse.SUPPRESS:
+        # A subcommand's line in the command list is an argparse pseudo-action, not an input.
+        subcommand = isinstance(action, argparse._SubParsersAction._ChoicesPseudoAction)
+        if "default:" in text or action.default is argparse.SUPPRESS or subcommand:
             return text
         if action.required or required_positional:
             return f"{text} (required)"

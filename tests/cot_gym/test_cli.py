@@ -61,6 +61,14 @@ def test_help_documents_every_option_with_its_default(name, capsys):
             assert flag in text, f"{name} --help does not show {flag}"
 
 
+def test_the_command_list_names_each_subcommand_without_input_markers(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert all(name in text for name in SUBCOMMAND_NAMES)
+    assert "(required)" not in text and "(default: none)" not in text
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """A 4-step tiny U-Net COT agent on 2 collected push-T demos, checkpointed every 2 steps."""
