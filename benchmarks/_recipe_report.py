@@ -57,17 +57,58 @@ def _run_key(run: dict[str, Any]) -> tuple[str, str, int]:
     return c["name"], c["method"], c["seed"]
 
 
+#: ``run`` arguments that do not change what a run trains (where its output goes, when a
+#: call stops, how it is evaluated); the others must match to call two runs the same run.
+UNTRAINED_ARGS = {
+    "command", "resume", "stop_at", "out", "threads", "eval_episodes", "final_samplers",
+}  # fmt: skip
+#: Config entries a run records about itself rather than about what it trains.
+RUN_FACTS = {"machine", "date", "resumed"}
+
+
+def _trained_settings(config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in UNTRAINED_ARGS | RUN_FACTS}
+
+
+def _reproduces(local: dict[str, Any], committed: dict[str, Any]) -> bool:
+    """Whether ``local`` is ``committed``'s run trained again: the same settings, and at
+    every step both evaluated, the same per-episode coverage at every sampler both ran."""
+    if _trained_settings(local["config"]) != _trained_settings(committed["config"]):
+        return False
+    earlier = {p["step"]: p for p in committed["points"]}
+    shared = [(p, earlier[p["step"]]) for p in local["points"] if p["step"] in earlier]
+    if not shared or len(shared) != len(local["points"]):
+        return False
+    for p, q in shared:
+        labels = [k for k in p if isinstance(p[k], dict) and k in q]
+        if not labels or any(
+            p[k]["episode_coverage"] != q[k]["episode_coverage"] for k in labels
+        ):
+            return False
+    return True
+
+
 def merge_committed(runs: list[dict[str, Any]], committed: Path) -> list[dict[str, Any]]:
     """``runs`` plus the runs of ``committed`` (an earlier report's JSON) not among them.
 
     ``runs/`` does not travel between machines, so a report keeps the committed runs whose
-    folders are gone; a run present locally replaces its committed record.
+    folders are gone; a run present locally replaces its committed record. Where the local
+    run is the committed one trained again (`_reproduces`: training is deterministic at a
+    fixed thread count) and stopped sooner, the committed points beyond its last step are
+    kept too, and the run says to which step it was reproduced (``reproduced_to``).
     """
     if not committed.exists():
         return runs
-    local = {_run_key(r) for r in runs}
-    kept = [r for r in json.loads(committed.read_text())["runs"] if _run_key(r) not in local]
-    return sorted(kept + runs, key=_run_key)
+    earlier = {_run_key(r): r for r in json.loads(committed.read_text())["runs"]}
+    merged = []
+    for run in runs:
+        old = earlier.pop(_run_key(run), None)
+        last = run["points"][-1]["step"]
+        if old is not None and old["points"][-1]["step"] > last and _reproduces(run, old):
+            beyond = [p for p in old["points"] if p["step"] > last]
+            run = {**run, "points": run["points"] + beyond, "reproduced_to": last}
+        merged.append(run)
+    return sorted([*earlier.values(), *merged], key=_run_key)
 
 
 def _sampler_table(

@@ -73,14 +73,19 @@ def label_of(solver: str, nfe: int) -> str:
     return f"{solver}-{nfe}"
 
 
+def dataset_folder(task: str, obs_mode: str, demos: int, root: Path) -> Path:
+    """Where `demo_dataset` keeps ``demos`` expert episodes of ``task`` under ``root``."""
+    return root / f"cot_gym/{task}-{obs_mode}-n{demos}-v0"
+
+
 def demo_dataset(task: str, obs_mode: str, demos: int, root: Path) -> Path:
     """The folder of ``demos`` expert episodes of ``task`` under ``root``, collected once.
 
     Collection goes to a private folder renamed into place when complete, so a killed
     collection is never mistaken for a dataset and two processes never write one folder.
     """
-    dataset_id = f"cot_gym/{task}-{obs_mode}-n{demos}-v0"
-    folder = root / dataset_id
+    folder = dataset_folder(task, obs_mode, demos, root)
+    dataset_id = folder.relative_to(root).as_posix()
     if folder.is_dir():
         return folder
     root.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import pusht_recipe
 import torch
-from _common import describe_machine, write_atomic
+from _common import describe_machine, repo_relative, write_atomic
 from stable_baselines3.common.callbacks import BaseCallback
 
 from cot_gym.tasks import PUSHT_PIXEL_CPU_RECIPE
@@ -334,6 +334,21 @@ def _load(record: dict[str, Any]) -> str:
     return f" (1-minute load average {before:.1f} before, {after:.1f} after)"
 
 
+def graded_in_success_vs_nfe(results: Path) -> dict[str, dict[str, Any]]:
+    """The sampler grids `success_vs_nfe.py` graded these runs' models on, by run folder
+    (``imported_from``): its push-T pixel row takes them over (``import-recipe``), so the
+    grid is evaluated once and both tables show the same numbers. Scores are coverage."""
+    record = _committed(results / "success_vs_nfe.json", "runs") or {}
+    graded = {}
+    for runs in record.get("pusht-pixels", {}).values():
+        for run in runs:
+            if run.get("imported_from"):
+                scores = {label: {"coverage": e["score"], "success": e["success"]}
+                          for label, e in run["evals"].items()}  # fmt: skip
+                graded[run["imported_from"]] = {"step": run["steps"], "scores": scores}
+    return graded
+
+
 def _committed(path: Path, key: str) -> Any:
     return json.loads(path.read_text()).get(key) if path.exists() else None
 
@@ -459,6 +474,15 @@ def report(args: argparse.Namespace) -> None:
             "",
             *target_lines(runs),
             "",
+            *[
+                f"{r['config']['name']} {r['config']['method']}: trained again to step "
+                f"{r['reproduced_to']}, with the same per-episode coverage as the earlier run "
+                "at every step evaluated; the points after it are that earlier run's (its "
+                "model was not kept)."
+                for r in runs
+                if "reproduced_to" in r
+            ],
+            "",
             "| run | method | K | step (planned) | train CPU min | NFE 2 (DP: DDIM 20) "
             "| NFE 1 (DP: DDIM 100) |",
             "|---|---|---|---|---|---|---|",
@@ -477,18 +501,22 @@ def report(args: argparse.Namespace) -> None:
             "",
             "## Final table",
             "",
-            "Each run's latest model on the sampler grid (`python benchmarks/pusht_recipe.py "
-            "samplers --out runs/pusht_pixels`, same 50 seeds), coverage / success; a run not "
-            "graded yet shows its last curve point.",
+            "Each run's model at the push-T pixel row's steps on the sampler grid, as "
+            "`benchmarks/success_vs_nfe.py` graded it after taking the run over (`import-recipe "
+            "--tasks pusht-pixels`; the same 50 seeds; `docs/results/success_vs_nfe.md` has "
+            "the whole grid), coverage / success; a run not graded there shows its last curve "
+            "point.",
             "",
             "| run | method | step | "
             + " | ".join(f"flow {k} / DP {d}" for k, d in zip(FINAL_FLOW, FINAL_DP, strict=True))
             + " |",
             "|---|---|---|---|---|---|",
         ]
+        graded_runs = graded_in_success_vs_nfe(results)
         for r in runs:
             c = r["config"]
-            graded = r.get("samplers")
+            folder = root / c["name"] / f"{c['method']}-s{c['seed']}"
+            graded = graded_runs.get(repo_relative(folder))
             scores = graded["scores"] if graded else r["points"][-1]
             step = graded["step"] if graded else r["points"][-1]["step"]
             labels = FINAL_DP if c["method"] == "dp" else FINAL_FLOW

@@ -40,6 +40,7 @@ import torch
 from _common import describe_machine, kept_notes, write_atomic
 from _recipe_report import (
     NOTES_MARKER,
+    UNTRAINED_ARGS,
     _cell,
     _execution_table,
     _headline,
@@ -244,11 +245,6 @@ def run(args: argparse.Namespace) -> None:
 
 
 #: Run arguments that do not change what a run trains (a resumed run may differ in them).
-UNTRAINED_ARGS = {
-    "command", "resume", "stop_at", "out", "threads", "eval_episodes", "final_samplers",
-}  # fmt: skip
-
-
 def resume(args: argparse.Namespace, out: Path, dataset: Any) -> None:
     """Continue the run in ``out`` from its latest checkpoint to ``args.steps``.
 

@@ -83,6 +83,7 @@ from _runs import (
     METHODS,
     SHARED_SETTINGS,
     Budget,
+    dataset_folder,
     demo_dataset,
     evaluate_sampler,
     kept_demos,
@@ -151,8 +152,13 @@ def run_one(
     are not kept for it.
     """
     name, obs_mode = task_and_mode(task)
-    dataset = demo_dataset(name, obs_mode, budget.demos, out / "datasets")
     run_dir = out / task / f"{method}-s{seed}"
+    # Demos are collected for training only: an imported run is evaluated without them.
+    dataset = (
+        dataset_folder(name, obs_mode, budget.demos, out / "datasets")
+        if (run_dir / "model.zip").exists()
+        else demo_dataset(name, obs_mode, budget.demos, out / "datasets")
+    )
     settings = TrainSettings(
         task=name,
         obs_mode=obs_mode,
@@ -671,7 +677,7 @@ def main(argv: list[str] | None = None) -> None:
                         print(f"kept {task} {method}-s{seed}: recorded in {json_path}", flush=True)
                     else:
                         todo.append(unit)
-            if todo:
+            if any(not (out / task / f"{u[1]}-s{u[2]}" / "model.zip").exists() for u in todo):
                 # Collected here, once, before any run of the task needs the demos.
                 demo_dataset(*task_and_mode(task), budget.demos, out / "datasets")
             units += todo
