@@ -81,9 +81,7 @@ def _reproduces(local: dict[str, Any], committed: dict[str, Any]) -> bool:
         return False
     for p, q in shared:
         labels = [k for k in p if isinstance(p[k], dict) and k in q]
-        if not labels or any(
-            p[k]["episode_coverage"] != q[k]["episode_coverage"] for k in labels
-        ):
+        if not labels or any(p[k]["episode_coverage"] != q[k]["episode_coverage"] for k in labels):
             return False
     return True
 

@@ -188,7 +188,7 @@ def markdown(results: dict) -> str:
         "Public `agent.predict` on one obs window (validation, normalisation, encoder, sampler, "
         "unnormalisation) on "
         + (
-            "the default path (nothing set: `predict_backend=\"auto\"`, in brackets the "
+            'the default path (nothing set: `predict_backend="auto"`, in brackets the '
             "backend it chose), "
             if has_default
             else ""

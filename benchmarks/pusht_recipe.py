@@ -533,9 +533,7 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("run", help="train one agent, evaluating checkpoints as it goes")
     p.add_argument("--name", required=True, help="recipe label (runs sharing it are compared)")
     p.add_argument("--method", choices=sorted(METHODS), default="cot")
-    p.add_argument(
-        "--obs", default="keypoints", choices=["state", "keypoints", "pixels_agent_pos"]
-    )
+    p.add_argument("--obs", default="keypoints", choices=["state", "keypoints", "pixels_agent_pos"])
     p.add_argument("--episodes", type=int, default=200, help="demos trained on")
     p.add_argument("--pool", type=int, default=1000, help="demos collected (seeds 0..pool-1)")
     p.add_argument("--policy", default="MlpPolicy")
