@@ -1,8 +1,11 @@
-"""The notebooks run top to bottom, headless: those that train at the CI budget
-(``COT_GYM_NOTEBOOK_BUDGET=ci``), those that read results on the committed ones."""
+"""The notebooks are committed executed, and run top to bottom, headless: those that train
+at the CI budget (``COT_GYM_NOTEBOOK_BUDGET=ci``), those that read results on the committed
+ones."""
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 import pytest
@@ -25,12 +28,27 @@ def test_notebooks_are_found():
     ]
 
 
+#: What a committed output must not show: paths of the machine that executed it.
+MACHINE_PATHS = re.compile(r"/tmp/|/home/|/root/|/work/|site-packages")
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_is_committed_without_outputs(path):
+def test_notebook_is_committed_executed_with_its_figures(path):
+    """Committed as `notebooks/execute.py` saves them: read on GitHub without running."""
     notebook = nbformat.read(path, as_version=4)
-    for cell in notebook.cells:
-        if cell.cell_type == "code":
-            assert cell.outputs == [] and cell.execution_count is None, cell.source[:60]
+    code = [cell for cell in notebook.cells if cell.cell_type == "code"]
+    assert [cell.execution_count for cell in code] == list(range(1, len(code) + 1)), (
+        "not executed top to bottom in one kernel: run python notebooks/execute.py"
+    )
+    outputs = [o for cell in code for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert any("image/png" in o.get("data", {}) for o in outputs), "no figure"
+    # The text a reader sees (images are base64, where any letters can occur).
+    shown = json.dumps(
+        [o.get("text", "") for o in outputs]
+        + [o.get("data", {}).get("text/plain", "") for o in outputs]
+    )
+    assert not MACHINE_PATHS.search(shown), MACHINE_PATHS.search(shown).group()
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
