@@ -159,10 +159,11 @@ def curve_evaluation(samplers, args: argparse.Namespace):
     return evaluate
 
 
-def demo_dataset(obs: str, episodes: int, pool: int, root: Path) -> Any:
-    """The first ``episodes`` of a pool of expert demos (seeds 0, 1, ...), collected once,
-    as a ``minari.MinariDataset`` read when `learn` is given it: a run then holds the demos
-    once, in `agents.data.Demonstrations` (pixel demos are GBs), not a list of them too."""
+def demo_dataset(obs: str, episodes: int, pool: int, root: Path, jobs: int = 1) -> Any:
+    """The first ``episodes`` of a pool of expert demos (seeds 0, 1, ...), collected once
+    (in ``jobs`` processes), as a ``minari.MinariDataset`` read when `learn` is given it: a
+    run then holds the demos once, in `agents.data.Demonstrations` (pixel demos are GBs),
+    not a list of them too."""
     import minari
 
     from cot_gym.train import ensure_dataset
@@ -171,7 +172,7 @@ def demo_dataset(obs: str, episodes: int, pool: int, root: Path) -> Any:
         raise ValueError(f"--episodes {episodes} exceeds the demo pool of {pool}")
     folder = ensure_dataset(
         "pusht", obs, dataset_id=f"cot_gym/pusht-{obs}-pool{pool}-v0", episodes=pool,
-        root=root, progress=False,
+        root=root, progress=False, jobs=jobs,
     )  # fmt: skip
     return minari.MinariDataset(folder / "data", episode_indices=np.arange(episodes))
 

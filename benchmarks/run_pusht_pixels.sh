@@ -20,6 +20,10 @@ JOBS=${JOBS:-2}
 STOP=$(cd benchmarks && python -c "import success_vs_nfe as s; print(s.PIXEL_STEPS)")
 METHODS=(cfm dp cot ot)
 
+# The demos first, once, in $JOBS processes: runs started side by side must not both collect.
+(cd benchmarks && python -c "import pusht_recipe as r; from pathlib import Path
+r.demo_dataset('pixels_agent_pos', 1000, 1000, Path('../$RUNS/datasets'), jobs=$JOBS)")
+
 # Whether the run in folder $1 has a curve point at step $STOP.
 reached() {
   [ -f "$1/curve.jsonl" ] && grep -q "\"step\": $STOP," "$1/curve.jsonl"

@@ -28,9 +28,9 @@ Default budgets (one process, one torch thread, batches built in-process):
 - ``pusht-pixels``: push-T on camera frames plus the agent's position (``pixels_agent_pos``)
   through the task's CPU image recipe (`cot_gym.tasks.PUSHT_PIXEL_CPU_RECIPE`: the
   ``small-cnn`` encoder per frame, the "small" U-Net, batch 64) with COT's conditions from
-  the image PCA: 1000 demos and the first 15,000 steps of a 50,000-step schedule, the
+  the image PCA: 1000 demos and the first 10,000 steps of a 50,000-step schedule, the
   runs of ``benchmarks/pusht_pixels.py`` (``import-recipe --tasks pusht-pixels``; about
-  half an hour of one core per method);
+  20 minutes of one core per method);
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second; a seed whose
   record the results JSON keeps at the same budget is not trained again, see below).
 
@@ -101,7 +101,7 @@ from cot_gym.train import EVAL_SEED, TrainSettings, load_agent
 
 #: push-T pixels: the learning curves' runs of `benchmarks/pusht_pixels.py` (a 50,000-step
 #: schedule), taken at the step where every method's curve was recorded.
-PIXEL_STEPS, PIXEL_SCHEDULE_STEPS = 15_000, 50_000
+PIXEL_STEPS, PIXEL_SCHEDULE_STEPS = 10_000, 50_000
 #: Default budget per benchmark task (see the module docstring for the CPU minutes).
 TASKS = {
     "pusht": Budget(demos=1000, steps=30_000),
