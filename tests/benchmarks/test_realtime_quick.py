@@ -5,21 +5,33 @@ import json
 import pytest
 from benchmark_test_utils import run_script
 
+TASKS = [
+    # push-T's quick run is about 3 CPU minutes (its env steps cost most); PointMaze's a
+    # fraction of one, so CI runs that one.
+    pytest.param("pusht", "realtime_quick", "10 Hz", marks=pytest.mark.slow),
+    pytest.param("pointmaze-medium", "realtime_pointmaze-medium_quick", "100 Hz"),
+]
 
-@pytest.mark.slow  # about 3 CPU minutes: three agents, five samplers, 30 evaluations
-def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path):
-    run_script("realtime.py", "--quick", "--out", str(tmp_path))
-    data = json.loads((tmp_path / "realtime_quick.json").read_text())
+
+@pytest.mark.parametrize(("task", "stem", "rate"), TASKS)
+def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, stem, rate):
+    run_script("realtime.py", "--quick", "--task", task, "--out", str(tmp_path))
+    data = json.loads((tmp_path / f"{stem}.json").read_text())
     assert set(data["latency_ms"]) == {
         "COT euler-1", "COT midpoint-2", "CFM midpoint-4", "DP ddim-20", "DP ddim-100"
     }  # fmt: skip
     joins = {(r["sampler"], r["join"]) for r in data["results"]}
     assert {("COT midpoint-2", j) for j in ("switch", "ensemble", "rtc", "best_of_n")} <= joins
     for row in data["results"]:
-        assert 0 <= row["coverage"] <= 1 and row["jerk_max"] >= row["jerk_mean"] >= 0
-    text = (tmp_path / "realtime_quick.md").read_text()
+        assert 0 <= row["success"] <= 1 and row["jerk_max"] >= row["jerk_mean"] >= 0
+        # A score only where the task has one (push-T's coverage); PointMaze has success only.
+        assert (row["coverage"] is not None) == (task == "pusht")
+    # Delays are converted at the task's own control rate.
+    assert data["control_hz"] == float(rate.split()[0])
+    text = (tmp_path / f"{stem}.md").read_text()
+    assert f"control steps at {data['title']}'s {rate}" in text
     assert "Does COT keep its d = 0 success up to d = 4?" in text
-    assert (tmp_path / "realtime_quick.png").stat().st_size > 0
+    assert (tmp_path / f"{stem}.png").stat().st_size > 0
     # Resumable: a second call finds every cell cached and evaluates nothing.
-    again = run_script("realtime.py", "--quick", "--out", str(tmp_path))
-    assert "coverage" not in again.stdout.split("size tiny")[-1]
+    again = run_script("realtime.py", "--quick", "--task", task, "--out", str(tmp_path))
+    assert " d=" not in again.stdout.split("size tiny")[-1]

@@ -1,0 +1,282 @@
+"""`realtime.py`'s report: the latency table (and the delay it is at the task's control
+rate), score / success against d per sampler and joining, each joining at its own delay, the
+"does COT keep its d = 0 success" verdicts, the jerk table and the figure.
+
+A result row holds ``success`` and, on a task with a score (push-T's coverage), ``coverage``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from _common import save_figure, write_atomic
+
+from cot_gym.wrappers.runtimes import steps_for
+
+#: (label, model folder, solver, NFE); DDIM has no solver.
+SAMPLERS = [
+    ("COT euler-1", "cot", "euler", 1),
+    ("COT midpoint-2", "cot", "midpoint", 2),
+    ("CFM midpoint-4", "cfm", "midpoint", 4),
+    ("DP ddim-20", "dp", None, 20),
+    ("DP ddim-100", "dp", None, 100),
+]
+ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n")
+KEEP_UP_TO = 4  # the delay up to which a joining should keep the d = 0 success
+KEEP_TOLERANCE = 0.05
+
+
+def metric(data: dict[str, Any]) -> str:
+    """The main number of a cell: the task's score where it has one, else success."""
+    return "coverage" if data.get("score_name", "coverage") else "success"
+
+
+def cell(row: dict[str, Any]) -> str:
+    if row.get("coverage") is None:
+        return f"{row['success']:.2f}"
+    return f"{row['coverage']:.3f} / {row['success']:.2f}"
+
+
+def number(x: float) -> str:
+    """Three significant figures at most, without exponents for the jerks push-T has."""
+    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.1f}" if abs(x) >= 1 else f"{x:.2g}"
+
+
+def keeps(points: dict[int, dict[str, Any]], key: str, up_to: int) -> str:
+    """Whether ``key`` stays within `KEEP_TOLERANCE` of its d = 0 value for d in 1..up_to."""
+    base = points.get(0)
+    later = [points[d] for d in sorted(points) if 0 < d <= up_to]
+    if base is None or not later:
+        return "not measured"
+    values = ", ".join(f"d={d}: {points[d][key]:.2f}" for d in sorted(points) if d <= up_to)
+    if base[key] == 0:
+        return f"is 0 already at d = 0, nothing to keep ({values})"
+    worst = min(p[key] for p in later)
+    verdict = "keeps" if worst >= base[key] - KEEP_TOLERANCE else "does not keep"
+    return f"{verdict} it ({values})"
+
+
+def _rows_of(rows: list[dict[str, Any]], label: str, join: str) -> dict[int, dict[str, Any]]:
+    return {r["delay"]: r for r in rows if r["sampler"] == label and r["join"] == join}
+
+
+def _header(data: dict[str, Any]) -> list[str]:
+    task, hz, executed = data["title"], data["control_hz"], data["executed"]
+    score = data.get("score_name", "coverage")
+    seeds = f"{data['eval_seed']}-{data['eval_seed'] + data['episodes'] - 1}"
+    measure = (
+        f"*{score}* = mean over episodes of each episode's max {score}; *success* = share of "
+        "successful episodes (push-T: coverage > 0.95)"
+        if score
+        else "*success* = share of episodes that reach the goal"
+    )
+    models = (
+        "Models: tiny agents trained for a few steps on random actions (a pipeline check: the "
+        "numbers mean nothing):"
+        if data["quick"]
+        else f"Models (trained with `{data['trained_with']}`, same demos, network and budget "
+        f"for every method, at a reduced budget: where success is low at every d, the "
+        "score is the informative number):"
+    )
+    return [
+        f"# Real-time control on {task}: success against inference delay",
+        "",
+        f"Written by `{data['command']}`. Machine: {data['machine']}. Evaluation: "
+        f"{data['episodes']} held-out seeds ({seeds}), fresh seeded noise per chunk, the "
+        f"simulated runtime at fixed d (deterministic), each chunk supplying max({executed}, "
+        f"d) actions (the task executes {executed} per chunk synchronously), the last action "
+        f"held when none remains, the first chunk of an episode awaited. {measure}. Delays d "
+        f"are control steps at {task}'s {hz:g} Hz ({1e3 / hz:g} ms).",
+        "",
+        models,
+        "",
+        "| model | steps | train CPU min | demos | network | batch | lr |",
+        "|---|---|---|---|---|---|---|",
+        *(
+            f"| {name} | {b['steps']} | {b['train_cpu_min']} | {b['demos']} | {b['network']} | "
+            f"{b['batch']} | {b['lr']} |"
+            for name, b in data["budgets"].items()
+        ),
+    ]
+
+
+def _latency_tables(data: dict[str, Any]) -> list[str]:
+    hz = data["control_hz"]
+    lines = [
+        "",
+        "## The delay each method really has here",
+        "",
+        "Median wall time of one chunk request at batch 1 (default `predict` path, one torch "
+        "thread, while other jobs shared the 2 cores: treat them as upper bounds; `rtc` "
+        f"always runs eagerly, it needs gradients), and the delay at {hz:g} Hz, "
+        f"`d = ceil(latency * {hz:g} Hz)`. On a shared machine they vary several-fold between "
+        "calls of this script (the rtc and best_of_n rows most); the fixed-d cells below do "
+        "not depend on them:",
+        "",
+        "| sampler | path | switch / ensemble ms | rtc ms | best_of_n (8) ms | d (switch) | "
+        "d (rtc) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, lat in data["latency_ms"].items():
+        lines.append(
+            f"| {label} | {lat['path']} | {lat['switch']:.1f} | {lat['rtc']:.1f} | "
+            f"{lat['best_of_n']:.1f} | {steps_for(lat['switch'] / 1e3, hz)} | "
+            f"{steps_for(lat['rtc'] / 1e3, hz)} |"
+        )
+    if not data.get("sizes"):
+        return lines
+    lines += [
+        "",
+        "Chunk latency (ms, batch 1) of the U-Net sizes users train, untrained weights "
+        "(latency does not depend on them): the flows on the default path, DDIM eagerly "
+        "(graphs of its 10-100 unrolled calls take minutes to build for the 63.5M U-Net); "
+        f"in brackets the delay at {hz:g} Hz:",
+        "",
+        "| preset | parameters | euler-1 | midpoint-2 | midpoint-4 | ddim-10 | ddim-20 | "
+        "ddim-100 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    keys = ("euler-1", "midpoint-2", "midpoint-4", "ddim-10", "ddim-20", "ddim-100")
+    for preset, row in data["sizes"].items():
+        cells = [f"{row[k]:.0f} ({steps_for(row[k] / 1e3, hz)})" for k in keys]
+        lines.append(f"| {preset} | {row['parameters'] / 1e6:.1f}M | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _delay_tables(data: dict[str, Any]) -> list[str]:
+    rows, measured, hz = data["results"], data["measured_delay"], data["control_hz"]
+    delays = sorted({r["delay"] for r in rows})
+    name = "coverage / success" if metric(data) == "coverage" else "success"
+    lines = [
+        "",
+        f"## {name.capitalize()} against d",
+        "",
+        f"Each cell: {name}. **Bold**: the method's measured d (switch's latency). A dash: not "
+        "run.",
+        "",
+        "| sampler | join | " + " | ".join(f"d={d}" for d in delays) + " |",
+        "|---|---|" + "---|" * len(delays),
+    ]
+    for label, *_ in SAMPLERS:
+        for join in ALL_JOINS:
+            points = _rows_of(rows, label, join)
+            if points:
+                cells = [
+                    "—" if d not in points
+                    else f"**{cell(points[d])}**" if d == measured[label] else cell(points[d])
+                    for d in delays
+                ]  # fmt: skip
+                lines.append(f"| {label} | {join} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## At each method's own delay",
+        "",
+        "Each joining at the delay its own request costs here (`rtc`'s backward pass and "
+        "`best_of_n`'s batch make a request slower than `switch`'s):",
+        "",
+        f"| sampler | join | own d | {name} there |",
+        "|---|---|---|---|",
+    ]
+    for label, lat in data["latency_ms"].items():
+        for join in ALL_JOINS:
+            points = _rows_of(rows, label, join)
+            if points:
+                own = steps_for(lat[join] / 1e3, hz)
+                there = cell(points[own]) if own in points else "not run"
+                lines.append(f"| {label} | {join} | {own} | {there} |")
+    return lines
+
+
+def _keep_verdicts(data: dict[str, Any]) -> list[str]:
+    rows = data["results"]
+    lines = ["", f"## Does COT keep its d = 0 success up to d = {KEEP_UP_TO}?", ""]
+    for label in ("COT midpoint-2", "COT euler-1"):
+        switch = _rows_of(rows, label, "switch")
+        for join in ("rtc", "best_of_n"):
+            points = _rows_of(rows, label, join)
+            if 0 in switch:
+                points.setdefault(0, switch[0])  # at d = 0 nothing is in flight to join
+            verdict = f"- {label} with `{join}`: success {keeps(points, 'success', KEEP_UP_TO)}"
+            if metric(data) == "coverage":
+                verdict += f"; coverage {keeps(points, 'coverage', KEEP_UP_TO)}"
+            lines.append(verdict + ".")
+    lines += [
+        "",
+        f"(*keeps* = no d in 1..{KEEP_UP_TO} more than {KEEP_TOLERANCE} below d = 0; with "
+        f"{data['episodes']} episodes one episode is {1 / data['episodes']:.2f} of success.)",
+    ]
+    return lines
+
+
+def _jerk_table(data: dict[str, Any]) -> list[str]:
+    rows = data["results"]
+    delays = sorted({r["delay"] for r in rows})
+    lines = [
+        "",
+        "## Smoothness",
+        "",
+        "Jerk of the executed actions (third difference, action units / step^3): mean over "
+        "all steps / mean of each episode's max.",
+        "",
+        "| sampler | join | " + " | ".join(f"d={d}" for d in delays) + " |",
+        "|---|---|" + "---|" * len(delays),
+    ]
+    for label, *_ in SAMPLERS:
+        for join in ALL_JOINS:
+            points = _rows_of(rows, label, join)
+            if points:
+                cells = [f"{number(points[d]['jerk_mean'])} / {number(points[d]['jerk_max'])}"
+                         if d in points else "—" for d in delays]  # fmt: skip
+                lines.append(f"| {label} | {join} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def report(data: dict[str, Any], out: Path, stem: str) -> None:
+    """Write ``out/<stem>.md``, ``.json`` and ``.png`` from ``data`` (``results`` filled)."""
+    lines = [
+        *_header(data),
+        *_latency_tables(data),
+        *_delay_tables(data),
+        *_keep_verdicts(data),
+        *_jerk_table(data),
+        "",
+        f"![{metric(data)} against delay]({stem}.png)",
+        "",
+    ]
+    write_atomic(out / f"{stem}.md", "\n".join(lines))
+    write_atomic(out / f"{stem}.json", json.dumps(data, indent=1) + "\n")
+    plot(data, out / f"{stem}.png")
+
+
+def plot(data: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, measured, key = data["results"], data["measured_delay"], metric(data)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    panels = (
+        (axes[0], lambda label, join: join == "switch", "every method, switch"),
+        (axes[1], lambda label, join: label == "COT midpoint-2", "COT midpoint-2, each joining"),
+    )
+    for ax, keep, title in panels:
+        for label, *_ in SAMPLERS:
+            for join in ALL_JOINS:
+                points = sorted((d, r[key]) for d, r in _rows_of(rows, label, join).items())
+                if not keep(label, join) or not points:
+                    continue
+                d, value = zip(*points, strict=True)
+                (line,) = ax.plot(d, value, marker="o", label=f"{label} {join}")
+                if measured[label] in d:
+                    ax.plot([measured[label]], [value[d.index(measured[label])]], marker="*",
+                            markersize=16, color=line.get_color())  # fmt: skip
+        ax.set_title(title)
+        ax.set_xlabel(f"delay d [control steps at {data['control_hz']:g} Hz]  (star: measured d)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel(f"{data['title']} " + ("mean max coverage" if key == "coverage" else key))
+    fig.tight_layout()
+    save_figure(fig, path)
