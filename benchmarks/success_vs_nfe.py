@@ -28,9 +28,9 @@ Default budgets (one process, one torch thread, batches built in-process):
 - ``pusht-pixels``: push-T on camera frames plus the agent's position (``pixels_agent_pos``)
   through the task's CPU image recipe (`cot_gym.tasks.PUSHT_PIXEL_CPU_RECIPE`: the
   ``small-cnn`` encoder per frame, the "small" U-Net, batch 64) with COT's conditions from
-  the image PCA: 1000 demos and the first 10,000 steps of a 50,000-step schedule, the
+  the image PCA: 1000 demos and the first 15,000 steps of a 50,000-step schedule, the
   runs of ``benchmarks/pusht_pixels.py`` (``import-recipe --tasks pusht-pixels``; about
-  20 minutes of one core per method);
+  half an hour of one core per method);
 - 50 evaluation seeds and one training seed (``--seeds 2`` adds a second; a seed whose
   record the results JSON keeps at the same budget is not trained again, see below).
 
@@ -68,8 +68,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -77,7 +75,9 @@ from typing import Any
 
 import torch
 from _common import describe_machine, repo_relative, write_json
+from _nfe_records import RUN_FILE, carried_tasks, kept_record_covers, kept_runs, merged_runs
 from _nfe_report import RECORDS_KEY, STEM, VERDICT_METHODS, plot_task, write_markdown
+from _recipe_import import import_recipe
 from _runs import (
     FLOW_SAMPLERS,
     METHODS,
@@ -88,7 +88,6 @@ from _runs import (
     evaluate_sampler,
     kept_demos,
     label_of,
-    resolved_network,
     run_all,
     samplers_of,
     shared_settings,
@@ -101,7 +100,7 @@ from cot_gym.train import EVAL_SEED, TrainSettings, load_agent
 
 #: push-T pixels: the learning curves' runs of `benchmarks/pusht_pixels.py` (a 50,000-step
 #: schedule), taken at the step where every method's curve was recorded.
-PIXEL_STEPS, PIXEL_SCHEDULE_STEPS = 10_000, 50_000
+PIXEL_STEPS, PIXEL_SCHEDULE_STEPS = 15_000, 50_000
 #: Default budget per benchmark task (see the module docstring for the CPU minutes).
 TASKS = {
     "pusht": Budget(demos=1000, steps=30_000),
@@ -128,7 +127,6 @@ QUICK_EVAL_EPISODES = 2
 #: chunk are 150 predictions, DDIM 100's 15,000 network calls an episode).
 QUICK_EPISODE_STEPS = 40
 DEFAULT_EVAL_EPISODES = 50
-RUN_FILE = "evals.json"
 
 
 def task_and_mode(task: str) -> tuple[str, str]:
@@ -210,83 +208,6 @@ def run_one(
             f"{r['score_name']} {r['score']:.3f}",
             flush=True,
         )
-
-
-def import_recipe(task: str, recipe: Path, out: Path) -> list[Path]:
-    """Take the finished learning-curve runs of ``task`` under ``recipe`` as this script's.
-
-    push-T's come from `pusht_recipe.py`, push-T pixels' from `pusht_pixels.py`
-    (:data:`RECIPE_RUNS`). A run trained with this script's settings for the task
-    (`recipe_settings`: the task's demos, network, batch, lr, chunking and schedule; no
-    time or coupling-batch options) whose saved model is at the budget's steps *is* the
-    run this script would train: its ``model.zip`` is copied to ``out/<task>/<method>-s<seed>/``
-    with an ``evals.json`` header that names where it came from (``imported_from``) and its
-    training CPU time from the run's curve; the evaluations are then this script's own.
-    A method already under ``out`` is left alone, a run at another step (or not yet saved)
-    is skipped by name, so a folder where runs still train can be imported from, and a run
-    of other settings is refused.
-    """
-    import agents
-
-    budget, needed = TASKS[task], recipe_settings(task)
-    name, obs_mode = task_and_mode(task)
-    network = resolved_network(get_task(name).agent_settings(obs_mode, cpu=True)["policy_kwargs"])
-    imported = []
-    for config_path in sorted(recipe.glob("*-s*/config.json")):
-        run_dir = config_path.parent
-        config = json.loads(config_path.read_text())
-        differ = {k: (config.get(k), v) for k, v in needed.items() if config.get(k) != v}
-        if resolved_network(json.loads(config["policy_kwargs"])) != network:
-            differ["policy_kwargs"] = config["policy_kwargs"]
-        for key in ("time_beta", "coupling_batch"):
-            if config.get(key) is not None:
-                differ[key] = config[key]
-        if differ:
-            raise SystemExit(f"{run_dir} is not this script's {task} run: (saved, needed) {differ}")
-        target = out / task / run_dir.name
-        if (target / "model.zip").exists():
-            continue
-        if not (run_dir / "model.zip").exists():
-            print(f"skipped {run_dir}: no model saved yet", flush=True)
-            continue
-        agent = agents.load(run_dir / "model.zip", device="cpu")
-        if agent.num_timesteps != budget.steps:
-            # Still training (or stopped elsewhere): its model is not this script's run.
-            print(f"skipped {run_dir}: at step {agent.num_timesteps} of {budget.steps}", flush=True)
-            continue
-        curve = [json.loads(line) for line in (run_dir / "curve.jsonl").read_text().splitlines()]
-        at_budget = next(p for p in curve if p["step"] == budget.steps)
-        target.mkdir(parents=True, exist_ok=True)
-        # The header first: a model.zip without it would be taken for an unrecorded run.
-        write_json(target / RUN_FILE, {
-            "task": task, "method": config["method"], "seed": config["seed"],
-            "obs_mode": obs_mode, "demos_collected": config["pool"],
-            "demos": config["episodes"], "steps": budget.steps, "quick": False,
-            "train_cpu_s": at_budget["train_cpu_s"], "machine": config["machine"],
-            "trained_at": config["date"], "imported_from": repo_relative(run_dir),
-            "agent": asdict(agent.config), "evals": {},
-        })  # fmt: skip
-        tmp = target / ".model.zip.importing"
-        shutil.copyfile(run_dir / "model.zip", tmp)
-        os.replace(tmp, target / "model.zip")
-        imported.append(target)
-        print(f"imported {run_dir} -> {target}", flush=True)
-    return imported
-
-
-def recipe_settings(task: str) -> dict[str, Any]:
-    """The learning-curve script's ``run`` arguments of this script's ``task`` run (all but
-    the network): its ``steps`` are the schedule's length."""
-    name, obs_mode = task_and_mode(task)
-    budget = TASKS[task]
-    agent = get_task(name).agent_settings(obs_mode, cpu=True)
-    return {
-        "obs": obs_mode, "episodes": budget.demos, "pool": budget.demos,
-        "steps": budget.schedule_steps or budget.steps, "policy": agent["policy"],
-        "batch_size": agent["batch_size"], "lr": agent["learning_rate"],
-        "horizon": agent["horizon"], "n_obs_steps": agent["n_obs_steps"],
-        "n_action_steps": agent["n_action_steps"], "lr_warmup_steps": None, "n_clusters": None,
-    }  # fmt: skip
 
 
 # --------------------------------------------------------------------------------- report
@@ -450,75 +371,6 @@ def summarise(runs: dict[str, dict[str, list[dict[str, Any]]]]) -> dict[str, Any
     return tasks
 
 
-def kept_runs(previous: dict[str, Any]) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """The run records an earlier report's JSON kept, as `load_runs` returns cached ones."""
-    return previous.get(RECORDS_KEY, {})
-
-
-def kept_record_covers(
-    kept: dict[str, dict[str, list[dict[str, Any]]]], unit: tuple[Any, ...]
-) -> bool:
-    """Whether a `run_one` unit has nothing to do that the report's kept records lack.
-
-    True when the unit's run is not cached under ``out`` and the previous report kept a
-    record of its (task, method, seed) with the same budget, evaluated on every sampler
-    of its grid at the same number of episodes: ``--seeds 2`` then trains seed 1 only,
-    instead of training seed 0 again because its cache is gone.
-    """
-    task, method, seed, budget, eval_episodes, out, quick = unit
-    if (out / task / f"{method}-s{seed}" / RUN_FILE).exists():
-        return False
-    record = next((r for r in kept.get(task, {}).get(method, []) if r["seed"] == seed), None)
-    if record is None or (record["demos_collected"], record["steps"], record["quick"]) != (
-        budget.demos,
-        budget.steps,
-        quick,
-    ):
-        return False
-    if budget.batch_size is not None and record["agent"]["batch_size"] != budget.batch_size:
-        return False
-    if record["agent"].get("lr_schedule_steps") != budget.schedule_steps:
-        return False
-    for solver, nfe in samplers_of(method):
-        entry = record["evals"].get(label_of(solver, nfe), {})
-        if (entry.get("n_episodes"), entry.get("first_seed")) != (eval_episodes, EVAL_SEED):
-            return False
-    return True
-
-
-def merged_runs(
-    cached: dict[str, dict[str, list[dict[str, Any]]]],
-    kept: dict[str, dict[str, list[dict[str, Any]]]],
-) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """``cached`` plus the ``kept`` runs whose (task, method, seed) is not cached.
-
-    A cached run wins: it is the one on disk, with whatever was evaluated since.
-    """
-    runs = {task: {m: list(rs) for m, rs in ms.items()} for task, ms in cached.items()}
-    for task, methods in kept.items():
-        for method, records in methods.items():
-            seeds = runs.setdefault(task, {}).setdefault(method, [])
-            have = {r["seed"] for r in seeds}
-            seeds += [r for r in records if r["seed"] not in have]
-            seeds.sort(key=lambda r: r["seed"])
-    return runs
-
-
-def carried_tasks(previous: dict[str, Any], runs: dict[str, Any]) -> dict[str, Any]:
-    """Tasks of an earlier report that no run record backs: their summaries, as they were.
-
-    Reports before run records were kept in the JSON (key :data:`RECORDS_KEY`) held only the
-    summaries; a task whose cached runs are gone keeps those numbers, marked with the date
-    of the report they come from, until runs of that task are cached again.
-    """
-    date = previous.get("config", {}).get("date")
-    return {
-        task: {**t, "carried_from": t.get("carried_from", date)}
-        for task, t in previous.get("tasks", {}).items()
-        if task not in runs
-    }
-
-
 def with_carried_methods(
     task: str,
     t: dict[str, Any],
@@ -654,7 +506,8 @@ def main(argv: list[str] | None = None) -> None:
         if len(tasks) > 1 and args.recipe:
             parser.error("--recipe names one task's runs folder: import one task at a time")
         for task in tasks:
-            import_recipe(task, Path(args.recipe or RECIPE_RUNS[task][0]), out)
+            recipe = Path(args.recipe or RECIPE_RUNS[task][0])
+            import_recipe(task, TASKS[task], task_and_mode(task), recipe, out)
         return
     if args.command == "run":
         tasks = args.tasks or (list(QUICK_TASKS) if args.quick else list(TASKS))

@@ -76,11 +76,11 @@ def test_pixel_runs_are_taken_at_the_budget_step_of_their_longer_schedule(tmp_pa
     recipe = recipe_run(tmp_path / "recipe", **PIXEL_CONFIG)
     result = import_pixels(recipe, tmp_path / "out")
     assert result.returncode == 0, result.stderr
-    assert "cot-s0: at step 1 of 10000" in result.stdout
+    assert "cot-s0: at step 1 of 15000" in result.stdout
     # A run on a schedule of other length is another run, even at the same step.
-    (recipe / "cot-s0" / "config.json").write_text(json.dumps({**PIXEL_CONFIG, "steps": 10000}))
+    (recipe / "cot-s0" / "config.json").write_text(json.dumps({**PIXEL_CONFIG, "steps": 15000}))
     result = import_pixels(recipe, tmp_path / "out")
     assert result.returncode != 0
     assert "not this script's pusht-pixels run" in result.stderr
-    assert "'steps': (10000, 50000)" in result.stderr
+    assert "'steps': (15000, 50000)" in result.stderr
     assert not (tmp_path / "out" / "pusht-pixels").exists()
