@@ -32,6 +32,7 @@ import numpy as np
 import pusht_recipe
 import torch
 from _common import describe_machine, repo_relative, write_atomic
+from _pair_costs import mean_pair_cost, record_crossing_pairs
 from stable_baselines3.common.callbacks import BaseCallback
 
 from cot_gym.tasks import PUSHT_PIXEL_CPU_RECIPE
@@ -271,8 +272,8 @@ def conditions(args: argparse.Namespace) -> None:
                     batch_rows_per_cluster=float(1 + (batch_size - 1) * np.sum(p**2)),
                 )
             builder = agent._batch_builder(agent_windows, fitted)
-            crossing = pusht_recipe.record_crossing_pairs(builder.coupling)
-            row["pair_cost"] = pusht_recipe.mean_pair_cost(builder, args.batches, args.seed)
+            crossing = record_crossing_pairs(builder.coupling)
+            row["pair_cost"] = mean_pair_cost(builder, args.batches, args.seed)
             row["cross_cluster_pairs"] = float(np.mean(crossing)) if crossing else None
             rows.append(row)
             print(json.dumps(row), flush=True)

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 from _common import describe_machine, kept_notes, write_atomic
+from _pair_costs import mean_pair_cost, record_crossing_pairs
 from _recipe_report import (
     NOTES_MARKER,
     UNTRAINED_ARGS,
@@ -294,37 +295,6 @@ def resume(args: argparse.Namespace, out: Path, dataset: Any) -> None:
         reset_num_timesteps=False,
     )  # fmt: skip
     agent.save(model_path)
-
-
-def record_crossing_pairs(coupling: Any) -> list[float]:
-    """Per batch from now on, the share of COT's pairs whose noise row was drawn with another
-    cluster's condition than its target's (the adaptive gamma makes the condition term a
-    soft cost); an empty list for the other couplings."""
-    shares: list[float] = []
-    if not hasattr(coupling, "pair_with_conditions"):
-        return shares
-    pair_with_conditions = coupling.pair_with_conditions
-
-    def recording(x0, x1, cond, rng=None):
-        index, cond0 = pair_with_conditions(x0, x1, cond, rng)
-        target = np.asarray(cond, dtype=np.float64).reshape(len(cond), -1)
-        shares.append(float(np.mean(np.any(cond0[index] != target, axis=1))))
-        return index, cond0
-
-    coupling.pair_with_conditions = recording
-    return shares
-
-
-def mean_pair_cost(builder: Any, batches: int, seed: int) -> float:
-    """Mean ``||x0 - x1||^2`` over ``batches`` training batches of ``builder`` (seeded
-    ``[seed, b]``): how far apart the (noise, chunk) pairs its coupling builds are."""
-    costs = []
-    for b in range(batches):
-        batch = builder(np.random.default_rng([seed, b]))
-        x1 = batch["actions"].reshape(len(batch["actions"]), -1)
-        x0 = batch["noise"].reshape(len(batch["noise"]), -1)
-        costs.append(float(((x0 - x1) ** 2).sum(1).mean()))
-    return float(np.mean(costs))
 
 
 def coupling_costs(args: argparse.Namespace) -> None:
