@@ -77,9 +77,10 @@ def _header(data: dict[str, Any]) -> list[str]:
         "numbers mean nothing):"
         if data["quick"]
         else f"Models (trained with `{data['trained_with']}`, same demos, network and budget "
-        f"for every method, at a reduced budget: where success is low at every d, the "
-        "score is the informative number):"
-    )
+        "for every method, at a reduced budget"
+        + (": where success is low at every d, the score is the informative number):"
+           if score else "):")
+    )  # fmt: skip
     return [
         f"# Real-time control on {task}: success against inference delay",
         "",
