@@ -71,15 +71,17 @@ def _trained_settings(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _reproduces(local: dict[str, Any], committed: dict[str, Any]) -> bool:
-    """Whether ``local`` is ``committed``'s run trained again: the same settings, and at
-    every step both evaluated, the same per-episode coverage at every sampler both ran."""
+    """Whether ``local`` and ``committed`` are one run trained twice, or one run reported
+    at two times: the same settings, the steps of one among the other's, and at every
+    step both evaluated the same per-episode coverage at every sampler both ran."""
     if _trained_settings(local["config"]) != _trained_settings(committed["config"]):
         return False
+    mine = {p["step"]: p for p in local["points"]}
     earlier = {p["step"]: p for p in committed["points"]}
-    shared = [(p, earlier[p["step"]]) for p in local["points"] if p["step"] in earlier]
-    if not shared or len(shared) != len(local["points"]):
+    if not (mine.keys() <= earlier.keys() or earlier.keys() <= mine.keys()):
         return False
-    for p, q in shared:
+    for step in mine.keys() & earlier.keys():
+        p, q = mine[step], earlier[step]
         labels = [k for k in p if isinstance(p[k], dict) and k in q]
         if not labels or any(p[k]["episode_coverage"] != q[k]["episode_coverage"] for k in labels):
             return False
@@ -93,7 +95,10 @@ def merge_committed(runs: list[dict[str, Any]], committed: Path) -> list[dict[st
     folders are gone; a run present locally replaces its committed record. Where the local
     run is the committed one trained again (`_reproduces`: training is deterministic at a
     fixed thread count) and stopped sooner, the committed points beyond its last step are
-    kept too, and the run says to which step it was reproduced (``reproduced_to``).
+    kept too, and the run says to which step it was reproduced (``reproduced_to``). A
+    committed run of the same settings that the local one does not reproduce (another
+    machine's numbers) stays beside it as an earlier run (`earlier_run`); one of other
+    settings is replaced (the name now means the new settings).
     """
     if not committed.exists():
         return runs
@@ -101,12 +106,26 @@ def merge_committed(runs: list[dict[str, Any]], committed: Path) -> list[dict[st
     merged = []
     for run in runs:
         old = earlier.pop(_run_key(run), None)
-        last = run["points"][-1]["step"]
-        if old is not None and old["points"][-1]["step"] > last and _reproduces(run, old):
+        if old is not None and _reproduces(run, old):
+            last = run["points"][-1]["step"]
             beyond = [p for p in old["points"] if p["step"] > last]
-            run = {**run, "points": run["points"] + beyond, "reproduced_to": last}
+            if beyond:
+                run = {**run, "points": run["points"] + beyond, "reproduced_to": last}
+        elif old is not None and _trained_settings(old["config"]) == _trained_settings(
+            run["config"]
+        ):
+            merged.append(earlier_run(old))
         merged.append(run)
     return sorted([*earlier.values(), *merged], key=_run_key)
+
+
+def earlier_run(run: dict[str, Any]) -> dict[str, Any]:
+    """``run`` renamed as the earlier run of its settings (its training date in the name),
+    so a later run of the same name, method and seed does not replace it."""
+    config = run["config"]
+    date = config.get("date", "")[:10]
+    name = f"{config['name']}, earlier run" + (f" ({date})" if date else "")
+    return {**run, "config": {**config, "name": name}, "earlier_run": True}
 
 
 def _sampler_table(
