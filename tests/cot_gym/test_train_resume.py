@@ -3,6 +3,7 @@ last checkpoint ends with the weights of the same run left alone."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import re
@@ -65,9 +66,15 @@ def test_a_killed_run_resumed_from_its_last_checkpoint_ends_identical(uninterrup
     # Checkpoints written before the kill; three quarters of the run are still to go then.
     kill_after = rng.randint(1, STEPS // EVERY // 4)
     killed = cli(train_argv(root, "killed"))
-    deadline = time.monotonic() + 300
-    while len(checkpoints(run)) < kill_after and killed.poll() is None:
+    deadline, lowered = time.monotonic() + 300, False
+    while (written := len(checkpoints(run))) < kill_after and killed.poll() is None:
         assert time.monotonic() < deadline, "the run wrote no checkpoint in 300 s"
+        if written and not lowered:
+            # Training has started: at the lowest priority from here, a busy machine slows
+            # the run rather than this poll (CI once saw the run end between two polls).
+            with contextlib.suppress(ProcessLookupError):  # ended meanwhile: asserted below
+                os.setpriority(os.PRIO_PROCESS, killed.pid, 19)
+            lowered = True
         time.sleep(0.01)
     time.sleep(rng.uniform(0.0, 0.05))  # anywhere in the next steps, a checkpoint save too
     killed.send_signal(signal.SIGKILL)
