@@ -62,6 +62,23 @@ def _rows_of(rows: list[dict[str, Any]], label: str, join: str) -> dict[int, dic
     return {r["delay"]: r for r in rows if r["sampler"] == label and r["join"] == join}
 
 
+def _per_delay_table(rows: list[dict[str, Any]], text: Any) -> list[str]:
+    """A table of every (sampler, join) that ran against every d any ran at: ``text(row, d)``
+    gives a cell, a dash stands where that d was not run."""
+    delays = sorted({r["delay"] for r in rows})
+    lines = [
+        "| sampler | join | " + " | ".join(f"d={d}" for d in delays) + " |",
+        "|---|---|" + "---|" * len(delays),
+    ]
+    for label, *_ in SAMPLERS:
+        for join in ALL_JOINS:
+            points = _rows_of(rows, label, join)
+            if points:
+                cells = [text(points[d], d) if d in points else "—" for d in delays]
+                lines.append(f"| {label} | {join} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _header(data: dict[str, Any]) -> list[str]:
     task, hz, executed = data["title"], data["control_hz"], data["executed"]
     score = data.get("score_name", "coverage")
@@ -148,7 +165,6 @@ def _latency_tables(data: dict[str, Any]) -> list[str]:
 
 def _delay_tables(data: dict[str, Any]) -> list[str]:
     rows, measured, hz = data["results"], data["measured_delay"], data["control_hz"]
-    delays = sorted({r["delay"] for r in rows})
     name = "coverage / success" if metric(data) == "coverage" else "success"
     lines = [
         "",
@@ -157,19 +173,11 @@ def _delay_tables(data: dict[str, Any]) -> list[str]:
         f"Each cell: {name}. **Bold**: the method's measured d (switch's latency). A dash: not "
         "run.",
         "",
-        "| sampler | join | " + " | ".join(f"d={d}" for d in delays) + " |",
-        "|---|---|" + "---|" * len(delays),
+        *_per_delay_table(
+            rows,
+            lambda r, d: f"**{cell(r)}**" if d == measured[r["sampler"]] else cell(r),
+        ),
     ]
-    for label, *_ in SAMPLERS:
-        for join in ALL_JOINS:
-            points = _rows_of(rows, label, join)
-            if points:
-                cells = [
-                    "—" if d not in points
-                    else f"**{cell(points[d])}**" if d == measured[label] else cell(points[d])
-                    for d in delays
-                ]  # fmt: skip
-                lines.append(f"| {label} | {join} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "## At each method's own delay",
@@ -212,26 +220,17 @@ def _keep_verdicts(data: dict[str, Any]) -> list[str]:
 
 
 def _jerk_table(data: dict[str, Any]) -> list[str]:
-    rows = data["results"]
-    delays = sorted({r["delay"] for r in rows})
-    lines = [
+    return [
         "",
         "## Smoothness",
         "",
         "Jerk of the executed actions (third difference, action units / step^3): mean over "
         "all steps / mean of each episode's max.",
         "",
-        "| sampler | join | " + " | ".join(f"d={d}" for d in delays) + " |",
-        "|---|---|" + "---|" * len(delays),
+        *_per_delay_table(
+            data["results"], lambda r, d: f"{number(r['jerk_mean'])} / {number(r['jerk_max'])}"
+        ),
     ]
-    for label, *_ in SAMPLERS:
-        for join in ALL_JOINS:
-            points = _rows_of(rows, label, join)
-            if points:
-                cells = [f"{number(points[d]['jerk_mean'])} / {number(points[d]['jerk_max'])}"
-                         if d in points else "—" for d in delays]  # fmt: skip
-                lines.append(f"| {label} | {join} | " + " | ".join(cells) + " |")
-    return lines
 
 
 def report(data: dict[str, Any], out: Path, stem: str) -> None:
