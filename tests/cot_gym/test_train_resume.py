@@ -1,16 +1,15 @@
-"""`cot-gym train --resume`: a run killed with SIGKILL at a random step and resumed from its
-last checkpoint ends with the weights of the same run left alone."""
+"""`cot-gym train --resume`: a run killed with SIGKILL at a random step (or in the middle of
+a checkpoint save) and resumed from its last checkpoint ends with the weights of the same run
+left alone."""
 
 from __future__ import annotations
 
-import contextlib
 import os
 import random
 import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,9 +18,30 @@ import torch
 from agents import CotAgent
 from cot_gym.cli import main
 
-#: A step of this tiny model takes milliseconds: the kill lands in the first quarter of the
-#: run, so hundreds of steps (seconds, even on a loaded CI machine) are still to go then.
 STEPS, EVERY = 1000, 10
+
+#: ``cot-gym train`` in a process that SIGKILLs itself right after gradient step ``argv[1]``
+#: or, with ``argv[2] == "save"``, inside the first archive save after that step (its
+#: temporary file half written). The process picks the moment itself, so a busy machine
+#: cannot let the run finish before a kill sent from outside arrives (CI saw that twice).
+KILLED_AT = """
+import os, signal, sys, torch
+from torch.optim.optimizer import register_optimizer_step_post_hook
+from cot_gym.cli import main
+kill_step, in_save, steps, save = int(sys.argv[1]), sys.argv[2] == "save", 0, torch.save
+def count(optimizer, args, kwargs):
+    global steps
+    steps += 1
+    if steps == kill_step and not in_save:
+        os.kill(os.getpid(), signal.SIGKILL)
+def save_then_die(*args, **kwargs):
+    save(*args, **kwargs)
+    if in_save and steps >= kill_step:
+        os.kill(os.getpid(), signal.SIGKILL)
+register_optimizer_step_post_hook(count)
+torch.save = save_then_die
+sys.exit(main(sys.argv[3:]))
+"""
 
 
 def train_argv(root: Path, out: str) -> list[str]:
@@ -33,12 +53,16 @@ def train_argv(root: Path, out: str) -> list[str]:
             "--no-progress"]  # fmt: skip
 
 
-def cli(argv: list[str]) -> subprocess.Popen:
+def run(command: list[str]) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same kernels in every process
-    command = [sys.executable, "-m", "cot_gym.cli", *argv]
-    return subprocess.Popen(
-        command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    )
+    return subprocess.run(
+        [sys.executable, *command], env=env, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def cli(argv: list[str]) -> subprocess.CompletedProcess:
+    return run(["-m", "cot_gym.cli", *argv])
 
 
 def checkpoints(run: Path) -> list[Path]:
@@ -56,39 +80,32 @@ def weights(path: Path) -> dict[str, torch.Tensor]:
 def uninterrupted(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("resume")
     whole = cli(train_argv(root, "whole"))
-    assert whole.wait(timeout=300) == 0, whole.stderr.read()
+    assert whole.returncode == 0, whole.stderr
     return root
 
 
-def test_a_killed_run_resumed_from_its_last_checkpoint_ends_identical(uninterrupted):
-    root, run = uninterrupted, uninterrupted / "killed"
-    rng = random.Random()
-    # Checkpoints written before the kill; three quarters of the run are still to go then.
-    kill_after = rng.randint(1, STEPS // EVERY // 4)
-    killed = cli(train_argv(root, "killed"))
-    deadline, lowered = time.monotonic() + 300, False
-    while (written := len(checkpoints(run))) < kill_after and killed.poll() is None:
-        assert time.monotonic() < deadline, "the run wrote no checkpoint in 300 s"
-        if written and not lowered:
-            # Training has started: at the lowest priority from here, a busy machine slows
-            # the run rather than this poll (CI once saw the run end between two polls).
-            with contextlib.suppress(ProcessLookupError):  # ended meanwhile: asserted below
-                os.setpriority(os.PRIO_PROCESS, killed.pid, 19)
-            lowered = True
-        time.sleep(0.01)
-    time.sleep(rng.uniform(0.0, 0.05))  # anywhere in the next steps, a checkpoint save too
-    killed.send_signal(signal.SIGKILL)
-    killed.wait()
-    assert not (run / "model.zip").exists(), f"the run finished before the kill ({kill_after})"
-    last = checkpoints(run)[-1]
+@pytest.mark.parametrize("moment", ["step", "save"])
+def test_a_killed_run_resumed_from_its_last_checkpoint_ends_identical(uninterrupted, moment):
+    root, run_dir = uninterrupted, uninterrupted / f"killed-{moment}"
+    # Anywhere in the first quarter, after the first checkpoint; a save is killed at its step.
+    kill_step = random.randint(EVERY + 1, STEPS // 4)
+    if moment == "save":
+        kill_step -= kill_step % EVERY
+    killed = run(["-c", KILLED_AT, str(kill_step), moment, *train_argv(root, run_dir.name)])
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    assert not (run_dir / "model.zip").exists()
+    last = checkpoints(run_dir)[-1]
+    assert last.name == f"model_{(kill_step - 1) // EVERY * EVERY}_steps.zip", kill_step
+    if moment == "save":
+        assert list(run_dir.rglob("*.tmp")), "the killed save left no temporary file to clean"
     # Resumed in a process like the others: bit-identity holds at the same thread count.
     resumed = cli(["train", "--resume", str(last), "--eval-episodes", "0", "--no-progress"])
-    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
-    final, reference = weights(run / "model.zip"), weights(root / "whole" / "model.zip")
+    assert resumed.returncode == 0, resumed.stderr
+    final, reference = weights(run_dir / "model.zip"), weights(root / "whole" / "model.zip")
     assert final.keys() == reference.keys()
     for key in final:
         torch.testing.assert_close(final[key], reference[key], rtol=0, atol=0, msg=key)
-    assert not list(run.rglob("*.tmp")), "a killed save left its temporary file behind"
+    assert not list(run_dir.rglob("*.tmp")), "a killed save left its temporary file behind"
 
 
 def test_resume_refuses_training_options_and_foreign_checkpoints(uninterrupted, capsys):
