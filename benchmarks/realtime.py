@@ -1,5 +1,5 @@
 """Real-time control: success and score against inference delay, per joining, on push-T
-(10 Hz) and PointMaze Medium (100 Hz).
+(10 Hz; keypoints or camera frames) and PointMaze Medium (100 Hz).
 
 A robot does not wait for its policy: a chunk computed from the observation at step t
 arrives d control steps later and meanwhile the env executes what the controller already
@@ -25,12 +25,14 @@ is there) and reported as ``docs/results/realtime.md`` (``realtime_<task>.md`` f
 tasks) + ``.json`` + ``.png`` (`_realtime_report`).
 
     python benchmarks/realtime.py                       # push-T, the models of --models
+    python benchmarks/realtime.py --task pusht-pixels --no-sizes
     python benchmarks/realtime.py --task pointmaze-medium
     python benchmarks/realtime.py --report-only         # tables and figure from the cache
     python benchmarks/realtime.py --quick --out /tmp/rt # tiny agents, minutes (CI)
 
 The push-T models are keypoint runs of ``benchmarks/pusht_recipe.py`` (``<models>/<method>-s0/
-model.zip``, their budget read from ``config.json`` and ``curve.jsonl``); those of other tasks
+model.zip``, their budget read from ``config.json`` and ``curve.jsonl``), the push-T pixel
+models the runs of ``benchmarks/run_pusht_pixels.sh`` (the same layout); those of other tasks
 are ``cot-gym train`` runs (``<models>/<method>-s0/model.zip`` and ``train.json``):
 
     cot-gym train --task pointmaze-medium --method cot --policy UnetPolicy --preset small \\
@@ -57,12 +59,23 @@ from cot_gym.tasks import TaskSpec, get_task
 from cot_gym.wrappers import AsyncExecution, SimulatedRuntime
 from cot_gym.wrappers.runtimes import steps_for
 
-TITLES = {"pusht": "push-T", "pointmaze-medium": "PointMaze Medium"}
+TITLES = {
+    "pusht": "push-T",
+    "pusht-pixels": "push-T from pixels",
+    "pointmaze-medium": "PointMaze Medium",
+}
 TASKS = tuple(TITLES)
+#: Benchmark tasks that are a registry task in another observation mode than its default.
+OBS_VARIANTS = {"pusht-pixels": ("pusht", "pixels_agent_pos")}
 #: Trained models and the results cache of each task.
 MODELS = {
     "pusht": Path("runs/realtime/recipe/rt-small-d200"),
+    "pusht-pixels": Path("runs/pusht_pixels/cnn-d1000"),
     "pointmaze-medium": Path("runs/realtime/pointmaze-medium"),
+}
+TRAINED_WITH = {
+    "pusht": "benchmarks/pusht_recipe.py run",
+    "pusht-pixels": "benchmarks/run_pusht_pixels.sh",
 }
 CACHE = {"pusht": Path("runs/realtime/cache.jsonl")}
 RESULTS = Path("docs/results")
@@ -84,6 +97,28 @@ LONG_DELAYS = (8, 16)
 FULL_ONLY = {("DP ddim-100", "switch", 0)}
 N_CANDIDATES = 8
 NETWORK_SIZES = ("small", "cpu", "dp")
+
+
+@dataclasses.dataclass(frozen=True)
+class Benchmark:
+    """What one ``--task`` evaluates: a registry task in one observation mode."""
+
+    name: str
+    task: TaskSpec
+    obs_mode: str
+
+    @classmethod
+    def named(cls, name: str) -> Benchmark:
+        task_name, obs_mode = OBS_VARIANTS.get(name, (name, None))
+        task = get_task(task_name)
+        return cls(name, task, obs_mode or task.default_obs_mode)
+
+    def make_env(self):
+        return self.task.make_env(self.obs_mode)
+
+    @property
+    def pixels(self) -> bool:
+        return self.obs_mode.startswith("pixels")
 
 
 def cache_of(task: str) -> Path:
@@ -162,29 +197,34 @@ def load_agents(models: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return agents, budgets
 
 
-def quick_agents(task: TaskSpec) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Tiny agents trained for a few steps on random actions in ``task`` (pipeline check)."""
+def quick_agents(bench: Benchmark) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Tiny agents trained for a few steps on random actions in ``bench`` (pipeline check)."""
     from agents import CotAgent, DiffusionAgent
 
-    episodes = random_episodes(task, 3, 30)
+    episodes = random_episodes(bench, 3, 30)
+    policy, kwargs = "MlpPolicy", {"hidden_dim": 32, "n_blocks": 1, "time_embed_dim": 8}
+    if bench.pixels:
+        policy, kwargs = "CnnUnetPolicy", {
+            "preset": "tiny", "obs_encoder_kwargs": {"backbone": "small-cnn"}
+        }  # fmt: skip
     common = dict(
-        horizon=16, n_obs_steps=2, n_action_steps=executed(task), batch_size=16, device="cpu",
-        policy_kwargs={"hidden_dim": 32, "n_blocks": 1, "time_embed_dim": 8}, seed=0, verbose=0,
+        horizon=16, n_obs_steps=2, n_action_steps=executed(bench.task), batch_size=16,
+        device="cpu", policy_kwargs=kwargs, seed=0, verbose=0,
     )  # fmt: skip
     agents = {
-        "cot": CotAgent("MlpPolicy", coupling="cot", n_clusters=4, **common),
-        "cfm": CotAgent("MlpPolicy", coupling="independent", **common),
-        "dp": DiffusionAgent("MlpPolicy", **common),
+        "cot": CotAgent(policy, coupling="cot", n_clusters=4, **common),
+        "cfm": CotAgent(policy, coupling="independent", **common),
+        "dp": DiffusionAgent(policy, **common),
     }
     for agent in agents.values():
         agent.learn(episodes, n_steps=10, progress_bar=False)
-    budget = {"steps": 10, "train_cpu_min": 0.0, "demos": 3, "network": "MlpPolicy (tiny)",
+    budget = {"steps": 10, "train_cpu_min": 0.0, "demos": 3, "network": f"{policy} (tiny)",
               "batch": 16, "lr": None, "machine": describe_machine()}  # fmt: skip
     return agents, {name: budget for name in agents}
 
 
-def random_episodes(task: TaskSpec, n: int, length: int) -> list[dict[str, np.ndarray]]:
-    env = task.make_env()
+def random_episodes(bench: Benchmark, n: int, length: int) -> list[dict[str, Any]]:
+    env = bench.make_env()
     env.action_space.seed(0)
     episodes = []
     for i in range(n):
@@ -193,8 +233,15 @@ def random_episodes(task: TaskSpec, n: int, length: int) -> list[dict[str, np.nd
         for _ in range(length):
             actions.append(env.action_space.sample())
             observations.append(env.step(actions[-1])[0])
-        episodes.append({"observations": np.stack(observations), "actions": np.stack(actions)})
+        episodes.append({"observations": stacked(observations), "actions": np.stack(actions)})
     return episodes
+
+
+def stacked(observations: list[Any]) -> np.ndarray | dict[str, np.ndarray]:
+    """Observations stacked along a new first axis (per key for dict observations)."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+    return np.stack(observations)
 
 
 def set_sampler(agent: Any, solver: str | None, nfe: int) -> None:
@@ -214,10 +261,9 @@ def predict_path(agent: Any) -> str:
 
 
 # ---------------------------------------------------------------------- latency
-def window_of(agent: Any, task: TaskSpec) -> np.ndarray:
-    env = task.make_env()
-    obs, _ = env.reset(seed=EVAL_SEED)
-    return np.repeat(obs[None], agent.n_obs_steps, axis=0)
+def window_of(agent: Any, bench: Benchmark) -> np.ndarray | dict[str, np.ndarray]:
+    obs, _ = bench.make_env().reset(seed=EVAL_SEED)
+    return stacked([obs] * agent.n_obs_steps)
 
 
 def median_ms(call, repeats: int) -> float:
@@ -230,11 +276,11 @@ def median_ms(call, repeats: int) -> float:
     return float(np.median(times))
 
 
-def join_calls(agent: Any, window: np.ndarray) -> dict[str, Any]:
+def join_calls(agent: Any, window: np.ndarray | dict[str, np.ndarray]) -> dict[str, Any]:
     """One chunk request per joining, as the runtime makes it at batch 1."""
     target = agent.predict_chunks(window)
     weights = np.linspace(1, 0, agent.horizon)
-    candidates = np.repeat(window[None], N_CANDIDATES, axis=0)
+    candidates = stacked([window] * N_CANDIDATES)
     return {
         "switch": lambda: agent.predict_chunks(window),
         "rtc": lambda: agent.predict_inpainted(window, target, weights),
@@ -243,7 +289,7 @@ def join_calls(agent: Any, window: np.ndarray) -> dict[str, Any]:
 
 
 def latency_table(
-    agents: dict[str, Any], task: TaskSpec, quick: bool, done: dict[str, Any]
+    agents: dict[str, Any], bench: Benchmark, quick: bool, done: dict[str, Any]
 ) -> dict[str, dict[str, Any]]:
     """Batch-1 latency (ms) per sampler and joining (ensemble's call is switch's), for the
     samplers of ``agents`` not in ``done`` (measured by an earlier call)."""
@@ -255,7 +301,7 @@ def latency_table(
         set_sampler(agent, solver, nfe)
         eager_only(agent, nfe, quick)
         repeats = 3 if quick or nfe >= 100 else 15
-        calls = join_calls(agent, window_of(agent, task))
+        calls = join_calls(agent, window_of(agent, bench))
         out[label] = {join: median_ms(call, repeats) for join, call in calls.items()}
         out[label]["ensemble"] = out[label]["switch"]
         out[label]["path"] = predict_path(agent)
@@ -264,11 +310,14 @@ def latency_table(
     return out
 
 
-def size_latencies(task: TaskSpec, quick: bool) -> dict[str, dict[str, Any]]:
-    """Batch-1 chunk latency (ms) of untrained U-Nets of each size users train."""
+def size_latencies(bench: Benchmark, quick: bool) -> dict[str, dict[str, Any]]:
+    """Batch-1 chunk latency (ms) of untrained U-Nets of each size users train, on the
+    task's low-dim observations."""
     from agents import CotAgent, DiffusionAgent
 
-    episodes = random_episodes(task, 2, 20)
+    bench = Benchmark.named(bench.task.name)
+    task = bench.task
+    episodes = random_episodes(bench, 2, 20)
     out = {}
     for preset in ("tiny",) if quick else NETWORK_SIZES:
         common = dict(
@@ -279,7 +328,7 @@ def size_latencies(task: TaskSpec, quick: bool) -> dict[str, dict[str, Any]]:
             episodes, n_steps=1, progress_bar=False
         )
         dp = DiffusionAgent("UnetPolicy", **common).learn(episodes, n_steps=1, progress_bar=False)
-        window = window_of(flow, task)
+        window = window_of(flow, bench)
         row: dict[str, Any] = {"parameters": sum(p.numel() for p in flow.policy.parameters())}
         for label, agent, solver, nfe in [
             ("euler-1", flow, "euler", 1), ("midpoint-2", flow, "midpoint", 2),
@@ -324,8 +373,9 @@ def jerk(episodes: list[list[np.ndarray]]) -> dict[str, float]:
     }
 
 
-def evaluate_config(agent, task, sampler, join, delay, episodes, max_steps) -> dict[str, Any]:
+def evaluate_config(agent, bench, sampler, join, delay, episodes, max_steps) -> dict[str, Any]:
     _, _, solver, nfe = sampler
+    task = bench.task
     set_sampler(agent, solver, nfe)
     eager_only(agent, nfe, quick=False)
     execution = AsyncExecution(
@@ -338,8 +388,9 @@ def evaluate_config(agent, task, sampler, join, delay, episodes, max_steps) -> d
     start = time.perf_counter()
     # tv_max_iter=0: no trajectory variance (not reported here; its compile costs minutes).
     result = evaluate(
-        runtime, task, seeds=seeds, n_envs=episodes, vectorization="sync", tv_max_iter=0
-    )
+        runtime, task, seeds=seeds, n_envs=episodes, vectorization="sync", tv_max_iter=0,
+        obs_mode=bench.obs_mode,
+    )  # fmt: skip
     record = realtime_record(runtime)
     return {
         "coverage": result.mean_score,
@@ -392,17 +443,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--full", action="store_true", help="also DDIM 100 at d = 0 (slow)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    task = get_task(args.task)
-    out, stem = Path(args.out), stem_of(task.name, args.quick)
-    cache = out / f"{stem}_cache.jsonl" if args.quick else Path(args.cache or cache_of(task.name))
+    bench = Benchmark.named(args.task)
+    task = bench.task
+    out, stem = Path(args.out), stem_of(bench.name, args.quick)
+    cache = out / f"{stem}_cache.jsonl" if args.quick else Path(args.cache or cache_of(bench.name))
     episodes, max_steps = (2, 30) if args.quick else (args.episodes, None)
     state_path = cache.with_suffix(".state.json")
     command = " ".join(["python benchmarks/realtime.py", *(argv or sys.argv[1:])])
     about = dict(
-        task=task.name, title=TITLES[task.name], control_hz=task.control_hz,
-        executed=executed(task),
+        task=bench.name, title=TITLES[bench.name], obs_mode=bench.obs_mode,
+        control_hz=task.control_hz, executed=executed(task),
         score_name=task.score_key, eval_seed=EVAL_SEED,
-        trained_with="benchmarks/pusht_recipe.py run" if task.name == "pusht" else "cot-gym train",
+        trained_with=TRAINED_WITH.get(bench.name, "cot-gym train"),
     )  # fmt: skip
     if args.report_only:
         if state_path.exists():
@@ -413,14 +465,14 @@ def main(argv: list[str] | None = None) -> None:
                 (out / f"{stem}.json").read_text()), **about}  # fmt: skip
         report(data, out, stem)
         return
-    models = Path(args.models or MODELS[task.name])
-    agents, budgets = quick_agents(task) if args.quick else load_agents(models)
+    models = Path(args.models or MODELS[bench.name])
+    agents, budgets = quick_agents(bench) if args.quick else load_agents(models)
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
     resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
-    data["latency_ms"] = latency_table(agents, task, args.quick, data["latency_ms"])
+    data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"])
     if not data["sizes"] and not args.no_sizes:
-        data["sizes"] = size_latencies(task, args.quick)
+        data["sizes"] = size_latencies(bench, args.quick)
     data.update(
         machine=describe_machine(), episodes=episodes, quick=args.quick, budgets=budgets,
         measured_delay={k: steps_for(v["switch"] / 1e3, task.control_hz)
@@ -440,7 +492,7 @@ def main(argv: list[str] | None = None) -> None:
             continue
         sampler = samplers[label]
         agent = agents[sampler[1]]
-        scores = evaluate_config(agent, task, sampler, join, delay, episodes, max_steps)
+        scores = evaluate_config(agent, bench, sampler, join, delay, episodes, max_steps)
         line = {"key": key, "sampler": label, "join": join, "delay": delay, **scores}
         done[key] = line
         with cache.open("a") as log:

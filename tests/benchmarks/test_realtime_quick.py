@@ -9,6 +9,8 @@ TASKS = [
     # push-T's quick run is about 3 CPU minutes (its env steps cost most); PointMaze's a
     # fraction of one, so CI runs that one.
     pytest.param("pusht", "realtime_quick", "10 Hz", marks=pytest.mark.slow),
+    # Camera frames and the agent position: dict windows, the CNN policy (about 1 CPU min).
+    pytest.param("pusht-pixels", "realtime_pusht-pixels_quick", "10 Hz", marks=pytest.mark.slow),
     pytest.param("pointmaze-medium", "realtime_pointmaze-medium_quick", "100 Hz"),
 ]
 
@@ -25,7 +27,7 @@ def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, st
     for row in data["results"]:
         assert 0 <= row["success"] <= 1 and row["jerk_max"] >= row["jerk_mean"] >= 0
         # A score only where the task has one (push-T's coverage); PointMaze has success only.
-        assert (row["coverage"] is not None) == (task == "pusht")
+        assert (row["coverage"] is not None) == task.startswith("pusht")
     # Delays are converted at the task's own control rate.
     assert data["control_hz"] == float(rate.split()[0])
     text = (tmp_path / f"{stem}.md").read_text()
