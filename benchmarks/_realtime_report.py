@@ -106,7 +106,7 @@ def _header(data: dict[str, Any]) -> list[str]:
         f"simulated runtime at fixed d (deterministic), each chunk supplying max({executed}, "
         f"d) actions (the task executes {executed} per chunk synchronously), the last action "
         f"held when none remains, the first chunk of an episode awaited. {measure}. Delays d "
-        f"are control steps at {task}'s {hz:g} Hz ({1e3 / hz:g} ms).",
+        f"are control steps at {data.get('rate_title', task)}'s {hz:g} Hz ({1e3 / hz:g} ms).",
         "",
         models,
         "",
@@ -122,12 +122,20 @@ def _header(data: dict[str, Any]) -> list[str]:
 
 def _latency_tables(data: dict[str, Any]) -> list[str]:
     hz = data["control_hz"]
+    if "latency_load" in data:
+        before, after = data["latency_load"]
+        load = (
+            f"at a 1-minute load average of {before:.1f} before and {after:.1f} after (this "
+            "script counts 1; more: other jobs shared the cores, upper bounds)"
+        )
+    else:
+        load = "while other jobs shared the 2 cores: treat them as upper bounds"
     lines = [
         "",
         "## The delay each method really has here",
         "",
         "Median wall time of one chunk request at batch 1 (default `predict` path, one torch "
-        "thread, while other jobs shared the 2 cores: treat them as upper bounds; `rtc` "
+        f"thread, {load}; `rtc` "
         f"always runs eagerly, it needs gradients), and the delay at {hz:g} Hz, "
         f"`d = ceil(latency * {hz:g} Hz)`. On a shared machine they vary several-fold between "
         "calls of this script (the rtc and best_of_n rows most); the fixed-d cells below do "

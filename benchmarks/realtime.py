@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -86,8 +87,8 @@ SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
     "COT midpoint-2": [(join, (0, 2, 4, 1)) for join in ALL_JOINS],
     "COT euler-1": [(join, (0, 2, 4)) for join in ("switch", "rtc", "best_of_n")],
     # rtc on the many-step samplers costs a backward pass per call: at the measured d only.
-    "CFM midpoint-4": [("switch", (0, 4)), ("rtc", ())],
-    "DP ddim-20": [("switch", (0, 4)), ("rtc", ())],
+    "CFM midpoint-4": [("switch", (0, 2, 4)), ("rtc", (2, 4))],
+    "DP ddim-20": [("switch", (0, 2, 4)), ("rtc", ())],
     "DP ddim-100": [("switch", ())],
 }
 #: Longer delays swept on tasks with a faster control rate than push-T's (PointMaze's 100
@@ -451,7 +452,8 @@ def main(argv: list[str] | None = None) -> None:
     state_path = cache.with_suffix(".state.json")
     command = " ".join(["python benchmarks/realtime.py", *(argv or sys.argv[1:])])
     about = dict(
-        task=bench.name, title=TITLES[bench.name], obs_mode=bench.obs_mode,
+        task=bench.name, title=TITLES[bench.name], rate_title=TITLES[task.name],
+        obs_mode=bench.obs_mode,
         control_hz=task.control_hz, executed=executed(task),
         score_name=task.score_key, eval_seed=EVAL_SEED,
         trained_with=TRAINED_WITH.get(bench.name, "cot-gym train"),
@@ -470,7 +472,10 @@ def main(argv: list[str] | None = None) -> None:
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
     resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
-    data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"])
+    if any(label not in data["latency_ms"] for label, name, *_ in SAMPLERS if name in agents):
+        load_before = os.getloadavg()[0]
+        data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"])
+        data["latency_load"] = [load_before, os.getloadavg()[0]]
     if not data["sizes"] and not args.no_sizes:
         data["sizes"] = size_latencies(bench, args.quick)
     data.update(
