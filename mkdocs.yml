@@ -73,6 +73,7 @@ nav:
       - Scripted experts: results/experts.md
       - Datasets (LeRobot AV1 vs Minari): results/datasets.md
       - Real-time control: results/realtime.md
+      - Real-time control, push-T pixels: results/realtime_pusht-pixels.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
   - Reference:
       - Command line: cli.md
