@@ -1,6 +1,6 @@
-"""What the benchmarks share: the machine line every table states, repository-relative paths,
-atomic writes of reports (text, JSON, PNG) and the hand-written notes they keep, step timing
-and peak memory."""
+"""What the benchmarks share: the benchmark task names, the machine line every table states,
+repository-relative paths, atomic writes of reports (text, JSON, PNG) and the hand-written
+notes they keep, step timing and peak memory."""
 
 from __future__ import annotations
 
@@ -17,7 +17,17 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from cot_gym.tasks import get_task
+
 REPO = Path(__file__).resolve().parents[1]
+#: Benchmark tasks that are a registry task in another observation mode than its first.
+OBS_VARIANTS = {"pusht-pixels": ("pusht", "pixels_agent_pos")}
+
+
+def task_and_mode(task: str) -> tuple[str, str]:
+    """The registry task and observation mode a benchmark task trains and evaluates on."""
+    name, obs_mode = OBS_VARIANTS.get(task, (task, None))
+    return name, obs_mode or get_task(name).default_obs_mode
 
 
 def describe_machine() -> str:

@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import describe_machine, write_atomic
+from _common import describe_machine, task_and_mode, write_atomic
 from _realtime_report import ALL_JOINS, SAMPLERS, cell, report
 
 from cot_gym.evaluate import evaluate, realtime_record
@@ -66,8 +66,6 @@ TITLES = {
     "pointmaze-medium": "PointMaze Medium",
 }
 TASKS = tuple(TITLES)
-#: Benchmark tasks that are a registry task in another observation mode than its default.
-OBS_VARIANTS = {"pusht-pixels": ("pusht", "pixels_agent_pos")}
 #: Trained models and the results cache of each task.
 MODELS = {
     "pusht": Path("runs/realtime/recipe/rt-small-d200"),
@@ -86,7 +84,7 @@ EVAL_SEED = 100_000
 SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
     "COT midpoint-2": [(join, (0, 2, 4, 1)) for join in ALL_JOINS],
     "COT euler-1": [(join, (0, 2, 4)) for join in ("switch", "rtc", "best_of_n")],
-    # rtc on the many-step samplers costs a backward pass per call: at the measured d only.
+    # rtc on DDIM costs a backward pass per network call: at the measured d only.
     "CFM midpoint-4": [("switch", (0, 2, 4)), ("rtc", (2, 4))],
     "DP ddim-20": [("switch", (0, 2, 4)), ("rtc", ())],
     "DP ddim-100": [("switch", ())],
@@ -110,9 +108,8 @@ class Benchmark:
 
     @classmethod
     def named(cls, name: str) -> Benchmark:
-        task_name, obs_mode = OBS_VARIANTS.get(name, (name, None))
-        task = get_task(task_name)
-        return cls(name, task, obs_mode or task.default_obs_mode)
+        task_name, obs_mode = task_and_mode(name)
+        return cls(name, get_task(task_name), obs_mode)
 
     def make_env(self):
         return self.task.make_env(self.obs_mode)

@@ -74,7 +74,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from _common import describe_machine, repo_relative, write_json
+from _common import describe_machine, repo_relative, task_and_mode, write_json
 from _nfe_records import RUN_FILE, carried_tasks, kept_record_covers, kept_runs, merged_runs
 from _nfe_report import RECORDS_KEY, STEM, VERDICT_METHODS, plot_task, write_markdown
 from _recipe_import import import_recipe
@@ -95,7 +95,6 @@ from _runs import (
 )
 from _stats import compare, spread
 
-from cot_gym.tasks import get_task
 from cot_gym.train import EVAL_SEED, TrainSettings, load_agent
 
 #: push-T pixels: the learning curves' runs of `benchmarks/pusht_pixels.py` (a 50,000-step
@@ -111,8 +110,6 @@ TASKS = {
     "mw-assembly": Budget(demos=200, steps=30_000),
     "pusht-pixels": Budget(demos=1000, steps=PIXEL_STEPS, schedule_steps=PIXEL_SCHEDULE_STEPS),
 }
-#: Benchmark tasks that are a registry task in another observation mode than its first.
-OBS_VARIANTS = {"pusht-pixels": ("pusht", "pixels_agent_pos")}
 #: Where `import-recipe` takes each task's runs from by default, and the script that ran them.
 RECIPE_RUNS = {
     "pusht": ("runs/pusht_recipe/unet1m-d1000-x2", "benchmarks/pusht_recipe.py"),
@@ -127,12 +124,6 @@ QUICK_EVAL_EPISODES = 2
 #: chunk are 150 predictions, DDIM 100's 15,000 network calls an episode).
 QUICK_EPISODE_STEPS = 40
 DEFAULT_EVAL_EPISODES = 50
-
-
-def task_and_mode(task: str) -> tuple[str, str]:
-    """The registry task and observation mode a benchmark task trains and evaluates on."""
-    name, obs_mode = OBS_VARIANTS.get(task, (task, None))
-    return name, obs_mode or get_task(name).default_obs_mode
 
 
 def run_one(
