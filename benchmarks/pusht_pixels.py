@@ -35,6 +35,7 @@ from _common import describe_machine, repo_relative, write_atomic
 from _pair_costs import mean_pair_cost, record_crossing_pairs
 from stable_baselines3.common.callbacks import BaseCallback
 
+from agents.config import CotConfig
 from cot_gym.tasks import PUSHT_PIXEL_CPU_RECIPE
 
 RUNS = Path("runs/pusht_pixels")
@@ -300,12 +301,12 @@ def _cells(scores: dict[str, Any], labels: list[str]) -> list[str]:
 
 
 def target_lines(runs: list[dict[str, Any]]) -> list[str]:
-    """Per COT run of the main recipe (K = 64): each target met (first checkpoint within
+    """Per COT run of the main recipe (the default K): each target met (first checkpoint within
     the budget that meets it) or the best reached within the budget."""
     lines = []
     for r in runs:
         c = r["config"]
-        if c["method"] != "cot" or c.get("n_clusters") not in (None, 64):
+        if c["method"] != "cot" or clusters(c) != CotConfig.n_clusters:
             continue
         within = [p for p in r["points"] if p["train_cpu_s"] <= 60 * TARGET_CPU_MIN]
         for label, metric, goal in TARGETS:
@@ -325,6 +326,13 @@ def target_lines(runs: list[dict[str, Any]]) -> list[str]:
                            f"{p[label][metric]:.3f} at step {p['step']}")  # fmt: skip
             lines.append(f"- {c['name']} s{c['seed']}, {label} {metric} >= {goal:g}: {verdict}")
     return lines
+
+
+def clusters(config: dict[str, Any]) -> int | None:
+    """K of a COT run (the agent's default where the run did not set it); None otherwise."""
+    if config["method"] != "cot":
+        return None
+    return config.get("n_clusters") or CotConfig.n_clusters
 
 
 def _load(record: dict[str, Any]) -> str:
@@ -493,7 +501,7 @@ def report(args: argparse.Namespace) -> None:
             for point in r["points"]:
                 first, second = pusht_recipe._headline(point)
                 lines.append(
-                    f"| {c['name']} | {c['method']} | {c.get('n_clusters') or ''} | "
+                    f"| {c['name']} | {c['method']} | {clusters(c) or ''} | "
                     f"{point['step']} ({c['steps']}) | {point['train_cpu_s'] / 60:.1f} | "
                     f"{first}: {pusht_recipe._cell(point, first)} | "
                     f"{second}: {pusht_recipe._cell(point, second)} |"
@@ -508,10 +516,10 @@ def report(args: argparse.Namespace) -> None:
             "the whole grid), coverage / success; a run not graded there shows its last curve "
             "point.",
             "",
-            "| run | method | step | "
+            "| run | method | K | step | "
             + " | ".join(f"flow {k} / DP {d}" for k, d in zip(FINAL_FLOW, FINAL_DP, strict=True))
             + " |",
-            "|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|",
         ]
         graded_runs = graded_in_success_vs_nfe(results)
         for r in runs:
@@ -521,7 +529,7 @@ def report(args: argparse.Namespace) -> None:
             scores = graded["scores"] if graded else r["points"][-1]
             step = graded["step"] if graded else r["points"][-1]["step"]
             labels = FINAL_DP if c["method"] == "dp" else FINAL_FLOW
-            lines.append(f"| {c['name']} | {c['method']} | {step} | "
+            lines.append(f"| {c['name']} | {c['method']} | {clusters(c) or ''} | {step} | "
                          + " | ".join(_cells(scores, labels)) + " |")  # fmt: skip
     write_atomic(md, "\n".join(lines) + "\n\n" + pusht_recipe.NOTES_MARKER + (notes or "\n"))
     print(md.read_text())
