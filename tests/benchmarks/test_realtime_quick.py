@@ -31,7 +31,7 @@ def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, st
     # Delays are converted at the task's own control rate.
     assert data["control_hz"] == float(rate.split()[0])
     text = (tmp_path / f"{stem}.md").read_text()
-    assert f"control steps at {data['title']}'s {rate}" in text
+    assert f"control steps at {data['rate_title']}'s {rate}" in text
     assert "Does COT keep its d = 0 success up to d = 4?" in text
     assert (tmp_path / f"{stem}.png").stat().st_size > 0
     # Resumable: a second call finds every cell cached and evaluates nothing.
