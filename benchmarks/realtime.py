@@ -58,6 +58,7 @@ from _realtime_report import ALL_JOINS, SAMPLERS, cell, report
 from cot_gym.evaluate import evaluate, realtime_record
 from cot_gym.tasks import TaskSpec, get_task
 from cot_gym.wrappers import AsyncExecution, SimulatedRuntime
+from cot_gym.wrappers.async_chunk import stack_observations
 from cot_gym.wrappers.runtimes import steps_for
 
 TITLES = {
@@ -231,15 +232,10 @@ def random_episodes(bench: Benchmark, n: int, length: int) -> list[dict[str, Any
         for _ in range(length):
             actions.append(env.action_space.sample())
             observations.append(env.step(actions[-1])[0])
-        episodes.append({"observations": stacked(observations), "actions": np.stack(actions)})
+        episodes.append(
+            {"observations": stack_observations(observations), "actions": np.stack(actions)}
+        )
     return episodes
-
-
-def stacked(observations: list[Any]) -> np.ndarray | dict[str, np.ndarray]:
-    """Observations stacked along a new first axis (per key for dict observations)."""
-    if isinstance(observations[0], dict):
-        return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
-    return np.stack(observations)
 
 
 def set_sampler(agent: Any, solver: str | None, nfe: int) -> None:
@@ -261,7 +257,7 @@ def predict_path(agent: Any) -> str:
 # ---------------------------------------------------------------------- latency
 def window_of(agent: Any, bench: Benchmark) -> np.ndarray | dict[str, np.ndarray]:
     obs, _ = bench.make_env().reset(seed=EVAL_SEED)
-    return stacked([obs] * agent.n_obs_steps)
+    return stack_observations([obs] * agent.n_obs_steps)
 
 
 def median_ms(call, repeats: int) -> float:
@@ -278,7 +274,7 @@ def join_calls(agent: Any, window: np.ndarray | dict[str, np.ndarray]) -> dict[s
     """One chunk request per joining, as the runtime makes it at batch 1."""
     target = agent.predict_chunks(window)
     weights = np.linspace(1, 0, agent.horizon)
-    candidates = stacked([window] * N_CANDIDATES)
+    candidates = stack_observations([window] * N_CANDIDATES)
     return {
         "switch": lambda: agent.predict_chunks(window),
         "rtc": lambda: agent.predict_inpainted(window, target, weights),
@@ -313,20 +309,19 @@ def size_latencies(bench: Benchmark, quick: bool) -> dict[str, dict[str, Any]]:
     task's low-dim observations."""
     from agents import CotAgent, DiffusionAgent
 
-    bench = Benchmark.named(bench.task.name)
-    task = bench.task
-    episodes = random_episodes(bench, 2, 20)
+    low_dim = Benchmark.named(bench.task.name)  # the registry task in its default mode
+    episodes = random_episodes(low_dim, 2, 20)
     out = {}
     for preset in ("tiny",) if quick else NETWORK_SIZES:
         common = dict(
-            horizon=16, n_obs_steps=2, n_action_steps=executed(task), batch_size=4, device="cpu",
-            policy_kwargs={"preset": preset}, seed=0, verbose=0,
+            horizon=16, n_obs_steps=2, n_action_steps=executed(low_dim.task), batch_size=4,
+            device="cpu", policy_kwargs={"preset": preset}, seed=0, verbose=0,
         )  # fmt: skip
         flow = CotAgent("UnetPolicy", coupling="independent", **common).learn(
             episodes, n_steps=1, progress_bar=False
         )
         dp = DiffusionAgent("UnetPolicy", **common).learn(episodes, n_steps=1, progress_bar=False)
-        window = window_of(flow, bench)
+        window = window_of(flow, low_dim)
         row: dict[str, Any] = {"parameters": sum(p.numel() for p in flow.policy.parameters())}
         for label, agent, solver, nfe in [
             ("euler-1", flow, "euler", 1), ("midpoint-2", flow, "midpoint", 2),

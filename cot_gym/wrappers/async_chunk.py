@@ -306,10 +306,14 @@ class ChunkScheduler:
         return target, weights
 
     def _stacked_window(self) -> Any:
-        frames = list(self._window)
-        if isinstance(frames[0], dict):
-            return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
-        return np.stack(frames)
+        return stack_observations(list(self._window))
+
+
+def stack_observations(observations: list[Any]) -> Any:
+    """Observations (arrays, or dicts of them) stacked along a new first axis, per key."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+    return np.stack(observations)
 
 
 def _copy(obs: Any) -> Any:

@@ -28,7 +28,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from cot_gym.wrappers.async_chunk import AsyncExecution, ChunkRequest, ChunkScheduler
+from cot_gym.wrappers.async_chunk import (
+    AsyncExecution,
+    ChunkRequest,
+    ChunkScheduler,
+    stack_observations,
+)
 
 __all__ = ["ChunkSource", "SimulatedRuntime", "ThreadedRuntime", "check_delay", "steps_for"]
 
@@ -94,12 +99,6 @@ def _check_source(policy: Any, join: str) -> None:
         )
 
 
-def _stack(windows: list[Any]) -> Any:
-    if isinstance(windows[0], dict):
-        return {k: np.stack([w[k] for w in windows]) for k in windows[0]}
-    return np.stack(windows)
-
-
 def compute_chunks(
     policy: ChunkSource,
     requests: list[ChunkRequest],
@@ -112,7 +111,7 @@ def compute_chunks(
     draws ``n_candidates`` per request in the same batch and keeps the one with the least
     weighted squared distance to the request's target (the first when it has none).
     """
-    windows = _stack([r.window for r in requests])
+    windows = stack_observations([r.window for r in requests])
     guided = [r.target is not None for r in requests]
     if execution.join == "rtc" and all(guided):
         targets = np.stack([r.target for r in requests])
@@ -126,7 +125,7 @@ def compute_chunks(
     if execution.join != "best_of_n":
         return policy.predict_chunks(windows, deterministic)
     n = execution.n_candidates
-    repeated = _stack([r.window for r in requests for _ in range(n)])
+    repeated = stack_observations([r.window for r in requests for _ in range(n)])
     candidates = policy.predict_chunks(repeated, deterministic)
     candidates = candidates.reshape(len(requests), n, *candidates.shape[1:])
     chosen = []
