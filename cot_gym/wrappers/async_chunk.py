@@ -15,7 +15,10 @@ step ``r + k``):
   ``e = n_action_steps`` (fewer if the chunk ends sooner); its rows for steps before ``a``
   are in the past and discarded. A chunk whose rows all lie in the past is dropped.
 - The next chunk is requested when ``threshold`` actions or fewer remain (default: the
-  expected delay, so that it arrives as the last one runs out).
+  expected delay, so that it arrives as the last one runs out). Under a measured delay the
+  expected one is a cautious estimate over recent chunks (``delay_quantile`` of the last
+  ``delay_window`` delays; the maximum by default, as LeRobot's RTC estimates it): one slow
+  call among fast ones leaves the robot holding still for one chunk, not for many.
 - When no action remains, the last executed action is held (``fallback="hold"``, what a
   robot's low-level controller does); with ``fallback=None`` running out is an error.
 - The first chunk of an episode is awaited: the robot starts once it has a plan.
@@ -59,8 +62,11 @@ class AsyncExecution:
         join: ``"switch"``, ``"ensemble"``, ``"rtc"`` or ``"best_of_n"`` (module docstring).
         n_action_steps: Actions a chunk supplies from its arrival (default: the policy's).
         threshold: Request the next chunk when this many actions remain (default: the
-            expected delay: the fixed one, or the last measured one).
+            expected delay: the fixed one, or the estimate over measured ones).
         fallback: ``"hold"`` the last action when none remains, or None to raise instead.
+        delay_window: Measured delays the estimate looks back over.
+        delay_quantile: Which quantile of them is the estimate (1.0: their maximum; 0.5:
+            their median), rounded up to whole steps.
         n_candidates: Chunks drawn per request by ``best_of_n``.
         ensemble_k: The ``ensemble`` weight coefficient k.
         max_guidance: The cap on ``rtc``'s guidance weight (RTC's beta).
@@ -73,6 +79,8 @@ class AsyncExecution:
     n_candidates: int = 8
     ensemble_k: float = 0.01
     max_guidance: float = 5.0
+    delay_window: int = 10
+    delay_quantile: float = 1.0
 
     def __post_init__(self) -> None:
         if self.join not in JOINS:
@@ -96,6 +104,13 @@ class AsyncExecution:
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
         if self.max_guidance < 0:
             raise ValueError(f"max_guidance must be >= 0, got {self.max_guidance}")
+        if not _is_int(self.delay_window) or self.delay_window < 1:
+            raise ValueError(f"delay_window must be an int >= 1, got {self.delay_window!r}")
+        quantile = self.delay_quantile
+        if isinstance(quantile, bool) or not isinstance(quantile, (int, float)) or not (
+            0.0 <= quantile <= 1.0
+        ):
+            raise ValueError(f"delay_quantile must be a number in [0, 1], got {quantile!r}")
 
 
 def _is_int(value: Any) -> bool:
@@ -146,8 +161,21 @@ class ChunkScheduler:
         self.horizon, self.n_obs_steps = int(horizon), int(n_obs_steps)
         self.execution = execution
         self.n_action_steps = int(execution.n_action_steps or n_action_steps)
-        self.delay_estimate = 0
+        # Kept across episodes: the machine's latency does not change with the episode.
+        self._recent_delays: deque[int] = deque(maxlen=execution.delay_window)
+        self.held_steps = 0  # steps that held the last action, over every episode
+        self.safe_steps = 0  # steps that executed a fallback action instead
+        self.dropped_chunks = 0  # chunks that arrived after their last row
         self.reset()
+
+    @property
+    def delay_estimate(self) -> int:
+        """The delay a new chunk is expected to have under a measured delay: the
+        ``delay_quantile`` of the last ``delay_window`` delivered delays (0 before any)."""
+        if not self._recent_delays:
+            return 0
+        quantile = np.quantile(list(self._recent_delays), self.execution.delay_quantile)
+        return math.ceil(float(quantile) - 1e-9)
 
     @property
     def last_reachable_delay(self) -> int:
@@ -157,6 +185,7 @@ class ChunkScheduler:
     def reset(self) -> None:
         """Forget the episode (call before its first observation)."""
         self.t = 0
+        self._observed = -1  # the last step observed
         self._window: deque = deque(maxlen=self.n_obs_steps)
         self._chunks: deque[tuple[int, np.ndarray]] = deque()  # (request step, chunk), arrived
         self._plan_end = 0  # steps before it have an action
@@ -166,11 +195,15 @@ class ChunkScheduler:
 
     # ------------------------------------------------------------------ the step cycle
     def observe(self, obs: Any) -> None:
-        """Record the observation of the current step; join a chunk due now."""
+        """Record the observation of the current step; join a chunk due now. Observing a
+        step again (its ``act`` raised, say) replaces its observation."""
         if not self._window:
             self._window.extend(_copy(obs) for _ in range(self.n_obs_steps))
+        elif self._observed == self.t:
+            self._window[-1] = _copy(obs)
         else:
             self._window.append(_copy(obs))
+        self._observed = self.t
         if self._pending is not None and self._pending[2] <= self.t:
             self._arrive()
 
@@ -204,11 +237,13 @@ class ChunkScheduler:
         self._requested = request
         return request
 
-    def deliver(self, chunk: np.ndarray, delay: int) -> None:
+    def deliver(self, chunk: np.ndarray, delay: int, observed_delay: int | None = None) -> None:
         """The chunk of the outstanding request, arriving ``delay`` steps after it was made.
 
         A chunk delivered at or after its due step joins at once; the first chunk of an
         episode joins at once whatever its delay (the robot waits for its first plan).
+        ``observed_delay`` (default ``delay``) is what the delay estimate learns: the first
+        chunk's wall-clock delay, say, although it joins at once.
 
         Raises:
             ValueError: If ``delay`` is not an int >= 0, or the chunk would arrive after its
@@ -225,25 +260,38 @@ class ChunkScheduler:
             )
         step = self._requested.step
         self._requested = None
-        self.delay_estimate = int(delay)
+        self._recent_delays.append(int(delay if observed_delay is None else observed_delay))
         due = step if not self._chunks else step + int(delay)
         self._pending = (step, np.asarray(chunk), due)
         if due <= self.t:
             self._arrive()
 
-    def act(self) -> np.ndarray:
+    def cancel(self) -> None:
+        """Forget the outstanding request (its call failed or was given up): the next
+        ``request`` makes a new one."""
+        self._requested = None
+
+    def act(self, fallback_action: np.ndarray | None = None) -> np.ndarray:
         """The action for the current step; advances to the next.
+
+        Args:
+            fallback_action: Executed instead of holding when no planned action remains (a
+                safe action while the policy does not answer); also before the first chunk.
 
         Raises:
             RuntimeError: Before the first chunk of the episode arrived, or when the actions
-                run out with ``fallback=None``.
+                run out with ``fallback=None``, unless ``fallback_action`` is given.
         """
-        if not self._chunks:
-            raise RuntimeError("no chunk has arrived yet: deliver the first request's chunk")
-        if self.t < self._plan_end:
+        if self._chunks and self.t < self._plan_end:
             action = self._planned(self.t)
+        elif fallback_action is not None:
+            action = np.asarray(fallback_action)
+            self.safe_steps += 1
+        elif not self._chunks:
+            raise RuntimeError("no chunk has arrived yet: deliver the first request's chunk")
         elif self.execution.fallback == "hold":
             action = self._executed[self.t - 1]
+            self.held_steps += 1
         else:
             raise RuntimeError(
                 f"step {self.t}: the chunk ran out before the next one arrived (fallback=None)"
@@ -266,6 +314,7 @@ class ChunkScheduler:
         self._pending = None
         rows_left = self._last_step(origin) - self.t + 1
         if rows_left <= 0:
+            self.dropped_chunks += 1
             return  # all in the past; the held action goes on and a new request follows
         self._chunks.append((origin, chunk))
         while self._chunks and self._last_step(self._chunks[0][0]) < self.t:

@@ -21,9 +21,11 @@ deterministic)`` (and ``predict_inpainted`` for ``join="rtc"``), with ``horizon`
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -34,8 +36,18 @@ from cot_gym.wrappers.async_chunk import (
     ChunkScheduler,
     stack_observations,
 )
+from cot_gym.wrappers.policy_call import BackgroundCall, PolicyCallError, PolicyTimeoutError
 
-__all__ = ["ChunkSource", "SimulatedRuntime", "ThreadedRuntime", "check_delay", "steps_for"]
+__all__ = [
+    "ChunkSource",
+    "PolicyCallError",
+    "PolicyTimeoutError",
+    "RuntimeStats",
+    "SimulatedRuntime",
+    "ThreadedRuntime",
+    "check_delay",
+    "steps_for",
+]
 
 
 class ChunkSource(Protocol):
@@ -57,14 +69,25 @@ class ChunkSource(Protocol):
     ) -> np.ndarray: ...
 
 
-def check_delay(delay: Any, horizon: int | None = None, n_obs_steps: int | None = None,
-                fallback: str | None = "hold") -> int | str:  # fmt: skip
+def check_delay(
+    delay: Any,
+    horizon: int | None = None,
+    n_obs_steps: int | None = None,
+    allow_unusable: bool = False,
+) -> int | str:
     """``delay`` validated: an int >= 0 (control steps) or ``"measured"``.
+
+    Args:
+        delay: The value to check.
+        horizon, n_obs_steps: The policy's chunk rows and observed steps; with them, a
+            fixed delay after which a chunk has no row left (``> horizon - n_obs_steps``)
+            is refused.
+        allow_unusable: Accept such a delay anyway (the robot then holds its first chunk's
+            last action for ever: what a benchmark of the cliff evaluates).
 
     Raises:
         ValueError: Naming ``delay``: a negative, NaN, non-integer or bool value, a string
-            other than ``"measured"``, or (``fallback=None``, with ``horizon``) a delay
-            after which a chunk has no row left (``> horizon - n_obs_steps``).
+            other than ``"measured"``, or a delay that leaves no usable row.
     """
     if isinstance(delay, str):
         if delay != "measured":
@@ -74,10 +97,11 @@ def check_delay(delay: Any, horizon: int | None = None, n_obs_steps: int | None 
         delay = int(delay)
     if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
         raise ValueError(f"delay must be an int >= 0 (control steps) or 'measured', got {delay!r}")
-    if fallback is None and horizon is not None and delay > horizon - n_obs_steps:
+    if not allow_unusable and horizon is not None and delay > horizon - n_obs_steps:
         raise ValueError(
             f"delay={delay} exceeds horizon - n_obs_steps = {horizon - n_obs_steps}: every row "
-            "of a chunk would be in the past when it arrives, and fallback=None holds nothing"
+            "of a chunk would be in the past when it arrives, so no chunk after the first could "
+            "ever run; use a policy with a longer horizon or a faster sampler"
         )
     return int(delay)
 
@@ -153,6 +177,8 @@ class SimulatedRuntime:
         execution: The request and joining settings.
         control_hz: The control rate converting measured latencies to steps (needed for
             ``"measured"``).
+        allow_unusable_delay: Accept a fixed delay after which no chunk row is left
+            (`check_delay`), to evaluate that cliff.
 
     Attributes:
         latencies_ms: Wall time of every chunk call, in milliseconds.
@@ -165,11 +191,11 @@ class SimulatedRuntime:
         delay: int | str,
         execution: AsyncExecution | None = None,
         control_hz: float | None = None,
+        allow_unusable_delay: bool = False,
     ) -> None:
         self.execution = execution or AsyncExecution()
         _check_source(policy, self.execution.join)
-        self.delay = check_delay(delay, policy.horizon, policy.n_obs_steps,
-                                 self.execution.fallback)  # fmt: skip
+        self.delay = check_delay(delay, policy.horizon, policy.n_obs_steps, allow_unusable_delay)
         if self.delay == "measured" and not (control_hz and control_hz > 0):
             raise ValueError(
                 f"delay='measured' converts latencies at the task's control rate: control_hz "
@@ -230,22 +256,79 @@ class SimulatedRuntime:
         return np.stack([s.act() for s in state]), state
 
 
+@dataclass
+class RuntimeStats:
+    """What a `ThreadedRuntime` has done, over every episode since it was made.
+
+    Attributes:
+        requests: Chunk calls started.
+        chunks: Chunks delivered.
+        errors: Calls that raised (each surfaced once, as `PolicyCallError`).
+        timeouts: Calls given up after ``timeout_s`` (late or hung).
+        abandoned: Calls still running when ``reset`` started a new episode.
+        late_chunks: Under a fixed delay, chunks not ready at the tick they were due
+            (``act`` waited for them, at most until ``timeout_s`` after the request).
+        held_steps: Ticks that held the last action because no planned one remained.
+        safe_steps: Ticks that executed ``safe_action``.
+        dropped_chunks: Chunks that arrived after their last row.
+    """
+
+    requests: int = 0
+    chunks: int = 0
+    errors: int = 0
+    timeouts: int = 0
+    abandoned: int = 0
+    late_chunks: int = 0
+    held_steps: int = 0
+    safe_steps: int = 0
+    dropped_chunks: int = 0
+
+
 class ThreadedRuntime:
     """Asynchronous execution on a robot: ``act(obs)`` every control tick, the policy in a
-    background thread (one request at a time).
+    background thread (one request at a time), every wait bounded.
+
+    Faults, and what each does:
+
+    - A call that **raises** surfaces once, as `PolicyCallError` from the ``act`` that
+      collects it; the request is dropped, the executing plan goes on, and the next ``act``
+      requests anew.
+    - A call that is **late or hangs** is given up ``timeout_s`` after it started: under a
+      fixed delay ``act`` waits for a chunk due now until then; under ``"measured"`` it never
+      waits but for an episode's first chunk. Meanwhile, and until a chunk arrives again, the
+      robot holds its last action, or executes ``safe_action`` if one is given. After
+      ``max_misses`` calls in a row are given up, ``act`` raises `PolicyTimeoutError` (once;
+      the count starts again). An episode's first chunk that does not come with no
+      ``safe_action`` raises at once: there is nothing to execute.
+    - ``reset`` starts a new episode at once, giving up a call in flight; ``close`` waits for
+      one at most ``timeout_s`` and re-raises its error. A given-up call's thread is left to
+      finish on its own and its chunk is discarded, so the policy must allow a second call
+      while an abandoned one still runs (`agents.CotAgent` and `agents.DiffusionAgent` do).
 
     Args:
         policy: A `ChunkSource`.
         delay: ``"measured"`` (a chunk joins at the first tick after it is ready) or a fixed
-            number of ticks (it joins exactly then; ``act`` waits if it is late).
+            number of ticks (it joins exactly then). A fixed delay after which no row of a
+            chunk is left is refused.
         execution: The request and joining settings.
         deterministic: Passed to the policy.
+        control_hz: The control rate (ticks per second; needed for ``"measured"``): each
+            chunk's delay is the larger of the ticks that passed in ``act`` calls and its
+            latency in wall-clock ticks, ``ceil(latency * control_hz)``, so a caller that
+            steps faster or slower than the rate still gets the delay estimate of the clock.
+        timeout_s: The longest a chunk call may take before it is given up, in seconds.
+        max_misses: Given-up calls in a row before `PolicyTimeoutError`.
+        safe_action: An action ``(act_dim,)`` executed while the policy does not deliver
+            (after a given-up or failed call, or before a first chunk), instead of holding.
 
     Example:
-        >>> runtime = ThreadedRuntime(agent, delay="measured")  # doctest: +SKIP
-        >>> obs, _ = env.reset(seed=0); runtime.reset()
-        >>> while True:
-        ...     obs, reward, terminated, truncated, info = env.step(runtime.act(obs))
+        >>> clock = ControlClock(10.0)  # doctest: +SKIP
+        >>> with ThreadedRuntime(agent, "measured", control_hz=clock.rate_hz) as runtime:
+        ...     obs, _ = env.reset(seed=0); runtime.reset(); clock.start()
+        ...     for _ in range(300):
+        ...         obs, reward, terminated, truncated, info = env.step(runtime.act(obs))
+        ...         clock.wait()
+        >>> runtime.stats, clock.overruns  # doctest: +SKIP
     """
 
     def __init__(
@@ -254,67 +337,196 @@ class ThreadedRuntime:
         delay: int | str = "measured",
         execution: AsyncExecution | None = None,
         deterministic: bool = False,
+        *,
+        control_hz: float | None = None,
+        timeout_s: float = 1.0,
+        max_misses: int = 3,
+        safe_action: np.ndarray | None = None,
     ) -> None:
         self.execution = execution or AsyncExecution()
         _check_source(policy, self.execution.join)
-        self.delay = check_delay(delay, policy.horizon, policy.n_obs_steps,
-                                 self.execution.fallback)  # fmt: skip
+        self.delay = check_delay(delay, policy.horizon, policy.n_obs_steps)
+        self.control_hz = _check_rate(control_hz, self.delay)
+        if isinstance(timeout_s, bool) or not (
+            isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s > 0
+        ):
+            raise ValueError(f"timeout_s must be a finite number of seconds > 0, got {timeout_s!r}")
+        if not isinstance(max_misses, int) or isinstance(max_misses, bool) or max_misses < 1:
+            raise ValueError(f"max_misses must be an int >= 1, got {max_misses!r}")
+        if safe_action is not None:
+            safe_action = np.asarray(safe_action, dtype=np.float32)
+            if safe_action.ndim != 1 or not np.isfinite(safe_action).all():
+                raise ValueError(
+                    f"safe_action must be one finite action (act_dim,), got shape "
+                    f"{safe_action.shape}"
+                )
         self.policy, self.deterministic = policy, deterministic
+        self.timeout_s, self.max_misses = float(timeout_s), max_misses
+        self.safe_action = safe_action
         self.scheduler = ChunkScheduler(
             policy.horizon, policy.n_obs_steps, policy.n_action_steps, self.execution
         )
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cot-gym-policy")
-        self._future: Future | None = None
+        self._fixed = None if self.delay == "measured" else self.delay
+        self._call: BackgroundCall | None = None
+        self._counts = RuntimeStats()
+        self._misses = 0
+        self._failing = False  # since a failed or given-up call, until a chunk arrives
+        self._closed = False
         self.latencies_ms: list[float] = []
         self.delays: list[int] = []
 
+    @property
+    def stats(self) -> RuntimeStats:
+        """The counts so far (a copy)."""
+        s = self.scheduler
+        return dataclasses.replace(
+            self._counts,
+            held_steps=s.held_steps,
+            safe_steps=s.safe_steps,
+            dropped_chunks=s.dropped_chunks,
+        )
+
     def reset(self) -> None:
-        """Start a new episode (waits for a chunk still being computed)."""
-        if self._future is not None:
-            self._future.result()
-            self._future = None
+        """Start a new episode at once; a call still in flight is given up."""
+        self._check_open()
+        if self._call is not None:
+            self._counts.abandoned += 1
+            self._call = None
+        self._misses, self._failing = 0, False
         self.scheduler.reset()
 
-    def _compute(self, request: ChunkRequest) -> np.ndarray:
-        begin = time.perf_counter()
-        chunk = compute_chunks(self.policy, [request], self.execution, self.deterministic)[0]
-        self.latencies_ms.append(1e3 * (time.perf_counter() - begin))
-        return chunk
-
-    def _collect(self, wait: bool) -> None:
-        request = self.scheduler.waiting
-        if self._future is None or request is None or not (wait or self._future.done()):
-            return
-        chunk = self._future.result()
-        self._future = None
-        delay = self.scheduler.t - request.step
-        self.delays.append(delay)
-        self.scheduler.deliver(chunk, delay)
-
     def act(self, obs: Any) -> np.ndarray:
-        """The action for this tick, given its observation."""
+        """The action for this tick, given its observation.
+
+        Raises:
+            PolicyCallError: Once for each chunk call that raised.
+            PolicyTimeoutError: After ``max_misses`` given-up calls in a row, or when an
+                episode's first chunk does not come within ``timeout_s`` and there is no
+                ``safe_action``.
+        """
+        self._check_open()
         scheduler = self.scheduler
         scheduler.observe(obs)
-        fixed = None if self.delay == "measured" else self.delay
-        waiting = scheduler.waiting
-        if waiting is not None:
-            if not scheduler.started or (fixed is not None and scheduler.t >= waiting.step + fixed):
-                self._collect(wait=True)
-            elif fixed is None:
-                self._collect(wait=False)  # joins only if ready
-        request = scheduler.request(fixed)
+        if self._call is not None:
+            due = not scheduler.started or (
+                self._fixed is not None and scheduler.t >= scheduler.waiting.step + self._fixed
+            )
+            if due and not self._call.done():
+                self._counts.late_chunks += scheduler.started
+                self._call.wait(self.timeout_s - self._call.age())
+            if self._call.done():
+                self._collect()
+            elif due or self._call.age() >= self.timeout_s:
+                self._give_up()
+        request = scheduler.request(self._fixed)
         if request is not None:
-            self._future = self._pool.submit(self._compute, request)
-            if fixed == 0 or not scheduler.started:
-                self._collect(wait=True)
-        return scheduler.act()
+            self._call = BackgroundCall(self._compute, request)
+            self._counts.requests += 1
+            if self._fixed == 0 or not scheduler.started:
+                if self._call.wait(self.timeout_s):
+                    self._collect()
+                else:
+                    self._give_up()
+        return scheduler.act(self.safe_action if self._failing else None)
+
+    def _compute(self, request: ChunkRequest) -> np.ndarray:
+        return compute_chunks(self.policy, [request], self.execution, self.deterministic)[0]
+
+    def _collect(self) -> None:
+        call, request, scheduler = self._call, self.scheduler.waiting, self.scheduler
+        self._call = None
+        try:
+            chunk = call.result()
+        except Exception as error:
+            scheduler.cancel()
+            self._counts.errors += 1
+            self._failing = True
+            raise PolicyCallError(
+                f"the policy's chunk call for step {request.step} raised "
+                f"{type(error).__name__}: {error}; the request was dropped and the next act() "
+                "requests a new chunk"
+            ) from error
+        self.latencies_ms.append(1e3 * call.latency_s)
+        elapsed = scheduler.t - request.step
+        observed = self._fixed if self._fixed is not None else max(
+            elapsed, steps_for(call.latency_s, self.control_hz)
+        )  # fmt: skip
+        self.delays.append(observed)
+        self._counts.chunks += 1
+        self._misses, self._failing = 0, False
+        scheduler.deliver(chunk, elapsed if self._fixed is None else self._fixed, observed)
+
+    def _give_up(self) -> None:
+        call, scheduler = self._call, self.scheduler
+        step = scheduler.waiting.step
+        self._call = None
+        scheduler.cancel()
+        self._counts.timeouts += 1
+        self._misses += 1
+        self._failing = True
+        where = (
+            f"the chunk call for step {step} has run {call.age():.3f} s "
+            f"(timeout_s={self.timeout_s})"
+        )
+        if not scheduler.started and self.safe_action is None:
+            raise PolicyTimeoutError(
+                f"{where}: the episode's first chunk did not come and there is nothing to "
+                "execute; give safe_action to run one meanwhile, or a longer timeout_s"
+            )
+        if self._misses >= self.max_misses:
+            misses, self._misses = self._misses, 0
+            raise PolicyTimeoutError(
+                f"{where}: {misses} chunk calls in a row were given up (max_misses="
+                f"{self.max_misses}); the robot has been "
+                f"{'executing safe_action' if self.safe_action is not None else 'holding'}"
+            )
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("this ThreadedRuntime is closed")
 
     def close(self) -> None:
-        """Stop the background thread."""
-        self._pool.shutdown(wait=True)
+        """Stop: wait for a call in flight at most ``timeout_s``, then give it up.
+
+        Raises:
+            PolicyCallError: If that call raised.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        call, self._call = self._call, None
+        if call is None or not call.wait(self.timeout_s - call.age()):
+            return
+        try:
+            call.result()
+        except Exception as error:
+            self._counts.errors += 1
+            raise PolicyCallError(
+                f"the policy's chunk call in flight at close() raised {type(error).__name__}: "
+                f"{error}"
+            ) from error
 
     def __enter__(self) -> ThreadedRuntime:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type | None, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        with contextlib.suppress(PolicyCallError):  # the error already propagating wins
+            self.close()
+
+
+def _check_rate(control_hz: float | None, delay: int | str) -> float | None:
+    if control_hz is None:
+        if delay == "measured":
+            raise ValueError(
+                "delay='measured' counts latencies in control ticks: give control_hz (the "
+                "rate act() is called at, e.g. the task's TaskSpec.control_hz)"
+            )
+        return None
+    if isinstance(control_hz, bool) or not (
+        isinstance(control_hz, (int, float)) and math.isfinite(control_hz) and control_hz > 0
+    ):
+        raise ValueError(f"control_hz must be a finite rate > 0 (Hz), got {control_hz!r}")
+    return float(control_hz)

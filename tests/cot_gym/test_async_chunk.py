@@ -141,12 +141,16 @@ def test_bad_delays_are_errors_naming_delay(bad):
         check_delay(bad)
 
 
-def test_a_delay_past_the_horizon_needs_the_fallback():
-    assert check_delay(7, H, TO) == 7
-    with pytest.raises(ValueError, match="delay=7 exceeds horizon - n_obs_steps = 6"):
-        check_delay(7, H, TO, fallback=None)
+def test_a_delay_that_leaves_no_usable_row_is_refused():
+    assert check_delay(6, H, TO) == 6  # the arrival step's row is the chunk's last
+    for runtime in (SimulatedRuntime, ThreadedRuntime):
+        with pytest.raises(ValueError, match="delay=7 exceeds horizon - n_obs_steps = 6"):
+            runtime(StampedSource(), 7)
+    assert check_delay(7, H, TO, allow_unusable=True) == 7
     with pytest.raises(ValueError, match="control_hz"):
         SimulatedRuntime(StampedSource(), "measured")
+    with pytest.raises(ValueError, match="control_hz"):
+        ThreadedRuntime(StampedSource(), "measured")
 
 
 @pytest.mark.parametrize(
@@ -171,7 +175,7 @@ def test_latency_to_steps_counts_started_control_periods():
 
 def test_a_chunk_that_would_arrive_dead_is_not_computed():
     source = StampedSource()
-    runtime, state = SimulatedRuntime(source, H - TO + 1), None
+    runtime, state = SimulatedRuntime(source, H - TO + 1, allow_unusable_delay=True), None
     for t in range(12):
         action, state = runtime.predict(np.array([[float(t)]]), state, np.array([t == 0]))
     assert source.calls == 1  # the first chunk only; the held action runs on

@@ -93,7 +93,7 @@ def test_bad_delays_fail_before_any_episode(tmp_path_factory):
         with pytest.raises(ValueError, match="delay"):
             run(agent, delay=bad)
     with pytest.raises(ValueError, match="delay=7 exceeds horizon - n_obs_steps = 6"):
-        run(agent, delay=7, execution=AsyncExecution(fallback=None))
+        run(agent, delay=7)
     with pytest.raises(ValueError, match="give a delay"):
         run(agent, execution=AsyncExecution(join="rtc"))
 
