@@ -128,3 +128,53 @@ def test_every_task_states_its_control_rate():
     rates = {name: get_task(name).control_hz for name in list_tasks()}
     assert rates["pusht"] == 10.0 and rates["fetch-push"] == 25.0
     assert all(rate is not None and rate > 0 for rate in rates.values()), rates
+
+
+class RecordingSource:
+    """An agent's chunk calls, each kept with the step it was requested at."""
+
+    def __init__(self, agent):
+        self.agent, self.step, self.chunks = agent, 0, []
+        self.horizon, self.n_obs_steps = agent.horizon, agent.n_obs_steps
+        self.n_action_steps = agent.n_action_steps
+
+    def predict_chunks(self, windows, deterministic=False):
+        chunks = self.agent.predict_chunks(windows, deterministic)
+        self.chunks.append((self.step, chunks[0]))
+        return chunks
+
+
+@pytest.mark.parametrize("runtime_kind", ["simulated", "threaded"])
+@pytest.mark.parametrize("delay", [1, 3])
+def test_each_executed_action_comes_from_the_last_chunk_arrived_delay_steps_after_its_request(
+    runtime_kind, delay, tmp_path_factory
+):
+    source = RecordingSource(fresh("cot", tmp_path_factory))
+    execution = AsyncExecution(n_action_steps=4)
+    env = TASK.make_env()
+    obs, _ = env.reset(seed=5)
+    simulated = SimulatedRuntime(source, delay, execution)
+    threaded = ThreadedRuntime(source, delay, execution, timeout_s=30)
+    state, executed = None, []
+    for t in range(20):
+        source.step = t
+        if runtime_kind == "threaded":
+            action = threaded.act(obs)
+        else:
+            batch, state = simulated.predict(obs[None], state, np.array([t == 0]))
+            action = batch[0]
+        executed.append(action)
+        obs, *_ = env.step(action)
+    threaded.close()
+    assert len(source.chunks) >= 4
+    # The oracle: the chunk requested at r joins at r + delay (the episode's first at once);
+    # step t runs row To - 1 + t - r of the last chunk joined, or holds once its rows run out.
+    to = source.n_obs_steps
+    for t, action in enumerate(executed):
+        joined = [(r, c) for r, c in source.chunks if (r if r == 0 else r + delay) <= t]
+        r, chunk = joined[-1]
+        start = r if r == 0 else r + delay
+        if t < start + execution.n_action_steps:
+            np.testing.assert_array_equal(action, chunk[to - 1 + t - r], err_msg=f"step {t}")
+        else:
+            np.testing.assert_array_equal(action, executed[t - 1], err_msg=f"step {t}")
