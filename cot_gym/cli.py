@@ -409,10 +409,39 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
         "(temporal ensembling), rtc (Real-Time Chunking's guided inpainting), best_of_n (8 "
         "drawn, the closest to the executing one kept)",
     )
+    _add_async_options(parser)
     parser.add_argument(
         "--json", default=None, help="results JSON path (default: <model>.eval.json beside it)"
     )
     parser.set_defaults(func=_eval)
+
+
+def _add_async_options(parser: argparse.ArgumentParser) -> None:
+    """How chunks are requested and joined with ``--delay`` (`AsyncExecution`'s fields)."""
+    group = parser.add_argument_group("asynchronous execution (with --delay)")
+    group.add_argument(
+        "--threshold", type=int, default=None,
+        help="request the next chunk when this many actions remain (default: the expected "
+        "delay, so that it arrives as the last action runs out)",
+    )  # fmt: skip
+    group.add_argument(
+        "--n-action-steps", type=int, default=None,
+        help="actions a chunk supplies from its arrival (default: the agent's); give at least "
+        "the delay, or the robot holds still part of every chunk",
+    )  # fmt: skip
+    group.add_argument(
+        "--max-guidance", type=float, default=5.0,
+        help="with --join rtc: the cap on the guidance weight (Real-Time Chunking's beta)",
+    )  # fmt: skip
+    group.add_argument(
+        "--delay-quantile", type=float, default=1.0,
+        help="with --delay measured: the quantile of recent delays that sets the expected one "
+        "(1: their maximum, as LeRobot's RTC; 0.5: the median)",
+    )  # fmt: skip
+    group.add_argument(
+        "--delay-window", type=int, default=10,
+        help="with --delay measured: how many recent delays the estimate looks back over",
+    )  # fmt: skip
 
 
 def _delay_arg(text: str) -> int | str:
@@ -439,11 +468,17 @@ def _eval(args: argparse.Namespace) -> int:
     agent.fast_predict = args.backend != "eager"
     if agent.fast_predict:
         agent.predict_backend = args.backend
-    if args.delay is None and args.join != "switch":
-        raise ValueError(f"--join {args.join} applies to asynchronous runs: give --delay too")
-    asynchronous = {} if args.delay is None else {
-        "delay": args.delay, "execution": AsyncExecution(join=args.join)
-    }  # fmt: skip
+    execution = AsyncExecution(
+        join=args.join, n_action_steps=args.n_action_steps, threshold=args.threshold,
+        max_guidance=args.max_guidance, delay_quantile=args.delay_quantile,
+        delay_window=args.delay_window,
+    )  # fmt: skip
+    if args.delay is None and execution != AsyncExecution():
+        raise ValueError(
+            "--join, --threshold, --n-action-steps, --max-guidance and --delay-* apply to "
+            "asynchronous runs: give --delay too"
+        )
+    asynchronous = {} if args.delay is None else {"delay": args.delay, "execution": execution}
     result = evaluate_agent(
         agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif,
         deterministic=args.deterministic, **asynchronous,

@@ -295,11 +295,20 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
 def test_eval_with_a_delay_records_it_and_rejects_bad_ones(trained, capsys):
     model, out = trained / "run" / "model.zip", trained / "eval_delay.json"
     argv = ["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1",
-            "--delay", "3", "--join", "ensemble", "--json", str(out)]  # fmt: skip
+            "--delay", "3", "--join", "ensemble", "--threshold", "1", "--n-action-steps", "5",
+            "--json", str(out)]  # fmt: skip
     assert main(argv) == 0
     assert "delay [steps] median" in capsys.readouterr().out
     realtime = json.loads(out.read_text())["realtime"]
     assert realtime["execution"]["join"] == "ensemble" and set(realtime["delays"]) == {3}
+    assert realtime["execution"]["threshold"] == 1
+    assert realtime["execution"]["n_action_steps"] == 5
+    with pytest.raises(SystemExit):
+        main(["eval", "--model", str(model), "--threshold", "2"])
+    assert "give --delay too" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--model", str(model), "--delay", "measured", "--delay-quantile", "2"])
+    assert "delay_quantile must be a number in [0, 1]" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "--model", str(model), "--delay", "-1"])
     assert "delay must be an int >= 0" in capsys.readouterr().err

@@ -31,7 +31,8 @@ class FaultySource:
     horizon, n_obs_steps, n_action_steps = H, TO, E
 
     def __init__(self, fail=(), hang=(), hang_from=None, sleep_s=0.0):
-        self.fail, self.hang, self.hang_from, self.sleep_s = set(fail), set(hang), hang_from, sleep_s
+        self.fail, self.hang, self.hang_from = set(fail), set(hang), hang_from
+        self.sleep_s = sleep_s
         self.calls = 0
         self.release = threading.Event()
 
