@@ -7,6 +7,9 @@ Layout (robomimic's ``dataset_states_to_obs.py`` and MimicGen's generators write
 demo names (bytes) such as ``train`` / ``valid`` or MimicGen's ``20_percent``.
 
 Memory: one demo's arrays at a time, read from the open file.
+
+A file h5py cannot open or read (a truncated download) and one without ``data/demo_<i>``
+groups are each a `DatasetFormatError` naming the file.
 """
 
 from __future__ import annotations
@@ -20,18 +23,50 @@ from typing import Any
 import h5py
 import numpy as np
 
+from agents.datasets.errors import DatasetFormatError
 from agents.datasets.reader import Feature, FormatReader
 
 _DEMO = re.compile(r"^demo_(\d+)$")
 
 
 def is_robomimic(path: Path) -> bool:
-    """Whether ``path`` is an HDF5 file with a ``data`` group of ``demo_<i>`` groups."""
-    if not path.is_file() or not h5py.is_hdf5(path):
-        return False
-    with h5py.File(path, "r") as file:
-        data = file.get("data")
-        return isinstance(data, h5py.Group) and any(_DEMO.match(k) for k in data)
+    """Whether ``path`` is an HDF5 file (by its signature). robomimic's is the one single-file
+    HDF5 layout read here, so `RobomimicReader` says what a damaged or foreign one lacks."""
+    return path.is_file() and h5py.is_hdf5(path)
+
+
+def _unreadable(path: Path, err: OSError, what: str = "this HDF5 file") -> DatasetFormatError:
+    return DatasetFormatError(
+        f"{path}: h5py cannot read {what} ({err}); the file may be truncated, e.g. by an "
+        "interrupted download or copy"
+    )
+
+
+def _demos(path: Path, file: h5py.File, filter_key: str | None) -> tuple[list[str], dict[str, Any]]:
+    """The demo names in order (those of ``mask/<filter_key>``) and the file's metadata."""
+    data = file.get("data")
+    demos = [k for k in data if _DEMO.match(k)] if isinstance(data, h5py.Group) else []
+    if not demos:
+        raise DatasetFormatError(
+            f"{path}: not a robomimic HDF5 file: no data/demo_<i> groups (it holds "
+            f"{sorted(file) or 'nothing'})"
+        )
+    demos.sort(key=lambda k: int(k[5:]))
+    masks = sorted(file["mask"]) if "mask" in file else []
+    if filter_key is not None:
+        if filter_key not in masks:
+            raise KeyError(f"{path}: no mask/{filter_key}; its filters are {masks or 'none'}")
+        keep = {_text(n) for n in file["mask"][filter_key][()]}
+        demos = [d for d in demos if d in keep]
+    metadata: dict[str, Any] = {"filters": masks, "filter": filter_key}
+    if "env_args" in data.attrs:
+        try:
+            metadata["env_args"] = json.loads(_text(data.attrs["env_args"]))
+        except json.JSONDecodeError as err:
+            raise DatasetFormatError(
+                f"{path}: data.attrs['env_args'] is not JSON ({err})"
+            ) from None
+    return demos, metadata
 
 
 class RobomimicReader(FormatReader):
@@ -39,25 +74,17 @@ class RobomimicReader(FormatReader):
 
     def __init__(self, path: str | Path, filter_key: str | None = None) -> None:
         path = Path(path)
-        if not is_robomimic(path):
-            raise ValueError(f"{path}: not a robomimic HDF5 file (no data/demo_<i> groups)")
-        with h5py.File(path, "r") as file:
-            data = file["data"]
-            demos = sorted((k for k in data if _DEMO.match(k)), key=lambda k: int(k[5:]))
-            masks = sorted(file["mask"]) if "mask" in file else []
-            if filter_key is not None:
-                if filter_key not in masks:
-                    raise KeyError(
-                        f"{path}: no mask/{filter_key}; its filters are {masks or 'none'}"
-                    )
-                keep = {_text(n) for n in file["mask"][filter_key][()]}
-                demos = [d for d in demos if d in keep]
-            metadata: dict[str, Any] = {"filters": masks, "filter": filter_key}
-            if "env_args" in data.attrs:
-                metadata["env_args"] = json.loads(_text(data.attrs["env_args"]))
-            self._lengths = [int(data[d]["actions"].shape[0]) for d in demos]
-            first = data[demos[0]] if demos else None
-            self._features = _features(first) if first is not None else {}
+        try:
+            with h5py.File(path, "r") as file:
+                demos, metadata = _demos(path, file, filter_key)
+                data = file["data"]
+                missing = [d for d in demos if "actions" not in data[d]]
+                if missing:
+                    raise DatasetFormatError(f"{path}: data/{missing[0]} has no actions array")
+                self._lengths = [int(data[d]["actions"].shape[0]) for d in demos]
+                self._features = _features(data[demos[0]]) if demos else {}
+        except OSError as err:  # h5py: unopenable (truncated) file, unreadable metadata
+            raise _unreadable(path, err) from None
         super().__init__(path, "robomimic", _fps(metadata.get("env_args")), metadata)
         self._demos = demos
 
@@ -87,7 +114,10 @@ class RobomimicReader(FormatReader):
             for key in keys:
                 if key not in demo:
                     raise KeyError(f"{self.path}: {self._demos[index]} has no {key!r}")
-                out[key] = demo[key][()]
+                try:
+                    out[key] = demo[key][()]
+                except OSError as err:
+                    raise _unreadable(self.path, err, f"{self._demos[index]}/{key}") from None
             return out
 
 

@@ -12,9 +12,11 @@ import os
 from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from agents.datasets.errors import DatasetFormatError
 from agents.datasets.optional import require
 
 #: The FFmpeg decoder PyAV needs for each codec LeRobot writes (for the error message).
@@ -23,7 +25,7 @@ DECODERS = {"av1": "libdav1d", "h264": "h264", "hevc": "hevc", "vp9": "vp9"}
 ENCODERS = {"av1": ("libsvtav1", "libaom-av1"), "h264": ("libx264", "h264")}
 
 
-class VideoDecodeError(ValueError):
+class VideoDecodeError(DatasetFormatError):
     """A video that cannot be read: the message names the file, codec and decoder."""
 
 
@@ -46,7 +48,8 @@ def decode_frames(path: Path, times: Sequence[float], codec: str, tolerance: flo
 
     Raises:
         VideoDecodeError: If the file cannot be opened or decoded (naming the codec and the
-            decoder to install) or holds no frame within ``tolerance`` of a time asked for.
+            decoder to install), a time asked for lies past the video's end (from its header:
+            nothing decoded), or it holds no frame within ``tolerance`` of a time asked for.
     """
     av = require("av")
     times = np.asarray(times, dtype=np.float64)
@@ -60,6 +63,13 @@ def decode_frames(path: Path, times: Sequence[float], codec: str, tolerance: flo
             codec = stream.codec_context.name or codec
             if len(times) == 0:
                 return np.zeros((0, stream.height, stream.width, 3), np.uint8)
+            end = _stream_end(stream)
+            if end is not None and times[-1] > end - tolerance:
+                raise VideoDecodeError(
+                    f"{path}: frames asked for at t={times[0]:.4f} .. {times[-1]:.4f} s, but "
+                    f"the video's {stream.frames} frames end at {end:.4f} s: the timestamps "
+                    "point past its last frame"
+                )
             container.seek(int(times[0] / stream.time_base), stream=stream, backward=True)
             for frame in container.decode(stream):
                 t = float(frame.pts * stream.time_base)
@@ -88,6 +98,14 @@ def decode_frames(path: Path, times: Sequence[float], codec: str, tolerance: flo
         f"{path}: the video ends after {found} of the {len(times)} frames asked for "
         f"(t={times[0]:.4f} .. {times[-1]:.4f} s)"
     )
+
+
+def _stream_end(stream: Any) -> float | None:
+    """When the stream's last frame stops showing (seconds), from the container's header;
+    None where the container does not record a duration."""
+    if stream.duration is None:
+        return None
+    return float((stream.duration + (stream.start_time or 0)) * stream.time_base)
 
 
 def pick_encoder(codec: str) -> str:

@@ -251,9 +251,13 @@ def write_robomimic(path: Path, eps: list[dict[str, np.ndarray]],
     return path
 
 
-def write_dp_pusht_zarr(path: Path, eps: list[dict[str, np.ndarray]], zarr_format: int = 2) -> Path:
+def write_dp_pusht_zarr(path: Path, eps: list[dict[str, np.ndarray]], zarr_format: int = 2,
+                        jpeg2k: bool = False) -> Path:  # fmt: skip
     """Diffusion Policy's push-T replay buffer: data/img float32 (0..255), state (agent xy,
-    block xy, angle), keypoint (9, 2), action, n_contacts; meta/episode_ends int64."""
+    block xy, angle), keypoint (9, 2), action, n_contacts; meta/episode_ends int64.
+
+    ``jpeg2k``: ``img`` as its image-dataset caches store camera frames, uint8 one frame a
+    chunk compressed with imagecodecs' ``Jpeg2k(level=50)`` (zarr format 2)."""
     lengths = [len(e["action"]) for e in eps]
     rng = np.random.default_rng(1)
     n = sum(lengths)
@@ -269,8 +273,14 @@ def write_dp_pusht_zarr(path: Path, eps: list[dict[str, np.ndarray]], zarr_forma
     root = zarr.open_group(store, mode="w", zarr_format=zarr_format)
     data = root.create_group("data")
     for key, value in arrays.items():
-        chunks = (min(n, 100), *value.shape[1:])
-        array = data.create_array(key, shape=value.shape, dtype=value.dtype, chunks=chunks)
+        chunks, codec = (min(n, 100), *value.shape[1:]), {}
+        if jpeg2k and key == "img":
+            from imagecodecs.numcodecs import Jpeg2k
+
+            value = value.astype(np.uint8)
+            chunks, codec = (1, *value.shape[1:]), {"compressors": Jpeg2k(level=50)}
+        array = data.create_array(key, shape=value.shape, dtype=value.dtype, chunks=chunks,
+                                  **codec)  # fmt: skip
         array[:] = value
     meta = root.create_group("meta")
     ends = meta.create_array("episode_ends", shape=(len(eps),), dtype=np.int64)

@@ -147,21 +147,13 @@ def test_demonstrations_from_a_reader_equal_those_from_its_episodes(tmp_path: Pa
         np.testing.assert_array_equal(direct.observations[key], value)
 
 
-def test_an_episode_index_that_undercounts_is_an_error(tmp_path: Path) -> None:
-    import pyarrow.parquet as pq
-
+def test_an_episode_index_that_undercounts_is_an_error(tmp_path: Path, monkeypatch) -> None:
     from agents.data import Demonstrations
 
-    folder = write_lerobot_v3(tmp_path / "ds", episodes([5, 6]), codec=None)
-    index = folder / "meta/episodes/chunk-000/file-000.parquet"
-    table = pq.read_table(index)
-    pq.write_table(table.set_column(table.schema.get_field_index("length"), "length",
-                                    pa_lengths([2, 2])), index)  # fmt: skip
+    # The readers check lengths against their files (tests/datasets/test_dataset_errors.py);
+    # this is the backstop for a reader whose index still undercounts.
+    path = write_dp_pusht_zarr(tmp_path / "p.zarr", episodes([5, 6]))
+    source = open_dataset(path, obs_keys=["state"])
+    monkeypatch.setattr(source, "total_steps", lambda min_length=1: 4)
     with pytest.raises(ValueError, match="episode index counts 4 steps, its episodes hold more"):
-        Demonstrations.from_dataset(open_dataset(folder))
-
-
-def pa_lengths(values: list[int]):
-    import pyarrow as pa
-
-    return pa.array(values, pa.int64())
+        Demonstrations.from_dataset(source)
