@@ -59,6 +59,8 @@ def export_lerobot(
     codec: str = "av1",
     task: str | None = None,
     overwrite: bool = False,
+    data_files_size_in_mb: float | None = None,
+    video_files_size_in_mb: float | None = None,
 ) -> Path:
     """Write the Minari dataset ``dataset`` (an id or folder) as a LeRobot v3.0 folder ``out``.
 
@@ -69,9 +71,13 @@ def export_lerobot(
         codec: Image keys as ``"av1"`` (LeRobot's default) or ``"h264"`` mp4, or ``"png"``.
         task: The task text of every episode (default: the dataset's description).
         overwrite: Replace ``out`` if it exists.
+        data_files_size_in_mb: Size (MiB) at which a frame parquet file is full (the next
+            episodes go to the next file); None: LeRobot's default, 100.
+        video_files_size_in_mb: The same for each camera's mp4 files; None: 200.
 
     Raises:
-        ValueError: If no fps is known, or PyAV has no encoder for ``codec``.
+        ValueError: If no fps is known, PyAV has no encoder for ``codec``, or a size is not
+            positive.
     """
     from agents.datasets.lerobot_writer import write_lerobot
     from agents.datasets.video import pick_encoder
@@ -80,6 +86,8 @@ def export_lerobot(
         raise ValueError(f"codec must be one of {CODECS}, got {codec!r}")
     if codec != "png":
         pick_encoder(codec)  # fail now, naming the encoders tried, before reading anything
+    sizes = {"data_files_size_in_mb": data_files_size_in_mb,
+             "video_files_size_in_mb": video_files_size_in_mb}  # fmt: skip
     data = _minari(dataset)
     fps = fps or _env_fps(data)
     if fps is None:
@@ -91,6 +99,7 @@ def export_lerobot(
         task=task if task is not None else _description(data),
         video_codec=None if codec == "png" else codec,
         overwrite=overwrite,
+        **{k: v for k, v in sizes.items() if v is not None},
     )
 
 
@@ -101,9 +110,11 @@ def add_export_dataset_command(subparsers: argparse._SubParsersAction) -> None:
         help="write a Minari dataset as a LeRobot v3.0 folder (AV1 video, parquet frames)",
         description=(
             "Write a Minari dataset (e.g. one `cot-gym collect` made) as a LeRobot v3.0 "
-            "dataset folder: meta/info.json, meta/episodes, data/chunk-000/file-000.parquet and, "
-            "per image key, videos/<key>/chunk-000/file-000.mp4. One image key becomes "
-            "observation.image, one low-dim key observation.state (several: observation.<key>)."
+            "dataset folder that LeRobot's LeRobotDataset opens: meta/info.json, meta/episodes, "
+            "meta/tasks.parquet, meta/stats.json, data/chunk-XXX/file-YYY.parquet and, per image "
+            "key, videos/<key>/chunk-XXX/file-YYY.mp4 (a new file once one reaches its size). "
+            "One image key becomes observation.image, one low-dim key observation.state "
+            "(several: observation.<key>)."
         ),
         formatter_class=HelpFormatter,
     )
@@ -121,12 +132,25 @@ def add_export_dataset_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--task-text", default=None, help="episodes' task text (default: the description)"
     )
+    parser.add_argument(
+        "--data-files-size-in-mb",
+        type=float,
+        default=None,
+        help="size (MiB) at which a frame parquet file is full (LeRobot's default: 100)",
+    )
+    parser.add_argument(
+        "--video-files-size-in-mb",
+        type=float,
+        default=None,
+        help="size (MiB) at which a camera's mp4 file is full (LeRobot's default: 200)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     parser.set_defaults(func=_export_dataset)
 
 
 def _export_dataset(args: argparse.Namespace) -> int:
     out = export_lerobot(args.dataset, args.out, args.fps, args.codec, args.task_text,
-                         args.overwrite)  # fmt: skip
+                         args.overwrite, args.data_files_size_in_mb,
+                         args.video_files_size_in_mb)  # fmt: skip
     print(f"wrote {out} (LeRobot v3.0, {args.codec})")
     return 0

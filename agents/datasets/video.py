@@ -138,6 +138,8 @@ class VideoWriter:
     Attributes:
         encoder: The FFmpeg encoder used (e.g. ``"libsvtav1"``).
         frames: Frames written so far.
+        encoded_frames: Frames the encoder has given back as packets (it holds a few back).
+        encoded_bytes: Bytes of those packets (what the file holds, less the mp4 index).
     """
 
     def __init__(
@@ -146,6 +148,7 @@ class VideoWriter:
         self._av = require("av")
         self.encoder = pick_encoder(codec)
         self.path, self.fps, self.frames = Path(path), fps, 0
+        self.encoded_frames = self.encoded_bytes = 0
         self._options = {"g": str(gop), "crf": str(crf)}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name(f".{self.path.name}.tmp")
@@ -163,13 +166,26 @@ class VideoWriter:
                 self._stream = stream
             frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
             frame.pts = self.frames
-            self._container.mux(self._stream.encode(frame))
+            self._mux(self._stream.encode(frame))
             self.frames += 1
+
+    @property
+    def size_estimate(self) -> float:
+        """Bytes the frames written so far will take: those encoded, and as many again per
+        frame for those the encoder still holds (0 before its first packet)."""
+        if not self.encoded_frames:
+            return 0.0
+        return self.encoded_bytes / self.encoded_frames * self.frames
+
+    def _mux(self, packets: list) -> None:
+        self.encoded_frames += len(packets)
+        self.encoded_bytes += sum(packet.size for packet in packets)
+        self._container.mux(packets)
 
     def close(self) -> None:
         """Flush the encoder and move the file into place."""
         if self._stream is not None:
-            self._container.mux(self._stream.encode())
+            self._mux(self._stream.encode())
         self._container.close()
         os.replace(self._tmp, self.path)
 

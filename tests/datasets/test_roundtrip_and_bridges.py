@@ -48,8 +48,9 @@ def windows(dataset) -> dict:
 
 
 def test_minari_to_lerobot_png_gives_the_same_windows(minari_pusht: Path, tmp_path: Path) -> None:
-    assert main(["export-dataset", "--dataset", str(minari_pusht), "--out",
-                 str(tmp_path / "lr"), "--codec", "png"]) == 0  # fmt: skip
+    assert main(["export-dataset", "--dataset", str(minari_pusht), "--out", str(tmp_path / "lr"),
+                 "--codec", "png", "--data-files-size-in-mb", "0.01"]) == 0  # fmt: skip
+    assert len(list((tmp_path / "lr").glob("data/chunk-000/file-*.parquet"))) == 3  # one each
     source = open_dataset(tmp_path / "lr", obs_keys=BACK)
     assert source.info["fps"] == 10.0  # PushT's render_fps, found from the Minari env spec
     expected, got = windows(str(minari_pusht)), windows(source)
