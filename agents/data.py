@@ -32,8 +32,9 @@ DatasetLike = Any
 
 
 def _open_other_format(dataset: DatasetLike) -> DatasetLike:
-    """A path in LeRobot, robomimic or zarr layout -> its `agents.datasets.DatasetSource`."""
-    if isinstance(dataset, (str, os.PathLike)) and Path(dataset).exists():
+    """A path in LeRobot, robomimic or zarr layout, or the Hub repo id of one downloaded
+    before (`agents.datasets.source.resolve_path`) -> its `agents.datasets.DatasetSource`."""
+    if isinstance(dataset, (str, os.PathLike)):
         from agents.datasets import detect_format, open_dataset
 
         if detect_format(dataset) is not None:
@@ -67,10 +68,16 @@ def _resolve(dataset: DatasetLike) -> list[Mapping[str, Any]]:
         try:
             return _episodes_from_minari(minari.load_dataset(str(dataset)))
         except FileNotFoundError as err:
-            raise FileNotFoundError(
+            from agents.datasets import hub
+
+            minari_home = os.environ.get("MINARI_DATASETS_PATH")
+            message = (
                 f"dataset {str(dataset)!r} is neither a folder nor a local Minari dataset id "
-                f"(looked under MINARI_DATASETS_PATH={os.environ.get('MINARI_DATASETS_PATH')!r})"
-            ) from err
+                f"(looked under MINARI_DATASETS_PATH={minari_home!r})"
+            )
+            if isinstance(dataset, str) and hub.is_repo_id(dataset):
+                message = f"{message}, {hub.not_found(dataset)}"
+            raise FileNotFoundError(message) from err
     if hasattr(dataset, "iterate_episodes"):
         return _episodes_from_minari(dataset)
     if isinstance(dataset, Mapping):

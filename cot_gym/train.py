@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -134,6 +135,7 @@ def ensure_dataset(
     folder = (Path(root) if root is not None else get_dataset_path()) / dataset_id
     if folder.is_dir():
         return folder
+    _refuse_hub_id(dataset_id, folder)
     spec.make_env(obs_mode).close()  # fail now, with the task's message, on a bad obs mode
     info_keys = [spec.score_key] if spec.score_key else []
     result = collect_dataset(
@@ -152,6 +154,22 @@ def ensure_dataset(
     if progress:
         print(f"{dataset_id}: kept {len(result.kept_seeds)} of {episodes} episodes -> {folder}")
     return result.path
+
+
+def _refuse_hub_id(dataset_id: str, folder: Path) -> None:
+    """A Hub repo id (``lerobot/pusht``) that is on this machine nowhere is an error, not a
+    Minari id to collect under: those end in ``-v<N>``.
+
+    Raises:
+        FileNotFoundError: Naming the places looked (`agents.datasets.hub`).
+    """
+    from agents.datasets import hub
+
+    if hub.is_repo_id(dataset_id) and re.search(r"-v\d+$", dataset_id) is None:
+        raise FileNotFoundError(
+            f"dataset {dataset_id!r} is not in the Minari datasets ({folder} does not exist; "
+            f"an id to collect one under ends in -v<N>), {hub.not_found(dataset_id)}"
+        )
 
 
 def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
@@ -384,7 +402,7 @@ def _as_dataset(dataset: str | Path | Any, options: dict[str, Any] | None = None
     if isinstance(dataset, (str, Path)):
         from agents.datasets import detect_format, open_dataset
 
-        if Path(dataset).exists() and detect_format(dataset) is not None:
+        if detect_format(dataset) is not None:  # a path, or a Hub repo id on this machine
             return open_dataset(dataset, **(options or {}))
     if isinstance(dataset, (str, Path)) and Path(dataset).is_dir():
         import minari

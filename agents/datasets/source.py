@@ -7,7 +7,8 @@
 Recognised layouts: a LeRobot folder (``meta/info.json``), a Diffusion Policy replay buffer
 (``data/`` and ``meta/episode_ends``, zarr v2 or v3, or ``*.zarr.zip``), a robomimic /
 MimicGen HDF5 file (``data/demo_<i>``). Minari datasets are not handled here
-(`agents.data` reads them).
+(`agents.data` reads them). A name that is no path but a Hub repo id (``lerobot/pusht``) is
+looked up where LeRobot and the Hugging Face hub cache keep downloads (`agents.datasets.hub`).
 
 Every episode passes the same checks whatever its format: the keys exist (else the keys the
 dataset has are listed), rows agree, values are finite (the episode and row are named), image
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from agents.common.observations import check_values
+from agents.datasets import hub
 from agents.datasets.keys import KeySpec, parse_key_spec, parse_key_specs
 from agents.datasets.lerobot import LeRobotReader, is_lerobot
 from agents.datasets.reader import FormatReader
@@ -37,9 +39,24 @@ from agents.datasets.zarr_replay import ZarrReplayReader, is_zarr_replay
 FORMATS = ("lerobot", "zarr", "robomimic")
 
 
+def resolve_path(dataset: str | Path) -> Path:
+    """The file or folder ``dataset`` names: the path itself when it exists; else, for a
+    string of the form of a Hub repo id, the first of `agents.datasets.hub.places` that holds
+    a dataset in a layout read here; else the path as given (which does not exist)."""
+    path = Path(dataset)
+    if path.exists() or not (isinstance(dataset, str) and hub.is_repo_id(dataset)):
+        return path
+    return next((p for p in hub.places(dataset) if _layout(p) is not None), path)
+
+
 def detect_format(path: str | Path) -> str | None:
-    """The layout of ``path``: one of :data:`FORMATS`, or None (e.g. a Minari dataset)."""
-    path = Path(path)
+    """The layout of ``path`` (a path or Hub repo id, see `resolve_path`): one of
+    :data:`FORMATS`, or None (e.g. a Minari dataset, or nothing there)."""
+    return _layout(resolve_path(path))
+
+
+def _layout(path: Path) -> str | None:
+    """The layout of the file or folder ``path`` (no lookup), or None."""
     if path.is_dir() and is_lerobot(path):
         return "lerobot"
     if is_zarr_replay(path):
@@ -53,13 +70,19 @@ def open_reader(path: str | Path, filter_key: str | None = None) -> FormatReader
     """The format reader of ``path`` (see `detect_format`).
 
     Raises:
+        FileNotFoundError: If nothing is at ``path`` (for a Hub repo id: in none of the places
+            looked, which the message lists).
         ValueError: If the layout is not recognised, or ``filter_key`` is given for a format
             without filters.
     """
-    path = Path(path)
+    name, path = path, resolve_path(path)
     if not path.exists():
+        if isinstance(name, str) and hub.is_repo_id(name):
+            raise FileNotFoundError(
+                f"dataset {name!r} is no file or folder here, {hub.not_found(name)}"
+            )
         raise FileNotFoundError(f"dataset {str(path)!r} does not exist")
-    kind = detect_format(path)
+    kind = _layout(path)
     if kind is None:
         raise ValueError(
             f"{str(path)!r} is in no layout this library reads: expected a LeRobot folder "
@@ -84,7 +107,8 @@ def open_dataset(
     """Open a LeRobot, Diffusion Policy zarr or robomimic dataset for `learn`.
 
     Args:
-        path: The dataset's folder or file.
+        path: The dataset's folder or file, or a Hub repo id downloaded before
+            (`resolve_path`).
         obs_keys: Key specs (`agents.datasets.keys`: ``"img=pixels"``, ``"state[:2]=agent_pos"``,
             ``"keypoint+state[:2]=obs"``); None takes the format's defaults: LeRobot's
             ``observation.*`` features (``observation.images.top`` -> ``images/top``),
