@@ -37,7 +37,12 @@ from cot_gym.cli_options import (
     add_optimiser_options,
     fields_from_args,
 )
-from cot_gym.dataset_bridge import add_dataset_options, is_other_format
+from cot_gym.dataset_bridge import (
+    add_dataset_options,
+    dataset_options_given,
+    is_other_format,
+    selection_options,
+)
 from cot_gym.export_dataset import add_export_dataset_command
 from cot_gym.quickstart import add_quickstart_command
 from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
@@ -275,9 +280,10 @@ def _train(args: argparse.Namespace) -> int:
     progress = not args.no_progress and main_rank
     if is_other_format(args.dataset):  # users' own demos: checked against the env, not collected
         dataset = _own_dataset(args, spec, obs_mode)
-    elif args.obs_keys or args.action_key or args.filter_key:
-        raise ValueError("--obs-keys, --action-key and --filter apply to a LeRobot, robomimic "
-                         f"or zarr --dataset path; {args.dataset!r} is none")  # fmt: skip
+    elif dataset_options_given(args):
+        raise ValueError("--obs-keys, --action-key, --filter, --dataset-episodes, --split and "
+                         "--val-ratio apply to a LeRobot, robomimic or zarr --dataset path; "
+                         f"{args.dataset!r} is none")  # fmt: skip
     else:
         if main_rank:  # one rank collects a missing dataset; the others wait and read it
             ensure_dataset(spec.name, obs_mode, args.dataset, args.episodes,
@@ -311,6 +317,7 @@ def _own_dataset(args: argparse.Namespace, spec: Any, obs_mode: str) -> Any:
         return open_for_task(
             args.dataset, spec.name, obs_mode, env.observation_space, env.action_space,
             args.obs_keys, args.action_key, args.filter_key, env.metadata.get("render_fps"),
+            selection_options(args),
         )  # fmt: skip
     finally:
         env.close()

@@ -32,7 +32,8 @@ PUSHT_ZARR_KEYS = {
 
 
 def add_dataset_options(parser: argparse.ArgumentParser) -> None:
-    """``--obs-keys``, ``--action-key`` and ``--filter`` of ``cot-gym train``."""
+    """``--obs-keys``, ``--action-key``, ``--filter`` and the episode selection
+    (``--dataset-episodes``, ``--split``, ``--val-ratio``, ``--val-seed``) of ``cot-gym train``."""
     parser.add_argument(
         "--obs-keys",
         nargs="+",
@@ -55,6 +56,47 @@ def add_dataset_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="robomimic only: train on the demos of mask/<FILTER>, e.g. train",
     )
+    # --episodes already counts the expert episodes to collect; these read a subset.
+    parser.add_argument(
+        "--dataset-episodes",
+        dest="dataset_episodes",
+        default=None,
+        metavar="IDS",
+        help="with a LeRobot / robomimic / zarr --dataset: the episode ids to train on, ids "
+        "and start:stop ranges, e.g. 0:40 or 0,3,7 (LeRobot's episode_index, robomimic's "
+        "demo number, a zarr episode's position)",
+    )
+    parser.add_argument(
+        "--split",
+        default=None,
+        help="a split the dataset names (LeRobot's info.json splits, robomimic's masks), or "
+        "train / val of --val-ratio's hold-out",
+    )
+    parser.add_argument(
+        "--val-ratio",
+        type=float,
+        default=0.0,
+        help="hold out this fraction of the episodes as Diffusion Policy's val_ratio does; "
+        "--split train trains on the rest (default: 0, none held out)",
+    )
+    parser.add_argument(
+        "--val-seed",
+        type=int,
+        default=42,
+        help="seed of --val-ratio's choice (default: 42, Diffusion Policy's)",
+    )
+
+
+def dataset_options_given(args: argparse.Namespace) -> bool:
+    """Whether any of `add_dataset_options`' options differs from its default."""
+    chosen = (args.obs_keys, args.action_key, args.filter_key, args.dataset_episodes, args.split)
+    return any(value is not None for value in chosen) or args.val_ratio != 0.0
+
+
+def selection_options(args: argparse.Namespace) -> dict[str, Any]:
+    """`open_dataset`'s episode-selection keywords from `add_dataset_options`' arguments."""
+    return {"episodes": args.dataset_episodes, "split": args.split,
+            "val_ratio": args.val_ratio, "val_seed": args.val_seed}  # fmt: skip
 
 
 def is_other_format(dataset: Any) -> bool:
@@ -112,8 +154,10 @@ def open_for_task(
     action_key: str | None = None,
     filter_key: str | None = None,
     env_fps: float | None = None,
+    selection: dict[str, Any] | None = None,
 ) -> DatasetSource:
-    """``path`` opened with the keys the task's env needs, checked against its spaces.
+    """``path`` opened with the keys the task's env needs, checked against its spaces;
+    ``selection``: `open_dataset`'s episode-selection keywords.
 
     Raises:
         ValueError: If the mapped observations' keys or shapes differ from the env's, or
@@ -122,7 +166,8 @@ def open_for_task(
     from agents.datasets import open_dataset
 
     chosen = obs_keys or default_obs_keys(path, task, obs_mode, observation_space)
-    source = open_dataset(path, obs_keys=chosen, action_key=action_key, filter_key=filter_key)
+    source = open_dataset(path, obs_keys=chosen, action_key=action_key, filter_key=filter_key,
+                          **(selection or {}))  # fmt: skip
     env_shapes, _, _ = _env_keys(observation_space)
     if source.obs_shapes != env_shapes:
         raise ValueError(

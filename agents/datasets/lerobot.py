@@ -42,6 +42,7 @@ import numpy as np
 from agents.datasets.errors import DatasetFormatError
 from agents.datasets.optional import require
 from agents.datasets.reader import Feature, FormatReader
+from agents.datasets.selection import parse_ids
 from agents.datasets.video import VideoDecodeError, decode_frames
 
 INFO_FILE = Path("meta") / "info.json"
@@ -118,6 +119,22 @@ def _few(values: np.ndarray, limit: int = 5) -> str:
     return shown if len(values) <= limit else f"{shown}, ... ({len(values)} in all)"
 
 
+def _entry_names(spec: dict[str, Any], shape: tuple[int, ...]) -> tuple[str, ...] | None:
+    """A 1-D feature's entry names: LeRobot writes ``"names": [...]`` or one axis of them,
+    ``{"motors": [...]}``; None when they do not name each entry."""
+    names = spec.get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if (
+        len(shape) == 1
+        and isinstance(names, list)
+        and len(names) == shape[0]
+        and all(isinstance(n, str) for n in names)
+    ):
+        return tuple(names)
+    return None
+
+
 def _obs_name(key: str) -> str:
     """``observation.images.top`` -> ``images/top`` (our nested-key separator)."""
     return key.removeprefix("observation.").replace(".", "/")
@@ -180,6 +197,7 @@ class LeRobotReader(FormatReader):
         self._episodes, self._sources = self._read_episodes()
         if version == "v3.0":
             self._check_video_spans()
+        self._splits = self._read_splits()
         self._cached: tuple[Path, Any, set[str]] | None = None
 
     # ------------------------------------------------------------------ metadata
@@ -200,7 +218,8 @@ class LeRobotReader(FormatReader):
                     shape = (shape[1], shape[2], shape[0])  # some v2 datasets wrote (C, H, W)
                 features[key] = Feature(shape, np.dtype(np.uint8), dtype)
             elif dtype in ("float32", "float64", "int64", "int32", "int16", "uint8", "bool"):
-                features[key] = Feature(shape or (1,), np.dtype(dtype))
+                shape = shape or (1,)
+                features[key] = Feature(shape, np.dtype(dtype), names=_entry_names(spec, shape))
         return features
 
     def _read_episodes(self) -> tuple[list[dict[str, Any]], list[Path]]:
@@ -296,9 +315,31 @@ class LeRobotReader(FormatReader):
                             "two episodes would read the same frames"
                         )
 
+    def _read_splits(self) -> dict[str, list[int]]:
+        """``info["splits"]``: name -> ``"start:stop"`` of episode ids (LeRobot writes
+        ``{"train": "0:<episodes>"}``)."""
+        splits = {}
+        for name, span in (self.info.get("splits") or {}).items():
+            try:
+                splits[name] = parse_ids(str(span))
+            except ValueError:
+                raise DatasetFormatError(
+                    f"{self.path / INFO_FILE}: splits[{name!r}] is {span!r}; expected episode "
+                    "ids 'start:stop' such as '0:40'"
+                ) from None
+        return splits
+
     @property
     def features(self) -> dict[str, Feature]:
         return self._features
+
+    @property
+    def episode_ids(self) -> list[int]:
+        return [int(r["episode_index"]) for r in self._episodes]
+
+    @property
+    def splits(self) -> dict[str, list[int]]:
+        return self._splits
 
     @property
     def episode_names(self) -> list[str]:

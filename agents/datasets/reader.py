@@ -24,11 +24,14 @@ class Feature:
         shape: Per-step shape (images ``(H, W, C)``).
         dtype: Its numpy dtype as stored (``uint8`` for decoded video).
         kind: ``"video"``, ``"image"`` or ``"array"``.
+        names: The names of a 1-D array's entries where the dataset records them (LeRobot's
+            ``names``), for key specs such as ``state[x,y]``; else None.
     """
 
     shape: tuple[int, ...]
     dtype: np.dtype
     kind: str = "array"
+    names: tuple[str, ...] | None = None
 
 
 class FormatReader(ABC):
@@ -60,6 +63,18 @@ class FormatReader(ABC):
     @abstractmethod
     def episode_lengths(self) -> list[int]:
         """Steps of each episode, from the layout's index (no frames read)."""
+
+    @property
+    def episode_ids(self) -> list[int]:
+        """Each episode's id, in reading order, as `agents.datasets.selection` selects them:
+        the number the format gives it, else its position."""
+        return list(range(len(self.episode_names)))
+
+    @property
+    def splits(self) -> dict[str, list[int]]:
+        """The subsets of episode ids the dataset names (LeRobot's ``info["splits"]``,
+        robomimic's masks); none by default."""
+        return {}
 
     @abstractmethod
     def default_obs_keys(self) -> list[str]:

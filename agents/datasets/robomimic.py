@@ -42,8 +42,11 @@ def _unreadable(path: Path, err: OSError, what: str = "this HDF5 file") -> Datas
     )
 
 
-def _demos(path: Path, file: h5py.File, filter_key: str | None) -> tuple[list[str], dict[str, Any]]:
-    """The demo names in order (those of ``mask/<filter_key>``) and the file's metadata."""
+def _demos(
+    path: Path, file: h5py.File, filter_key: str | None
+) -> tuple[list[str], dict[str, Any], dict[str, list[int]]]:
+    """The demo names in order (those of ``mask/<filter_key>``), the file's metadata and its
+    masks as demo numbers."""
     data = file.get("data")
     demos = [k for k in data if _DEMO.match(k)] if isinstance(data, h5py.Group) else []
     if not demos:
@@ -52,13 +55,14 @@ def _demos(path: Path, file: h5py.File, filter_key: str | None) -> tuple[list[st
             f"{sorted(file) or 'nothing'})"
         )
     demos.sort(key=lambda k: int(k[5:]))
-    masks = sorted(file["mask"]) if "mask" in file else []
+    masks = {name: {_text(n) for n in file["mask"][name][()]} for name in file.get("mask", {})}
     if filter_key is not None:
         if filter_key not in masks:
-            raise KeyError(f"{path}: no mask/{filter_key}; its filters are {masks or 'none'}")
-        keep = {_text(n) for n in file["mask"][filter_key][()]}
-        demos = [d for d in demos if d in keep]
-    metadata: dict[str, Any] = {"filters": masks, "filter": filter_key}
+            raise KeyError(
+                f"{path}: no mask/{filter_key}; its filters are {sorted(masks) or 'none'}"
+            )
+        demos = [d for d in demos if d in masks[filter_key]]
+    metadata: dict[str, Any] = {"filters": sorted(masks), "filter": filter_key}
     if "env_args" in data.attrs:
         try:
             metadata["env_args"] = json.loads(_text(data.attrs["env_args"]))
@@ -66,7 +70,9 @@ def _demos(path: Path, file: h5py.File, filter_key: str | None) -> tuple[list[st
             raise DatasetFormatError(
                 f"{path}: data.attrs['env_args'] is not JSON ({err})"
             ) from None
-    return demos, metadata
+    splits = {name: sorted(int(d[5:]) for d in names if _DEMO.match(d))
+              for name, names in masks.items()}  # fmt: skip
+    return demos, metadata, splits
 
 
 class RobomimicReader(FormatReader):
@@ -76,7 +82,7 @@ class RobomimicReader(FormatReader):
         path = Path(path)
         try:
             with h5py.File(path, "r") as file:
-                demos, metadata = _demos(path, file, filter_key)
+                demos, metadata, self._splits = _demos(path, file, filter_key)
                 data = file["data"]
                 missing = [d for d in demos if "actions" not in data[d]]
                 if missing:
@@ -95,6 +101,15 @@ class RobomimicReader(FormatReader):
     @property
     def episode_names(self) -> list[str]:
         return list(self._demos)
+
+    @property
+    def episode_ids(self) -> list[int]:
+        return [int(d[5:]) for d in self._demos]
+
+    @property
+    def splits(self) -> dict[str, list[int]]:
+        """``mask/<name>`` as demo numbers."""
+        return self._splits
 
     @property
     def episode_lengths(self) -> list[int]:

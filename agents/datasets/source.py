@@ -33,6 +33,7 @@ from agents.datasets.keys import KeySpec, parse_key_spec, parse_key_specs
 from agents.datasets.lerobot import LeRobotReader, is_lerobot
 from agents.datasets.reader import FormatReader
 from agents.datasets.robomimic import RobomimicReader, is_robomimic
+from agents.datasets.selection import VAL_SEED, Selection
 from agents.datasets.zarr_replay import ZarrReplayReader, is_zarr_replay
 
 #: Format names `detect_format` returns.
@@ -103,6 +104,10 @@ def open_dataset(
     obs_keys: Sequence[str] | None = None,
     action_key: str | None = None,
     filter_key: str | None = None,
+    episodes: str | Sequence[int] | None = None,
+    split: str | None = None,
+    val_ratio: float = 0.0,
+    val_seed: int = VAL_SEED,
 ) -> DatasetSource:
     """Open a LeRobot, Diffusion Policy zarr or robomimic dataset for `learn`.
 
@@ -115,8 +120,17 @@ def open_dataset(
             robomimic's ``obs/<key>`` (-> ``<key>``), every zarr ``data/<key>`` but ``action``.
         action_key: The actions' key spec (None: ``action``, or robomimic's ``actions``).
         filter_key: robomimic only: keep the demos listed in ``mask/<filter_key>``.
+        episodes: Episode ids to read (``[0, 3]``, ``"0:40,45"``): LeRobot's
+            ``episode_index``, robomimic's demo number, a zarr episode's position.
+        split: A split the dataset names (LeRobot's ``info["splits"]``, robomimic's masks),
+            or with ``val_ratio`` ``"train"`` / ``"val"`` of the hold-out.
+        val_ratio: Hold out this fraction of the episodes chosen, as Diffusion Policy's
+            ``get_val_mask`` picks them with ``val_seed``.
+
+    See `agents.datasets.selection` for how these combine.
     """
-    return DatasetSource(open_reader(path, filter_key), obs_keys, action_key)
+    selection = Selection(episodes, split, val_ratio, val_seed)
+    return DatasetSource(open_reader(path, filter_key), obs_keys, action_key, selection)
 
 
 class DatasetSource:
@@ -125,6 +139,7 @@ class DatasetSource:
 
     Attributes:
         reader: The format reader.
+        selection: The episodes read (`agents.datasets.selection`).
         obs_specs: The observation key specs applied.
         action_spec: The action key spec.
         info: What the agent records about its data: format, path, fps, keys, metadata.
@@ -135,8 +150,12 @@ class DatasetSource:
         reader: FormatReader,
         obs_keys: Sequence[str] | None = None,
         action_key: str | None = None,
+        selection: Selection | None = None,
     ) -> None:
         self.reader = reader
+        self.selection = selection or Selection()
+        #: Positions (into the reader's episodes) of those selected, in reading order.
+        self._chosen = self.selection.positions(reader.episode_ids, reader.splits, self._where)
         if isinstance(obs_keys, str):
             obs_keys = [obs_keys]
         self.obs_specs = parse_key_specs(
@@ -153,13 +172,18 @@ class DatasetSource:
         for spec in self.obs_specs:
             if self._is_image(spec) and (len(spec.terms) > 1 or spec.terms[0].index is not None):
                 raise ValueError(f"{str(spec)!r}: an image key cannot be sliced or joined")
+        # Recorded as given (entry names, not their positions), then the names resolved.
+        given = [str(s) for s in self.obs_specs], str(self.action_spec)
+        self.obs_specs = [self._resolve(spec) for spec in self.obs_specs]
+        self.action_spec = self._resolve(self.action_spec)
         self.info: dict[str, Any] = {
             "format": reader.format,
             "path": str(reader.path),
             "fps": reader.fps,
-            "obs_keys": [str(s) for s in self.obs_specs],
-            "action_key": str(self.action_spec),
-            "episodes": len(reader.episode_names),
+            "obs_keys": given[0],
+            "action_key": given[1],
+            "episodes": len(self._chosen),
+            "selection": str(self.selection),
             "metadata": reader.metadata,
         }
 
@@ -170,7 +194,17 @@ class DatasetSource:
             "obs_keys": self.info["obs_keys"],
             "action_key": self.info["action_key"],
             "filter_key": self.reader.metadata.get("filter"),
+            "episodes": self.selection.episodes,
+            "split": self.selection.split,
+            "val_ratio": self.selection.val_ratio,
+            "val_seed": self.selection.val_seed,
         }
+
+    def _resolve(self, spec: KeySpec) -> KeySpec:
+        """``spec`` with entry names (``state[x,y]``) replaced by their positions."""
+        features = self.reader.features
+        terms = tuple(t.resolve(features[t.key].names, self._where) for t in spec.terms)
+        return KeySpec(spec.name, terms)
 
     @property
     def _where(self) -> str:
@@ -189,7 +223,13 @@ class DatasetSource:
         return feature.kind in ("video", "image")
 
     def __len__(self) -> int:
-        return len(self.reader.episode_names)
+        return len(self._chosen)
+
+    @property
+    def episode_ids(self) -> list[int]:
+        """The ids of the episodes selected, in reading order (`agents.datasets.selection`)."""
+        ids = self.reader.episode_ids
+        return [ids[i] for i in self._chosen]
 
     def __repr__(self) -> str:
         return (f"DatasetSource({self._where}, {len(self)} episodes, obs "
@@ -224,13 +264,16 @@ class DatasetSource:
     def total_steps(self, min_length: int = 1) -> int:
         """Steps of the episodes `iter_episodes` keeps, from the index (nothing decoded): so
         `agents.data.Demonstrations` allocates each key's array once."""
-        return sum(n for n in self.reader.episode_lengths if n >= min_length)
+        lengths = self.reader.episode_lengths
+        return sum(lengths[i] for i in self._chosen if lengths[i] >= min_length)
 
     def episode(self, index: int) -> dict[str, Any]:
-        """Episode ``index``: ``{"observations": {name: array}, "actions": (T, A) float32}``."""
-        name = self.reader.episode_names[index]
+        """The ``index``-th episode selected: ``{"observations": {name: array}, "actions":
+        (T, A) float32}``."""
+        position = self._chosen[index]
+        name = self.reader.episode_names[position]
         specs = [*self.obs_specs, self.action_spec]
-        raw = self.reader.read(index, sorted({k for s in specs for k in s.keys}))
+        raw = self.reader.read(position, sorted({k for s in specs for k in s.keys}))
         obs = {spec.name: self._build(spec, raw, name) for spec in self.obs_specs}
         actions = self._build(self.action_spec, raw, name).astype(np.float32)
         rows = {"actions": len(actions), **{k: len(v) for k, v in obs.items()}}
@@ -259,7 +302,7 @@ class DatasetSource:
         """
         first_shapes: dict[str, tuple[str, tuple[int, ...]]] = {}
         dropped = kept = 0
-        names = self.reader.episode_names
+        names = [self.reader.episode_names[i] for i in self._chosen]
         for index, name in enumerate(names):
             episode = self.episode(index)
             for key, value in episode["observations"].items():
