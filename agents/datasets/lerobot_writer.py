@@ -50,6 +50,8 @@ CHUNKS_SIZE = 1000
 DATA_FILES_SIZE_IN_MB = 100
 VIDEO_FILES_SIZE_IN_MB = 200
 _MB = 1024**2
+#: The encoder's keyframe interval and quality, LeRobot's (recorded in ``info.json``).
+_GOP, _CRF = 2, 30
 
 #: pandas' schema metadata of a frame whose index (the task strings, named ``task``) is stored
 #: as the column ``task``: what ``DataFrame.to_parquet`` writes, so ``pandas.read_parquet``
@@ -167,7 +169,7 @@ class _VideoFiles:
             self.index.advance()
         if self.video is None:
             path = self.root / VIDEO_PATH.format(video_key=self.key, **self.index.fields)
-            self.video = VideoWriter(path, self.fps, self.codec)
+            self.video = VideoWriter(path, self.fps, self.codec, gop=_GOP, crf=_CRF)
         start = self.video.frames / self.fps
         self.video.write(frames)
         prefix = f"videos/{self.key}"
@@ -227,8 +229,8 @@ class _FolderWriter:
             if self.codec is not None:
                 entry["info"] = {
                     "video.height": height, "video.width": width, "video.codec": self.codec,
-                    "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
-                    "video.fps": self.fps, "video.channels": channels, "has_audio": False,
+                    "video.pix_fmt": "yuv420p", "video.fps": self.fps, "video.channels": channels,
+                    "has_audio": False, "video.g": _GOP, "video.crf": _CRF, "is_depth_map": False,
                 }  # fmt: skip
                 self.videos[key] = _VideoFiles(self.tmp, self.keymap[key], self.fps, self.codec,
                                                self.video_mb, self.chunks_size)  # fmt: skip
