@@ -1,5 +1,5 @@
-"""The ``cot-gym`` command line: ``collect``, ``train``, ``eval``, ``export``, ``bench``,
-``quickstart``.
+"""The ``cot-gym`` command line: ``collect``, ``train``, ``eval``, ``export``, ``serve``,
+``bench``, ``quickstart``.
 
 Each subcommand is one ``_add_<name>(subparsers)`` function that declares its arguments
 and sets ``func`` to the function that runs it, ``(args) -> exit status``; listing it in
@@ -55,6 +55,8 @@ __all__ = ["SUBCOMMANDS", "USER_ERRORS", "build_parser", "main"]
 #: (`agents.common.prediction.PREDICT_BACKENDS`, not imported: it would load torch for --help)
 #: or the step-by-step path.
 BACKENDS = ("auto", "torchscript", "onnxruntime", "eager")
+#: `cot-gym serve --port`'s default: `cot_gym.serving.DEFAULT_PORT` (not imported, as above).
+SERVE_PORT = 8765
 USER_ERRORS = (ValueError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError,
                IsADirectoryError, PermissionError, ImportError)  # fmt: skip
 
@@ -524,6 +526,69 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_serve(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "serve",
+        help="serve a saved agent's action chunks to other processes and machines",
+        description=(
+            "Load an agent saved by `cot-gym train` (or agent.save) and answer chunk requests "
+            "of cot_gym.serving.PolicyClient on ws://HOST:PORT until stopped (Ctrl-C or "
+            "SIGTERM). The client is a ChunkSource: ThreadedRuntime, SimulatedRuntime and "
+            "evaluate(..., delay=...) use it as they use the agent. The first line printed "
+            "names the URL (with the port picked for --port 0)."
+        ),
+        formatter_class=HelpFormatter,
+    )
+    parser.add_argument("--model", required=True, help="path of the saved agent (.zip)")
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to listen on: 127.0.0.1 is this machine only; there is no "
+        "authentication, so listen on others only in a network you trust",
+    )
+    parser.add_argument(
+        "--port", type=_non_negative, default=SERVE_PORT, help="TCP port; 0 picks a free one"
+    )
+    _add_sampler_options(parser, saved=True)
+    parser.add_argument("--device", default="cpu", help="torch device to load the agent on")
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="how the agent runs its sampler, as for `cot-gym eval --backend`",
+    )
+    parser.set_defaults(func=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import signal
+
+    from cot_gym.serving import PolicyServer
+    from cot_gym.train import load_agent
+
+    agent = load_agent(args.model, device=args.device, **_sampler_overrides(args))
+    agent.fast_predict = args.backend != "eager"
+    if agent.fast_predict:
+        agent.predict_backend = args.backend
+    try:
+        server = PolicyServer(agent, args.host, args.port, label=_label(agent))
+    except OSError as err:
+        raise ValueError(f"cannot listen on {args.host}:{args.port}: {err}") from None
+    # SIGTERM (a supervisor's stop) closes the connections as Ctrl-C does.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    try:
+        server.warm_up()
+        spec = server.spec
+        print(f"serving {spec.label} (horizon {spec.horizon}, {spec.n_obs_steps} observed steps, "
+              f"obs {sorted(spec.observations)}) on {server.url}", flush=True)  # fmt: skip
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
 def benchmarks_dir() -> Path:
     """The repository's ``benchmarks/`` folder (present in a source checkout)."""
     return Path(__file__).resolve().parent.parent / "benchmarks"
@@ -575,6 +640,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_eval,
     _add_export,
     add_export_dataset_command,
+    _add_serve,
     _add_bench,
     add_quickstart_command,
 ]

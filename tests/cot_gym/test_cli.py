@@ -16,7 +16,9 @@ from cot_gym.cli import HelpFormatter, build_parser, main
 from cot_gym.quickstart import _probe_step_s, _steps_in_budget, _train_all
 from cot_gym.train import TrainSettings, load_agent
 
-SUBCOMMAND_NAMES = ["collect", "train", "eval", "export", "export-dataset", "bench", "quickstart"]
+SUBCOMMAND_NAMES = [
+    "collect", "train", "eval", "export", "export-dataset", "serve", "bench", "quickstart",
+]  # fmt: skip
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
