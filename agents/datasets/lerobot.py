@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.datasets.errors import DatasetFormatError
+from agents.datasets.errors import DatasetFormatError, few
 from agents.datasets.optional import require
 from agents.datasets.reader import Feature, FormatReader
 from agents.datasets.selection import parse_ids
@@ -113,12 +113,6 @@ def _parquet_errors(file: Path) -> Iterator[None]:
         ) from None
 
 
-def _few(values: np.ndarray, limit: int = 5) -> str:
-    """``1, 3, 5, ... (12 in all)``: the first values of a list for a message."""
-    shown = ", ".join(str(v) for v in values[:limit])
-    return shown if len(values) <= limit else f"{shown}, ... ({len(values)} in all)"
-
-
 def _entry_names(spec: dict[str, Any], shape: tuple[int, ...]) -> tuple[str, ...] | None:
     """A 1-D feature's entry names: LeRobot writes ``"names": [...]`` or one axis of them,
     ``{"motors": [...]}``; None when they do not name each entry."""
@@ -140,7 +134,7 @@ def _obs_name(key: str) -> str:
     return key.removeprefix("observation.").replace(".", "/")
 
 
-def _column_array(column: Any, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+def _column_array(column: Any, shape: tuple[int, ...], dtype: np.dtype, where: str) -> np.ndarray:
     """A pyarrow column of (nested) fixed-length lists -> ``(T, *shape)`` numpy array."""
     pa = require("pyarrow")
     values = column.combine_chunks() if hasattr(column, "combine_chunks") else column
@@ -153,9 +147,9 @@ def _column_array(column: Any, shape: tuple[int, ...], dtype: np.dtype) -> np.nd
         values = values.flatten()
     array = values.to_numpy(zero_copy_only=False)
     if array.size != rows * int(np.prod(shape)):
-        raise ValueError(
-            f"a column holds {array.size} values for {rows} rows of shape {shape}: "
-            "rows of unequal length"
+        raise DatasetFormatError(
+            f"{where} holds {array.size} values for {rows} rows of shape {shape} (info.json): "
+            "rows of unequal length or another shape"
         )
     return array.reshape(rows, *shape).astype(dtype, copy=False)
 
@@ -410,7 +404,7 @@ class LeRobotReader(FormatReader):
         if len(table) != length or not np.array_equal(frames, np.arange(length)):
             missing = np.setdiff1d(np.arange(length), frames)
             unexpected = len(frames) - (length - len(missing))
-            detail = f"; frame_index {_few(missing)} missing" if len(missing) else ""
+            detail = f"; frame_index {few(missing)} missing" if len(missing) else ""
             if unexpected:
                 detail += f"; {unexpected} rows repeat a frame_index or lie past the length"
             raise DatasetFormatError(
@@ -436,7 +430,8 @@ class LeRobotReader(FormatReader):
             if feature.kind == "image":
                 out[key] = _png_frames(table[key])
             else:
-                out[key] = _column_array(table[key], feature.shape, feature.dtype)
+                where = f"{file}: episode {episode['episode_index']}'s {key!r} column"
+                out[key] = _column_array(table[key], feature.shape, feature.dtype, where)
         videos = [k for k in keys if self._features[k].kind == "video"]
         if not videos:
             return out

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.datasets.errors import few
+
 #: Diffusion Policy's datasets' default seed of the validation mask.
 VAL_SEED = 42
 #: The split names of the ``val_ratio`` hold-out.
@@ -106,9 +108,7 @@ class Selection:
             wanted = parse_ids(self.episodes)
             missing = [i for i in wanted if i not in position]
             if missing:
-                raise KeyError(
-                    f"{where} has no episode {_few(missing)}; its ids run {_ranges(ids)}"
-                )
+                raise KeyError(f"{where} has no episode {few(missing)}; its ids run {_ranges(ids)}")
             chosen = sorted({position[i] for i in wanted})
         if self.split is not None and not self.val_ratio:
             if self.split not in splits:
@@ -132,11 +132,6 @@ class Selection:
         parts += [f"split={self.split!r}"] if self.split is not None else []
         parts += [f"val_ratio={self.val_ratio}, val_seed={self.val_seed}"] if self.val_ratio else []
         return ", ".join(parts) or "all episodes"
-
-
-def _few(values: Sequence[int], limit: int = 5) -> str:
-    shown = ", ".join(str(v) for v in values[:limit])
-    return shown if len(values) <= limit else f"{shown}, ... ({len(values)} in all)"
 
 
 def _ranges(ids: Sequence[int]) -> str:

@@ -363,3 +363,20 @@ def test_jpeg2k_without_imagecodecs_names_the_codec_and_the_install(
         r"numcodecs does not provide it; .*`pip install imagecodecs`",
     ):
         open_dataset(path)
+
+
+def test_a_column_unlike_its_info_json_shape_names_the_file_and_key(tmp_path: Path) -> None:
+    import json
+
+    from agents.datasets.errors import DatasetFormatError
+
+    folder = _lerobot(tmp_path)
+    info = _info(folder)
+    info["features"]["observation.state"]["shape"] = [3]  # the parquet holds 2 per row
+    (folder / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(
+        DatasetFormatError,
+        match=r"file-000.parquet: episode 0's 'observation.state' column holds 8 values for 4 "
+        r"rows of shape \(3,\) \(info.json\)",
+    ):
+        list(open_dataset(folder).iter_episodes())  # fmt: skip
