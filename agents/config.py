@@ -132,6 +132,13 @@ class TrainConfig:
         num_workers: DataLoader workers building batches (and solving couplings) beside
             training; 0 builds them in the training process.
         policy_kwargs: Network sizes (see `agents.policies.build_policy`).
+        prefix_rows: Train to continue a known prefix (training-time real-time chunking):
+            each training chunk's first ``k`` rows, ``k`` uniform in ``0 .. prefix_rows``,
+            clean, replace the noisy ones the network sees, the network is told ``k``, and the
+            loss is on the other rows (`agents.prefix`). Then ``predict_prefixed`` and
+            ``join="prefix"`` condition on the rows a robot executes while a chunk is
+            computed, at no inference cost. Set it to ``n_obs_steps - 1`` plus the largest
+            delay expected (0: off).
         tensorboard_log: Folder for CSV and TensorBoard logs, or None.
         seed: Seeds weights, batches and predict noise, an integer in [0, 2**32 - 1];
             None draws one (and saves it).
@@ -154,6 +161,7 @@ class TrainConfig:
     ema: bool = True
     num_workers: int = 0
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    prefix_rows: int = 0
     tensorboard_log: str | None = None
     seed: int | None = None
     verbose: int = 1
@@ -167,8 +175,13 @@ class TrainConfig:
             _check_int(name, getattr(self, name), 1)
         check_chunk_layout(self.horizon, self.n_obs_steps, self.n_action_steps)
         self.verbose = int(self.verbose) if isinstance(self.verbose, bool) else self.verbose
-        for name in ("lr_warmup_steps", "num_workers", "verbose"):
+        for name in ("lr_warmup_steps", "num_workers", "verbose", "prefix_rows"):
             _check_int(name, getattr(self, name), 0)
+        if self.prefix_rows >= self.horizon:
+            raise ValueError(
+                f"prefix_rows must be < horizon = {self.horizon} (some rows must be left to "
+                f"predict), got {self.prefix_rows}"
+            )
         if self.lr_schedule_steps is not None:
             _check_int("lr_schedule_steps", self.lr_schedule_steps, 1)
         self.learning_rate = _check_real("learning_rate", self.learning_rate, positive=True)

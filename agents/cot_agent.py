@@ -19,6 +19,7 @@ from agents.flow.coupling import make_coupling
 from agents.flow.sampling import integrate
 from agents.guidance import guided_field, step_capped
 from agents.policies import ChunkPolicy
+from agents.prefix import known_rows, masked_mse, prefixed_field, with_prefix
 
 #: Images are PCA-encoded this many frames at a time (bounded memory).
 _PCA_CHUNK = 1024
@@ -128,7 +129,7 @@ class CotAgent(BaseAgent):
             conditions = fitted if fitted is not None else self._conditions_for(windows)
         return FlowBatchBuilder(
             windows, self.coupling, conditions, self.config.batch_size, shard,
-            self.config.time_beta, self.config.coupling_batch_size,
+            self.config.time_beta, self.config.coupling_batch_size, self.config.prefix_rows,
         )  # fmt: skip
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:
@@ -141,8 +142,14 @@ class CotAgent(BaseAgent):
         x1, x0, t = batch["actions"], batch["noise"], batch["t"]
         tt = t[:, None, None]
         xt = tt * x1 + (1.0 - tt) * x0
-        velocity = model(xt, t * self.time_scale, model.encode(batch["obs"]))
-        return F.mse_loss(velocity, x1 - x0)
+        n_known = batch.get("n_known")
+        if n_known is None:
+            velocity = model(xt, t * self.time_scale, model.encode(batch["obs"]))
+            return F.mse_loss(velocity, x1 - x0)
+        known = known_rows(n_known, x1.shape[1])
+        cond = model.encode(batch["obs"], n_known)
+        velocity = model(with_prefix(xt, x1, known), t * self.time_scale, cond)
+        return masked_mse(velocity, x1 - x0, known)
 
     # ------------------------------------------------------------------ sampling
     def _sample(
@@ -176,6 +183,23 @@ class CotAgent(BaseAgent):
         guided = guided_field(field, target, weights, max_guidance)
         chunks, self.last_nfe = integrate(guided, noise, self.solver, self.nfe)
         return chunks
+
+    def _sample_prefixed(
+        self, model: ChunkPolicy, obs: dict[str, torch.Tensor], noise: torch.Tensor,
+        prefix: torch.Tensor, n_known: torch.Tensor,
+    ) -> torch.Tensor:  # fmt: skip
+        """`_sample` continuing ``prefix``'s first ``n_known`` rows (`agents.prefix`)."""
+        check_solver(self.solver, self.nfe)
+        known = known_rows(n_known, noise.shape[1])
+        global_cond = model.encode(obs, n_known)
+
+        def field(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return model(x, t * self.time_scale, global_cond)
+
+        chunks, self.last_nfe = integrate(
+            prefixed_field(field, prefix, known), noise, self.solver, self.nfe
+        )
+        return with_prefix(chunks, prefix, known)
 
     def _sampler_settings(self) -> tuple[str, int] | None:
         """Fixed-grid solvers trace to one graph per (solver, NFE); dopri5 adapts per call."""

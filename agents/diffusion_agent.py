@@ -18,6 +18,7 @@ from agents.data import WindowDataset
 from agents.diffusion_scheduler import DiffusionScheduler
 from agents.guidance import guided_ddim_sample, step_capped
 from agents.policies import ChunkPolicy
+from agents.prefix import draw_known, known_rows, masked_mse, with_prefix
 
 
 @dataclass
@@ -32,12 +33,14 @@ class DiffusionBatchBuilder:
         num_train_timesteps: ``T``; steps are drawn uniformly from ``[0, T)``.
         batch_size: B; a batch never repeats a sample unless the set is smaller than B.
         shard: ``(rank, world_size)``: build only this rank's rows of the B-row batch.
+        prefix_rows: With > 0, ``n_known`` too: each row's known prefix (`agents.prefix`).
     """
 
     windows: WindowDataset
     num_train_timesteps: int
     batch_size: int
     shard: Shard = (0, 1)
+    prefix_rows: int = 0
 
     def __call__(self, rng: np.random.Generator) -> dict[str, Any]:
         n, rows = len(self.windows), shard_rows(self.batch_size, self.shard)
@@ -46,6 +49,8 @@ class DiffusionBatchBuilder:
         shape = (self.batch_size, *batch["actions"].shape[1:])
         batch["noise"] = rng.standard_normal(shape, dtype=np.float32)[rows]
         batch["timesteps"] = rng.integers(0, self.num_train_timesteps, self.batch_size)[rows]
+        if self.prefix_rows:
+            batch["n_known"] = draw_known(rng, self.batch_size, self.prefix_rows)[rows]
         return batch
 
 
@@ -99,13 +104,19 @@ class DiffusionAgent(BaseAgent):
         self, windows: WindowDataset, fitted: None = None, shard: Shard = (0, 1)
     ) -> DiffusionBatchBuilder:
         config = self.config
-        return DiffusionBatchBuilder(windows, config.num_train_timesteps, config.batch_size, shard)
+        return DiffusionBatchBuilder(
+            windows, config.num_train_timesteps, config.batch_size, shard, config.prefix_rows
+        )
 
     def _loss(self, model: ChunkPolicy, batch: dict[str, Any]) -> torch.Tensor:
-        timesteps, noise = batch["timesteps"], batch["noise"]
-        x_t, target = self.noise_scheduler.training_pair(batch["actions"], noise, timesteps)
-        eps = model(x_t, timesteps, model.encode(batch["obs"]))
-        return F.mse_loss(eps, target)
+        timesteps, noise, x0 = batch["timesteps"], batch["noise"], batch["actions"]
+        x_t, target = self.noise_scheduler.training_pair(x0, noise, timesteps)
+        n_known = batch.get("n_known")
+        if n_known is None:
+            return F.mse_loss(model(x_t, timesteps, model.encode(batch["obs"])), target)
+        known = known_rows(n_known, x0.shape[1])
+        eps = model(with_prefix(x_t, x0, known), timesteps, model.encode(batch["obs"], n_known))
+        return masked_mse(eps, target, known)
 
     # ------------------------------------------------------------------ sampling
     def _sample(
@@ -145,6 +156,22 @@ class DiffusionAgent(BaseAgent):
         )  # fmt: skip
         self.last_nfe = int(self.nfe)
         return chunks
+
+    def _sample_prefixed(
+        self, model: ChunkPolicy, obs: dict[str, torch.Tensor], noise: torch.Tensor,
+        prefix: torch.Tensor, n_known: torch.Tensor,
+    ) -> torch.Tensor:  # fmt: skip
+        """`_sample` continuing ``prefix``'s first ``n_known`` rows (`agents.prefix`)."""
+        check_ddim_nfe(self.nfe, self.config.num_train_timesteps)
+        known = known_rows(n_known, noise.shape[1])
+        global_cond = model.encode(obs, n_known)
+
+        def eps_model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return model(with_prefix(x, prefix, known), t, global_cond)
+
+        chunks = self.noise_scheduler.ddim_sample(eps_model, noise, int(self.nfe))
+        self.last_nfe = int(self.nfe)
+        return with_prefix(chunks, prefix, known)
 
     def _sampler_settings(self) -> tuple[str, int]:
         """Deterministic DDIM traces to one graph per NFE."""

@@ -13,20 +13,41 @@ from agents.config import POLICY_NAMES
 from agents.nets.lowdim import LowDimObsEncoder
 from agents.nets.mlp import MlpNet
 
+#: Width of the embedding that tells a prefix-trained network how many rows are known.
+PREFIX_EMBED_DIM = 16
+
 
 class ChunkPolicy(nn.Module):
     """``encode(obs) -> global_cond (B, G)``; ``forward(sample, timestep, global_cond)``.
 
     ``sample`` and the output are ``(B, horizon, A)`` normalised chunks; ``timestep`` is
     ``(B,)``, already in the network's units (flow time x 100, or the diffusion step).
+
+    With ``prefix_rows > 0`` the global condition ends with a learned embedding of how many
+    leading rows of ``sample`` are known (clean): ``encode(obs, n_known)``, 0 by default,
+    so every sampler and export path that knows nothing of prefixes works unchanged.
     """
 
-    def __init__(self, obs_encoder: nn.Module, net: nn.Module) -> None:
+    def __init__(self, obs_encoder: nn.Module, net: nn.Module, prefix_rows: int = 0) -> None:
         super().__init__()
         self.obs_encoder, self.net = obs_encoder, net
+        self.prefix_rows = prefix_rows
+        self.prefix_embedding = (
+            nn.Embedding(prefix_rows + 1, PREFIX_EMBED_DIM) if prefix_rows else None
+        )
 
-    def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return self.obs_encoder(obs)
+    def encode(
+        self, obs: Mapping[str, torch.Tensor], n_known: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The global condition ``(B, G)``; ``n_known`` ``(B,)`` long (prefix-trained only)."""
+        cond = self.obs_encoder(obs)
+        if self.prefix_embedding is None:
+            if n_known is not None:
+                raise ValueError("n_known given to a network trained without prefix_rows")
+            return cond
+        if n_known is None:
+            n_known = torch.zeros(cond.shape[0], dtype=torch.long, device=cond.device)
+        return torch.cat([cond, self.prefix_embedding(n_known)], dim=1)
 
     def forward(
         self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor
@@ -42,8 +63,10 @@ def build_policy(
     horizon: int,
     n_obs_steps: int,
     policy_kwargs: Mapping[str, Any] | None = None,
+    prefix_rows: int = 0,
 ) -> ChunkPolicy:
-    """Build the network ``name`` for per-step observation shapes and chunk size.
+    """Build the network ``name`` for per-step observation shapes and chunk size
+    (``prefix_rows``: see `ChunkPolicy`).
 
     ``policy_kwargs`` go to the chunk network (`MlpNet`, or ConditionalUnet1D where a
     ``preset`` name may be given with overrides); for ``CnnUnetPolicy`` the key
@@ -60,7 +83,8 @@ def build_policy(
     if name == "MlpPolicy":
         encoder = LowDimObsEncoder(lowdim, n_obs_steps)
         _check_kwargs(name, kwargs, MlpNet, fixed=("action_dim", "horizon", "global_cond_dim"))
-        return ChunkPolicy(encoder, MlpNet(action_dim, horizon, encoder.output_dim, **kwargs))
+        cond_dim = encoder.output_dim + (PREFIX_EMBED_DIM if prefix_rows else 0)
+        return ChunkPolicy(encoder, MlpNet(action_dim, horizon, cond_dim, **kwargs), prefix_rows)
     from agents.nets.unet1d import ConditionalUnet1D
 
     if name == "UnetPolicy":
@@ -85,9 +109,10 @@ def build_policy(
     _check_kwargs(
         name, kwargs, ConditionalUnet1D, fixed=("action_dim", "global_cond_dim", "horizon")
     )
-    net = ConditionalUnet1D.from_preset(preset, action_dim, encoder.output_dim, **kwargs)
+    cond_dim = encoder.output_dim + (PREFIX_EMBED_DIM if prefix_rows else 0)
+    net = ConditionalUnet1D.from_preset(preset, action_dim, cond_dim, **kwargs)
     net.check_horizon(horizon)
-    return ChunkPolicy(encoder, net)
+    return ChunkPolicy(encoder, net, prefix_rows)
 
 
 def check_policy_kwargs(name: str, policy_kwargs: Mapping[str, Any] | None) -> None:

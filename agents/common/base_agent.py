@@ -233,6 +233,7 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
             config.horizon,
             config.n_obs_steps,
             config.policy_kwargs,
+            config.prefix_rows,
         ).to(self.device)
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(),

@@ -22,7 +22,6 @@ the normalisers change; ``agent.fast_predict = False`` runs the eager path. The 
 
 from __future__ import annotations
 
-import functools
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -255,26 +254,17 @@ class PredictionMixin:
         Returns:
             Chunks in env units, batched as ``windows``.
         """
-        if self.policy is None:
-            raise RuntimeError("the agent has no network yet: call learn() or load() first")
-        obs, batched = check_obs(windows, self.obs_shapes, self.n_obs_steps)
-        n = next(iter(obs.values())).shape[0]
-        shape = (n, self.horizon, self.action_dim)
-        target = np.asarray(target, dtype=np.float32)
+        obs, batched, target_n = self._windows_and_target(windows, target)
+        shape = tuple(target_n.shape)
         weights = np.asarray(weights, dtype=np.float32)
-        if target.shape != shape and target.shape != shape[1:]:
-            raise ValueError(f"target must be (horizon, A) = {shape[1:]} or {shape}, got "
-                             f"{target.shape}")  # fmt: skip
         if weights.shape not in ((self.horizon,), shape[:2]):
             raise ValueError(f"weights must be ({self.horizon},) or {shape[:2]}, got "
                              f"{weights.shape}")  # fmt: skip
-        if not (np.isfinite(target).all() and ((weights >= 0) & (weights <= 1)).all()):
-            raise ValueError("target must be finite and weights in [0, 1]")
+        if not ((weights >= 0) & (weights <= 1)).all():
+            raise ValueError("weights must be in [0, 1]")
         model = self.inference_model
-        noise = self._initial_noise(n, deterministic)
-        as_tensor = functools.partial(torch.as_tensor, device=self.device)
-        target_n = as_tensor(self.action_normalizer.normalize(np.broadcast_to(target, shape)))
-        weights_t = as_tensor(np.broadcast_to(weights, shape[:2]).copy())
+        noise = self._initial_noise(shape[0], deterministic)
+        weights_t = torch.as_tensor(np.broadcast_to(weights, shape[:2]).copy(), device=self.device)
         with torch_threads(predict_threads_for(self.predict_threads, model)), torch.no_grad():
             normalized = normalize_obs(obs, self.obs_normalizers, self.image_keys, self.device)
             chunks = self._sample_guided(
@@ -282,6 +272,76 @@ class PredictionMixin:
             )
             chunks = self.action_normalizer.unnormalize_torch(chunks).cpu().numpy()
         return chunks if batched else chunks[0]
+
+    def predict_prefixed(
+        self: BaseAgent,
+        windows: np.ndarray | dict[str, np.ndarray],
+        prefix: np.ndarray,
+        n_known: int | np.ndarray,
+        deterministic: bool = False,
+    ) -> np.ndarray:
+        """Chunks that continue a known prefix, for an agent trained with ``prefix_rows``.
+
+        The first ``n_known`` rows are ``prefix``'s, as given; the rest are sampled by the
+        agent's own sampler conditioned on them (`agents.prefix`), eagerly, at the cost of
+        a plain chunk.
+
+        Args:
+            windows: Observation windows, as `predict_chunks` takes them (batch B or none).
+            prefix: ``(horizon, A)`` or ``(B, horizon, A)`` in env units; only its first
+                ``n_known`` rows are read.
+            n_known: Known rows, an int or ``(B,)`` ints in ``0 .. prefix_rows``.
+            deterministic: As in `predict`.
+
+        Returns:
+            Chunks in env units, batched as ``windows``.
+        """
+        limit = self.config.prefix_rows
+        if limit == 0:
+            raise ValueError(
+                "predict_prefixed needs an agent trained with prefix_rows > 0 (this one has "
+                "0); use predict_inpainted (join='rtc') instead"
+            )
+        obs, batched, prefix_n = self._windows_and_target(windows, prefix, name="prefix")
+        n = prefix_n.shape[0]
+        known = np.broadcast_to(np.asarray(n_known), (n,))
+        if known.dtype.kind not in "iu" or known.min() < 0 or known.max() > limit:
+            raise ValueError(
+                f"n_known must be ints in [0, prefix_rows = {limit}], got {np.asarray(n_known)!r}"
+            )
+        model = self.inference_model
+        noise = self._initial_noise(n, deterministic)
+        n_known_t = torch.as_tensor(known.astype(np.int64), device=self.device)
+        with torch_threads(predict_threads_for(self.predict_threads, model)), torch.no_grad():
+            normalized = normalize_obs(obs, self.obs_normalizers, self.image_keys, self.device)
+            chunks = self._sample_prefixed(model, normalized, noise, prefix_n, n_known_t)
+            chunks = self.action_normalizer.unnormalize_torch(chunks).cpu().numpy()
+        # The known rows exactly as given (not through the normaliser's round trip).
+        rows = np.arange(self.horizon)[None, :, None] < known[:, None, None]
+        prefix = np.broadcast_to(np.asarray(prefix, dtype=chunks.dtype), chunks.shape)
+        chunks = np.where(rows, prefix, chunks)
+        return chunks if batched else chunks[0]
+
+    def _windows_and_target(
+        self: BaseAgent,
+        windows: np.ndarray | dict[str, np.ndarray],
+        target: np.ndarray,
+        name: str = "target",
+    ) -> tuple[dict[str, np.ndarray], bool, torch.Tensor]:
+        """Checked windows, whether batched, and ``target`` normalised ``(B, horizon, A)``."""
+        if self.policy is None:
+            raise RuntimeError("the agent has no network yet: call learn() or load() first")
+        obs, batched = check_obs(windows, self.obs_shapes, self.n_obs_steps)
+        n = next(iter(obs.values())).shape[0]
+        shape = (n, self.horizon, self.action_dim)
+        target = np.asarray(target, dtype=np.float32)
+        if target.shape != shape and target.shape != shape[1:]:
+            raise ValueError(f"{name} must be (horizon, A) = {shape[1:]} or {shape}, got "
+                             f"{target.shape}")  # fmt: skip
+        if not np.isfinite(target).all():
+            raise ValueError(f"{name} must be finite")
+        normalized = self.action_normalizer.normalize(np.broadcast_to(target, shape))
+        return obs, batched, torch.as_tensor(normalized, device=self.device)
 
     def export(self: BaseAgent, path: str | Path) -> Path:
         """Write the policy at the current solver and NFE as a standalone file.

@@ -10,6 +10,7 @@ import numpy as np
 from agents.common.distributed import Shard, shard_rows
 from agents.data import WindowDataset
 from agents.flow.coupling import Coupling
+from agents.prefix import draw_known
 
 
 @dataclass
@@ -29,6 +30,7 @@ class FlowBatchBuilder:
             (`batches_per_build`), so the assignment pairs within C rows while every row is
             still trained once. A build never repeats a sample unless the set has fewer
             than C.
+        prefix_rows: With > 0, ``n_known`` too: each row's known prefix (`agents.prefix`).
     """
 
     windows: WindowDataset
@@ -38,6 +40,7 @@ class FlowBatchBuilder:
     shard: Shard = (0, 1)
     time_beta: tuple[float, float] | None = None
     coupling_batch_size: int | None = None
+    prefix_rows: int = 0
 
     def __post_init__(self) -> None:
         size = self.coupling_batch_size
@@ -71,4 +74,6 @@ class FlowBatchBuilder:
         # The coupling draws from rng last, so every coupling sees the same x0, x1 and t.
         cond = None if self.conditions is None else self.conditions[samples]
         batch["noise"] = self.coupling.couple(x0, x1, cond, rng)
+        if self.prefix_rows:
+            batch["n_known"] = draw_known(rng, draw, self.prefix_rows)[rows]
         return batch

@@ -37,6 +37,10 @@ Joining the new chunk with the one executing (``join``):
   and the policy inpaints the chunk by guidance while sampling (``predict_inpainted``).
 - ``"best_of_n"``: ``n_candidates`` chunks are drawn in one batch and the one closest to the
   same weighted target is kept (Bidirectional Decoding's backward coherence).
+- ``"prefix"``: for a policy trained with ``prefix_rows`` (`agents.prefix`), the frozen rows
+  (executed, and executing while the chunk is computed) are given to the policy as a known
+  prefix it continues (``predict_prefixed``), at the cost of a plain chunk; as many as it
+  was trained with.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ import numpy as np
 __all__ = ["JOINS", "AsyncExecution", "ChunkRequest", "ChunkScheduler", "soft_mask"]
 
 #: The ways a new chunk is joined with the one executing.
-JOINS = ("switch", "ensemble", "rtc", "best_of_n")
+JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
 
 
 @dataclass(frozen=True)
@@ -59,7 +63,8 @@ class AsyncExecution:
     """How chunks are requested and joined while the env keeps stepping.
 
     Attributes:
-        join: ``"switch"``, ``"ensemble"``, ``"rtc"`` or ``"best_of_n"`` (module docstring).
+        join: ``"switch"``, ``"ensemble"``, ``"rtc"``, ``"best_of_n"`` or ``"prefix"`` (module
+            docstring).
         n_action_steps: Actions a chunk supplies from its arrival (default: the policy's).
         threshold: Request the next chunk when this many actions remain (default: the
             expected delay: the fixed one, or the estimate over measured ones).
@@ -132,8 +137,9 @@ def soft_mask(horizon: int, n_frozen: int, n_overlap: int) -> np.ndarray:
 class ChunkRequest:
     """A chunk to compute: from ``window`` (ending at ``step``), with the rows to agree with.
 
-    ``target`` ``(horizon, A)`` and ``weights`` ``(horizon,)`` are set for ``rtc`` and
-    ``best_of_n`` once a chunk is executing (None for an episode's first request).
+    ``target`` ``(horizon, A)`` and ``weights`` ``(horizon,)`` are set for ``rtc``,
+    ``best_of_n`` and ``prefix`` once a chunk is executing (None for an episode's first
+    request); ``weights`` is 1 on the frozen rows.
     """
 
     step: int
@@ -232,7 +238,7 @@ class ChunkScheduler:
         if self._chunks and self._plan_end - self.t > threshold:
             return None
         request = ChunkRequest(self.t, self._stacked_window(), delay)
-        if self._chunks and self.execution.join in ("rtc", "best_of_n"):
+        if self._chunks and self.execution.join in ("rtc", "best_of_n", "prefix"):
             request.target, request.weights = self._target(delay)
         self._requested = request
         return request

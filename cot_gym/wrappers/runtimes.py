@@ -113,13 +113,19 @@ def steps_for(latency_s: float, control_hz: float) -> int:
 
 def _check_source(policy: Any, join: str) -> None:
     needs = ["predict_chunks", "horizon", "n_obs_steps", "n_action_steps"]
-    if join == "rtc":
-        needs.append("predict_inpainted")
+    needs += {"rtc": ["predict_inpainted"], "prefix": ["predict_prefixed", "prefix_rows"]}.get(
+        join, []
+    )
     missing = [name for name in needs if not hasattr(policy, name)]
     if missing:
         raise TypeError(
             f"asynchronous execution needs a policy that returns whole chunks from obs windows "
             f"(agents.CotAgent / DiffusionAgent); {type(policy).__name__} lacks {missing}"
+        )
+    if join == "prefix" and not policy.prefix_rows:
+        raise ValueError(
+            "join='prefix' needs a policy trained with prefix_rows > 0 (this one has 0); "
+            "train with prefix_rows = n_obs_steps - 1 + the largest delay, or use join='rtc'"
         )
 
 
@@ -131,7 +137,9 @@ def compute_chunks(
 ) -> np.ndarray:
     """The chunks ``(len(requests), horizon, A)`` of ``requests``, in one batched call.
 
-    ``rtc`` requests with a target are inpainted, the others sampled plainly; ``best_of_n``
+    ``rtc`` requests with a target are inpainted, the others sampled plainly; ``prefix``
+    requests continue their frozen rows (plain sampling, which is ``n_known = 0`` for a
+    prefix-trained network, when none has any); ``best_of_n``
     draws ``n_candidates`` per request in the same batch and keeps the one with the least
     weighted squared distance to the request's target (the first when it has none).
     """
@@ -146,6 +154,10 @@ def compute_chunks(
     if execution.join == "rtc" and any(guided):
         out = [compute_chunks(policy, [r], execution, deterministic)[0] for r in requests]
         return np.stack(out)
+    if execution.join == "prefix" and any(guided):
+        return policy.predict_prefixed(
+            windows, *_known_prefixes(requests, policy), deterministic=deterministic
+        )
     if execution.join != "best_of_n":
         return policy.predict_chunks(windows, deterministic)
     n = execution.n_candidates
@@ -160,6 +172,23 @@ def compute_chunks(
         cost = (request.weights[None, :, None] * (options - request.target) ** 2).sum((1, 2))
         chosen.append(options[int(np.argmin(cost))])
     return np.stack(chosen)
+
+
+def _known_prefixes(
+    requests: list[ChunkRequest], policy: ChunkSource
+) -> tuple[np.ndarray, np.ndarray]:
+    """The frozen leading rows of each request (weight 1), as many as ``prefix_rows``:
+    prefixes ``(B, horizon, A)`` and their lengths ``(B,)`` (0 for an episode's first
+    request, which has none; at least one request has a target)."""
+    shape = next(r.target.shape for r in requests if r.target is not None)
+    prefixes = np.zeros((len(requests), *shape), np.float32)
+    n_known = np.zeros(len(requests), np.int64)
+    for i, request in enumerate(requests):
+        if request.target is not None:
+            prefixes[i] = request.target
+            frozen = int(np.cumprod(request.weights >= 1.0).sum())
+            n_known[i] = min(frozen, policy.prefix_rows)
+    return prefixes, n_known
 
 
 def _env_obs(obs: Any, i: int) -> Any:

@@ -1,0 +1,119 @@
+"""Training-time prefix conditioning: an agent trained with ``prefix_rows`` continues the
+rows it is given, keeps them exactly, saves and loads them, and runs as ``join="prefix"``."""
+
+import numpy as np
+import pytest
+
+from agents import CotAgent, DiffusionAgent
+from cot_gym.wrappers import AsyncExecution, SimulatedRuntime
+
+H, TO, PREFIX = 8, 2, 4
+
+
+def ramp_episodes(n: int = 400, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Episodes whose actions are straight lines of random offset and slope, whatever the
+    (constant) observation: a chunk is a guess of the line until two rows are known, which
+    then determine it."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for _ in range(n):
+        offset, slope = rng.uniform(-1, 1, 2)
+        steps = np.arange(H + TO)
+        actions = (offset + slope * 0.2 * steps)[:, None].astype(np.float32)
+        episodes.append({"observations": np.zeros((len(steps) + 1, 1), np.float32),
+                         "actions": actions})  # fmt: skip
+    return episodes
+
+
+def trained(cls, **settings):
+    agent = cls(
+        "MlpPolicy", horizon=H, n_obs_steps=TO, n_action_steps=2, batch_size=128,
+        learning_rate=2e-3, device="cpu", seed=0, verbose=0, prefix_rows=PREFIX,
+        policy_kwargs={"hidden_dim": 128, "n_blocks": 2, "time_embed_dim": 16}, **settings,
+    )  # fmt: skip
+    return agent.learn(ramp_episodes(), n_steps=1000, progress_bar=False)
+
+
+@pytest.fixture(scope="module")
+def flow_agent():
+    return trained(CotAgent, coupling="independent", solver="midpoint", nfe=4)
+
+
+def continuation_errors(agent, n_known: int = 3) -> tuple[float, float]:
+    """Mean error on the unknown rows of 64 held-out lines, given their first rows and not."""
+    rng = np.random.default_rng(1)
+    offsets, slopes = rng.uniform(-0.8, 0.8, (2, 64))
+    lines = (offsets[:, None] + slopes[:, None] * 0.2 * np.arange(H))[..., None]
+    windows = np.zeros((64, TO, 1), np.float32)
+    continued = agent.predict_prefixed(windows, lines, n_known=n_known)
+    free = agent.predict_chunks(windows)
+    np.testing.assert_array_equal(continued[:, :n_known], lines[:, :n_known].astype(np.float32))
+
+    def error(chunks):
+        return float(np.abs(chunks[:, n_known:] - lines[:, n_known:]).mean())
+
+    return error(continued), error(free)
+
+
+def test_a_prefix_trained_flow_continues_the_rows_it_is_given(flow_agent):
+    given, free = continuation_errors(flow_agent)
+    # Without the prefix any line is as likely; with it, the line is known.
+    assert given < 0.3 * free, (given, free)
+
+
+def test_prefixed_prediction_checks_its_inputs(flow_agent):
+    window = np.zeros((TO, 1), np.float32)
+    prefix = np.zeros((H, 1), np.float32)
+    with pytest.raises(ValueError, match=r"n_known must be ints in \[0, prefix_rows = 4\]"):
+        flow_agent.predict_prefixed(window, prefix, n_known=PREFIX + 1)
+    with pytest.raises(ValueError, match=r"prefix must be \(horizon, A\)"):
+        flow_agent.predict_prefixed(window, np.zeros((H, 2)), n_known=1)
+    with pytest.raises(ValueError, match="prefix must be finite"):
+        flow_agent.predict_prefixed(window, np.full((H, 1), np.nan), n_known=1)
+    plain = CotAgent("MlpPolicy", horizon=H, n_obs_steps=TO, n_action_steps=2, device="cpu",
+                     verbose=0, policy_kwargs={"hidden_dim": 16, "n_blocks": 1})  # fmt: skip
+    plain.learn(ramp_episodes(4), n_steps=1, progress_bar=False)
+    with pytest.raises(ValueError, match="trained with prefix_rows > 0"):
+        plain.predict_prefixed(window, prefix, n_known=1)
+    with pytest.raises(ValueError, match="prefix_rows must be < horizon"):
+        CotAgent("MlpPolicy", horizon=H, n_action_steps=2, prefix_rows=H)
+
+
+def test_a_saved_prefix_agent_continues_alike_after_load(flow_agent, tmp_path):
+    window, prefix = np.zeros((TO, 1), np.float32), np.linspace(0, 1, H)[:, None]
+    before = flow_agent.predict_prefixed(window, prefix, 2, deterministic=True)
+    loaded = CotAgent.load(flow_agent.save(tmp_path / "prefix.zip"), device="cpu")
+    assert loaded.prefix_rows == PREFIX
+    np.testing.assert_array_equal(loaded.predict_prefixed(window, prefix, 2, True), before)
+
+
+def test_prefix_trained_diffusion_policy_continues_the_rows_it_is_given():
+    given, free = continuation_errors(trained(DiffusionAgent, nfe=10))
+    assert given < 0.5 * free, (given, free)
+
+
+def test_join_prefix_gives_the_frozen_rows_to_the_policy(flow_agent):
+    calls = []
+
+    class Recording:
+        horizon, n_obs_steps, n_action_steps = H, TO, 2
+        prefix_rows = PREFIX
+
+        def predict_chunks(self, windows, deterministic=False):
+            return flow_agent.predict_chunks(windows, deterministic)
+
+        def predict_prefixed(self, windows, prefix, n_known, deterministic=False):
+            calls.append((prefix.copy(), n_known.copy()))
+            return flow_agent.predict_prefixed(windows, prefix, n_known, deterministic)
+
+    delay = 2
+    runtime = SimulatedRuntime(Recording(), delay, AsyncExecution(join="prefix"))
+    state, executed = None, []
+    for t in range(12):
+        action, state = runtime.predict(np.zeros((1, 1), np.float32), state, np.array([t == 0]))
+        executed.append(action[0])
+    assert calls and all(n.tolist() == [TO - 1 + delay] for _, n in calls)
+    with pytest.raises(ValueError, match="prefix_rows > 0"):
+        plain = Recording()
+        plain.prefix_rows = 0
+        SimulatedRuntime(plain, 1, AsyncExecution(join="prefix"))
