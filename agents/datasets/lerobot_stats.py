@@ -3,9 +3,13 @@ columns) and for the whole dataset (``meta/stats.json``), which LeRobot's polici
 
 Every statistic is keyed by :data:`STAT_KEYS`. A low-dim feature of width ``D`` has ``(D,)``
 values (a scalar column ``(1,)``); an image or video feature per-channel ``(C, 1, 1)`` values of
-pixels scaled to [0, 1]; ``count`` is always ``(1,)``, the frames counted. Images are counted
-exactly, from one 256-bin histogram per channel (LeRobot samples frames and approximates its
-quantiles; the values agree within that approximation).
+pixels scaled to [0, 1]; ``count`` is always ``(1,)``, the frames counted.
+
+Images are counted as LeRobot counts them, on a sample: about ``T ** 0.75`` frames of an
+episode of ``T``, evenly spaced (all of them up to 100, at most 10,000), each strided down to
+about 150 pixels when its longer side is 300 or more; ``count`` is the frames sampled. Their
+statistics are exact on that sample, from one 256-bin histogram per channel (LeRobot's
+quantiles are approximations of the same).
 """
 
 from __future__ import annotations
@@ -34,10 +38,23 @@ def array_stats(values: np.ndarray) -> Stats:
     return stats | {k: np.quantile(values, q, axis=0) for k, q in QUANTILES.items()}
 
 
+def sample_frames(frames: np.ndarray) -> np.ndarray:
+    """The frames of ``frames`` ``(T, H, W, C)`` that `image_stats` counts (module docstring)."""
+    total = len(frames)
+    count = min(total, max(100, min(int(total**0.75), 10_000)))
+    picked = np.round(np.linspace(0, total - 1, count)).astype(int)
+    side = max(frames.shape[1:3])
+    # A few thousand pixels per frame describe its colours as well as all of them.
+    step = side // 150 if side >= 300 else 1
+    return frames[picked, ::step, ::step]
+
+
 def image_stats(frames: np.ndarray) -> Stats:
-    """Per-channel statistics of ``frames`` ``(T, H, W, C)`` uint8, in [0, 1]: ``(C, 1, 1)``."""
+    """Per-channel statistics of ``frames`` ``(T, H, W, C)`` uint8 (of `sample_frames`), in
+    [0, 1]: ``(C, 1, 1)`` each, ``count`` the frames sampled."""
     if frames.dtype != np.uint8 or frames.ndim != 4:
         raise ValueError(f"expected (T, H, W, C) uint8 frames, got {frames.shape} {frames.dtype}")
+    frames = sample_frames(frames)
     levels = np.arange(256, dtype=np.float64)
     columns: dict[str, list[float]] = {k: [] for k in STAT_KEYS if k != "count"}
     for channel in range(frames.shape[-1]):

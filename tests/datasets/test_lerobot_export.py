@@ -15,6 +15,7 @@ from ecosystem_files import episodes, write_lerobot_v3
 from lerobot_features import load_frames
 
 from agents.datasets import open_dataset
+from agents.datasets.lerobot_stats import image_stats
 from agents.datasets.lerobot_writer import write_lerobot
 
 LENGTHS = [5, 7, 6, 4]
@@ -130,6 +131,17 @@ def test_episode_stats_columns_and_stats_json(tmp_path: Path) -> None:
     pixels = concat(eps, "pixels")
     np.testing.assert_allclose(np.asarray(stats["observation.image"]["std"])[:, 0, 0],
                                pixels.std((0, 1, 2)) / 255, atol=1e-6)  # fmt: skip
+
+
+def test_camera_stats_count_a_sample_of_long_episodes() -> None:
+    # As LeRobot: ~T ** 0.75 frames of a long episode, strided to ~150 px from 300 px up.
+    levels = (np.arange(2000) % 256).astype(np.uint8)  # frame k is all level k mod 256
+    frames = np.broadcast_to(levels[:, None, None, None], (2000, 320, 320, 3))
+    stats = image_stats(frames)
+    assert stats["count"].tolist() == [int(2000**0.75)]  # 299 frames
+    assert stats["min"].ravel().tolist() == [0.0] * 3  # the first frame is always in
+    np.testing.assert_allclose(stats["mean"].ravel(), levels.mean() / 255, atol=0.01)
+    assert image_stats(frames[:80])["count"].tolist() == [80]  # every frame of a short one
 
 
 def test_data_files_split_by_size_into_chunks(tmp_path: Path) -> None:
