@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from _nfe_report import RECORDS_KEY
-from _runs import label_of, samplers_of
+from _runs import label_of
 
 from cot_gym.train import EVAL_SEED
 
@@ -27,10 +27,10 @@ def kept_record_covers(
 
     True when the unit's run is not cached under ``out`` and the previous report kept a
     record of its (task, method, seed) with the same budget, evaluated on every sampler
-    of its grid at the same number of episodes: ``--seeds 2`` then trains seed 1 only,
+    of the unit's grid at the same number of episodes: ``--seeds 2`` then trains seed 1 only,
     instead of training seed 0 again because its cache is gone.
     """
-    task, method, seed, budget, eval_episodes, out, quick = unit
+    task, method, seed, budget, eval_episodes, out, quick, samplers = unit
     if (out / task / f"{method}-s{seed}" / RUN_FILE).exists():
         return False
     record = next((r for r in kept.get(task, {}).get(method, []) if r["seed"] == seed), None)
@@ -44,7 +44,7 @@ def kept_record_covers(
         return False
     if record["agent"].get("lr_schedule_steps") != budget.schedule_steps:
         return False
-    for solver, nfe in samplers_of(method):
+    for solver, nfe in samplers:
         entry = record["evals"].get(label_of(solver, nfe), {})
         if (entry.get("n_episodes"), entry.get("first_seed")) != (eval_episodes, EVAL_SEED):
             return False

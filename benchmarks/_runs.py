@@ -195,6 +195,7 @@ def evaluate_sampler(
     chunks a quick evaluation samples. ``episode_steps`` ends episodes sooner than the
     task's time limit.
     """
+    start = time.process_time()
     agent = load_agent(model, device="cpu")
     agent.fast_predict = trace
     if solver != "ddim":
@@ -222,6 +223,8 @@ def evaluate_sampler(
         "episode_score": scores,
         "episode_length": [e.length for e in result.episodes],
         "wall_s": result.wall_s,
+        # One process (sync envs): its CPU time is the evaluation's, env steps included.
+        "cpu_s": time.process_time() - start,
         "evaluated_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
     }
 

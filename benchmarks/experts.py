@@ -50,6 +50,8 @@ def run_expert(name: str, seeds: range) -> dict:
         "success_rate": float(np.mean(successes)),
         "mean_length": float(np.mean(lengths)),
         "s_per_episode": seconds,
+        # Which seeds a demo collection over the same seeds keeps (it drops failures).
+        "success_seeds": [s for s, ok in zip(seeds, successes, strict=True) if ok],
     }
     if routes:
         row["route_shares"] = route_shares(routes)

@@ -134,8 +134,10 @@ def run_one(
     eval_episodes: int,
     out: Path,
     quick: bool,
+    samplers: tuple[tuple[str, int], ...],
 ) -> None:
-    """Train (or reuse) one agent and record its missing evaluations in ``evals.json``.
+    """Train (or reuse) one agent and record its missing evaluations in ``evals.json``:
+    one per (solver, NFE) of ``samplers`` (this script's grid is `samplers_of`).
 
     A model trained by this call starts a new ``evals.json``: records of an earlier model
     are not kept for it.
@@ -183,7 +185,7 @@ def run_one(
             "evals": {},
         }
         write_json(path, run)
-    for solver, nfe in samplers_of(method):
+    for solver, nfe in samplers:
         label = label_of(solver, nfe)
         old = run["evals"].get(label)
         if old is not None and (old["n_episodes"], old["first_seed"]) == (eval_episodes, EVAL_SEED):
@@ -516,7 +518,10 @@ def main(argv: list[str] | None = None) -> None:
             todo = []
             for seed in range(args.seeds):
                 for method in args.methods:
-                    unit = (task, method, seed, budget, eval_episodes, out, args.quick)
+                    unit = (
+                        task, method, seed, budget, eval_episodes, out, args.quick,
+                        samplers_of(method),
+                    )  # fmt: skip
                     if kept_record_covers(kept, unit):
                         print(f"kept {task} {method}-s{seed}: recorded in {json_path}", flush=True)
                     else:

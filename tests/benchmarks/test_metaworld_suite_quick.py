@@ -1,0 +1,88 @@
+"""The Meta-World protocol end to end on tiny budgets: the expert check decides which tasks
+enter their group (a group whose expert fails is left out, with a message), each included
+task trains every method on exactly its demo count and fills its sampler grid, the group
+and task tables carry standard errors over seeds, and a rerun retrains nothing."""
+
+import json
+
+from benchmark_test_utils import ROOT, run_script
+
+SCRIPT = "metaworld_suite.py"
+GRID = {
+    "cot": {("euler", 1), ("midpoint", 2), ("midpoint", 4)},
+    "cfm": {("euler", 1), ("midpoint", 2), ("midpoint", 4)},
+    "ot": {("midpoint", 2)},
+    "dp": {("ddim", 10), ("ddim", 100)},
+}
+
+
+def test_groups_hold_every_meta_world_task_once_as_3d_diffusion_policy_sizes_them(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from metaworld_suite import GROUPS
+
+    from cot_gym.suites.metaworld import metaworld_env_names
+
+    assert {g: len(ts) for g, ts in GROUPS.items()} == {
+        "easy": 28, "medium": 11, "hard": 6, "very-hard": 5,
+    }  # fmt: skip
+    names = sorted(n for ts in GROUPS.values() for n in ts)
+    assert names == sorted(n.removesuffix("-v3") for n in metaworld_env_names())
+
+
+def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_group(tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    # An expert record of a task whose expert succeeds 5 times in its 40 tries: too few for
+    # 10 demos, so its task (the very-hard group's only one asked for) must be left out.
+    results.mkdir()
+    failing = {
+        "task": "mw-stick-pull", "episodes": 40, "success_rate": 0.125, "mean_length": 400.0,
+        "s_per_episode": 1.0, "success_seeds": [1, 4, 9, 20, 33],
+    }  # fmt: skip
+    (results / "metaworld_experts.json").write_text(
+        json.dumps({"machine": "test", "date": "-", "tasks": {"mw-stick-pull": failing}})
+    )
+    args = ("--quick", "--tasks", "mw-push", "mw-stick-pull", "--seeds", "2")
+    args += ("--out", str(runs), "--results", str(results))
+    stdout = run_script(SCRIPT, *args).stdout
+
+    assert "mw-stick-pull (very-hard) left out" in stdout
+    assert "the very-hard group left out" in stdout
+    assert not (runs / "mw-stick-pull").exists()
+    report = json.loads((results / "metaworld.json").read_text())
+    summary = report["summary"]
+    assert summary["tasks"]["mw-stick-pull"]["status"] == "left out"
+    assert summary["tasks"]["mw-push"]["status"] == "in"
+    assert summary["tasks"]["mw-assembly"]["status"] == "expert not checked"  # not asked for
+    assert summary["groups"]["very-hard"]["included"] == 0
+    md = (results / "metaworld.md").read_text()
+    assert "**Left out:** mw-stick-pull (very-hard) left out" in md
+    assert "| mw-stick-pull (left out) | very-hard |" in md
+
+    experts = json.loads((results / "metaworld_experts.json").read_text())["tasks"]
+    assert experts["mw-push"]["episodes"] == 40  # checked here, 4 tries per demo
+    for method, grid in GRID.items():
+        for seed in (0, 1):
+            record = json.loads((runs / "mw-push" / f"{method}-s{seed}" / "evals.json").read_text())
+            assert record["demos"] == 10  # exactly the protocol's demo count, failures dropped
+            assert record["steps"] == 20 and record["obs_mode"] == "state"
+            assert {(e["solver"], e["nfe"]) for e in record["evals"].values()} == grid
+            assert all(e["n_episodes"] == 2 for e in record["evals"].values())
+    hard = summary["groups"]["hard"]
+    assert hard["done_per_seed"] == {"0": 1, "1": 1}  # mw-push at both seeds
+    for cell in hard["cells"].values():
+        assert cell["n"] == 2 and cell["se"] is not None and 0.0 <= cell["mean"] <= 1.0
+    assert set(hard["verdicts"]) == {
+        "COT Euler 1 within 2 SE of DP DDIM 100",
+        "COT Euler 1 ahead of CFM Euler 1",
+    }
+    assert summary["tasks"]["mw-push"]["seeds_done"] == [0, 1]
+    assert summary["tasks"]["mw-push"]["cpu_min"] > 0
+    assert "| hard | s0: 1, s1: 1 of 1 (6 in group) |" in md
+    assert (results / "metaworld.png").stat().st_size > 1000
+
+    # The same command again: every model and evaluation is cached, nothing is redone.
+    models = {p: p.stat().st_mtime_ns for p in runs.glob("*/*/model.zip")}
+    assert len(models) == 8
+    stdout = run_script(SCRIPT, *args).stdout
+    assert not [line for line in stdout.splitlines() if line.startswith(("trained", "evaluated"))]
+    assert {p: p.stat().st_mtime_ns for p in runs.glob("*/*/model.zip")} == models
