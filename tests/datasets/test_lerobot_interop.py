@@ -59,8 +59,11 @@ def through_lerobot(tmp_path: Path, folder: Path) -> tuple[dict, Path]:
 def test_lerobot_opens_our_export_and_writes_what_we_read(tmp_path: Path, codec) -> None:
     eps = demos([30, 36, 32, 28], size=32)
     folder = write_lerobot(eps, tmp_path / "ours", fps=10, task=TASK, video_codec=codec,
-                           data_files_size_in_mb=0.004, chunks_size=2)  # fmt: skip
-    assert len(list(folder.glob("data/*/*.parquet"))) > 2  # LeRobot follows the file indices
+                           data_files_size_in_mb=0.004, video_files_size_in_mb=0.003,
+                           chunks_size=2)  # fmt: skip
+    # Several files for LeRobot to follow by the episode index's chunk and file indices.
+    assert len(list(folder.glob("data/*/*.parquet"))) > 2
+    assert codec is None or len(list(folder.glob("videos/*/*/*.mp4"))) > 1
     frames, copy = through_lerobot(tmp_path, folder)
     assert set(frames["task"]) == {TASK}
     np.testing.assert_array_equal(frames["action"], concat(eps, "actions"))
