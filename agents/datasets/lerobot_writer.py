@@ -277,8 +277,9 @@ class _FolderWriter:
         if got != self.shapes:
             raise ValueError(f"episode {index} has observations {got}, episode 0 {self.shapes}")
         if (rewards is not None) != self.with_rewards:
-            raise ValueError(f"episode {index} {'has' if rewards is not None else 'lacks'} "
-                             "rewards, episode 0 does not")  # fmt: skip
+            which = ("has rewards, episode 0 has none" if rewards is not None
+                     else "has no rewards, episode 0 has")  # fmt: skip
+            raise ValueError(f"episode {index} {which}: give every episode rewards or none")
         columns: dict[str, np.ndarray] = {}
         spans: dict[str, Any] = {}
         for key, value in obs.items():

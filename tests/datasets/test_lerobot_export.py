@@ -205,7 +205,11 @@ def test_earlier_exports_with_one_element_lists_still_read(tmp_path: Path) -> No
                                   concat(eps, "actions"))  # fmt: skip
 
 
-def test_sizes_must_be_positive(tmp_path: Path) -> None:
+def test_bad_input_is_refused_and_leaves_no_folder(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="video_files_size_in_mb must be positive, got 0"):
         write_lerobot(demos(), tmp_path / "ds", fps=10, video_files_size_in_mb=0)
-    assert not (tmp_path / "ds").exists()
+    eps = demos()
+    del eps[2]["rewards"]
+    with pytest.raises(ValueError, match="episode 2 has no rewards, episode 0 has"):
+        write_lerobot(eps, tmp_path / "ds", fps=10, video_codec="h264")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nor its temporary folder
