@@ -11,9 +11,10 @@ The places, in order (each environment variable read when looked up):
    ``$HF_HOME/hub``): what ``huggingface_hub``'s ``snapshot_download`` and
    ``hf download --repo-type dataset`` write.
 
-In a snapshot cache the revision is the commit ``refs/main`` names when that file exists; else
-the one snapshot there (several, with no ``refs/main``: each is listed, for the user to pass
-one as a path).
+In a snapshot cache the revision is the commit ``refs/main`` names when that file exists, else
+``refs/v3.0`` (then ``v2.1``, ``v2.0``: the codebase-version tags LeRobot downloads by), else the
+one snapshot there (several and no such ref: each is listed, for the user to pass one as a
+path).
 """
 
 from __future__ import annotations
@@ -22,8 +23,13 @@ import os
 import re
 from pathlib import Path
 
+from agents.datasets.lerobot import VERSIONS
+
 #: ``org/name`` as the Hub spells repo ids: letters, digits, ``-``, ``_`` and ``.``.
 _REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]*[A-Za-z0-9_]")
+#: The refs a snapshot cache is read at, in order: the Hub's default branch, then LeRobot's
+#: codebase-version tags, newest first.
+REFS = ("main", *sorted(VERSIONS, reverse=True))
 
 
 def is_repo_id(name: str) -> bool:
@@ -69,17 +75,20 @@ def places(repo_id: str) -> list[Path]:
 
 
 def _snapshot(cache: Path) -> Path:
-    """``cache/snapshots/<revision>`` (refs/main's, else the only one): the folder to look in.
-    Where there is none, ``cache/snapshots`` itself (which holds no dataset), to list."""
+    """``cache/snapshots/<revision>`` (the first of `REFS` there, else the only one): the
+    folder to look in. Where there is none, ``cache/snapshots`` itself (which holds no
+    dataset), to list."""
     snapshots = cache / "snapshots"
-    ref = cache / "refs" / "main"
-    if ref.is_file():
-        return snapshots / ref.read_text().strip()
+    for name in REFS:
+        ref = cache / "refs" / name
+        if ref.is_file():
+            return snapshots / ref.read_text().strip()
     found = sorted(p for p in snapshots.iterdir() if p.is_dir()) if snapshots.is_dir() else []
     if len(found) > 1:
         raise ValueError(
             f"{cache}: {len(found)} snapshots ({', '.join(p.name for p in found)}) and no "
-            "refs/main to choose one; pass the snapshot folder you mean as the dataset path"
+            f"refs ({', '.join(REFS)}) to choose one; pass the snapshot folder you mean as the "
+            "dataset path"
         )
     return found[0] if found else snapshots
 

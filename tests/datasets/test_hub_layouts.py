@@ -28,14 +28,14 @@ def home(tmp_path: Path, monkeypatch) -> Path:
     return tmp_path / "hf"
 
 
-def snapshot(cache: Path, revision: str, main: str | None = None) -> Path:
-    """A dataset at ``cache/datasets--lerobot--pusht/snapshots/<revision>`` (``refs/main`` ->
+def snapshot(cache: Path, revision: str, main: str | None = None, ref: str = "main") -> Path:
+    """A dataset at ``cache/datasets--lerobot--pusht/snapshots/<revision>`` (``refs/<ref>`` ->
     ``main`` when given), as ``snapshot_download`` leaves it."""
     repo = cache / "datasets--lerobot--pusht"
     folder = write_lerobot_v3(repo / "snapshots" / revision, episodes(LENGTHS, size=96))
     if main is not None:
         (repo / "refs").mkdir(exist_ok=True)
-        (repo / "refs" / "main").write_text(main)
+        (repo / "refs" / ref).write_text(main)
     return folder
 
 
@@ -70,8 +70,16 @@ def test_the_only_snapshot_serves_without_refs(home: Path) -> None:
     only = snapshot(home / "hub", "89ab")
     assert open_dataset(REPO).reader.path == only
     snapshot(home / "hub", "cdef")
-    with pytest.raises(ValueError, match=r"2 snapshots \(89ab, cdef\) and no refs/main"):
+    with pytest.raises(ValueError, match=r"2 snapshots \(89ab, cdef\) and no refs \(main, v3"):
         open_dataset(REPO)
+
+
+def test_lerobots_own_cache_is_read_at_its_version_tag(home: Path) -> None:
+    # LeRobot 0.6.1 downloads revision "v3.0": its cache has refs/v3.0, no refs/main.
+    cache = home / "lerobot" / "hub"
+    snapshot(cache, "0123abc")
+    tagged = snapshot(cache, "4567def", main="4567def", ref="v3.0")
+    assert open_dataset(REPO).reader.path == tagged
 
 
 def test_the_literal_path_comes_first(home: Path) -> None:
