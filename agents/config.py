@@ -230,6 +230,10 @@ class CotConfig(TrainConfig):
             trained as ``coupling_batch_size / batch_size`` consecutive gradient batches, so
             OT and COT pair within more rows (more samples per cluster) at the same
             gradient batch and number of steps.
+        rows_per_cluster: COT only: draw each batch as ``batch_size / rows_per_cluster``
+            groups of ``rows_per_cluster`` rows of one cluster (`agents.flow.cluster_draw`),
+            so each cluster in a batch has several rows to pair among; every row is still
+            uniform over the samples. None: rows drawn uniformly.
     """
 
     coupling: str = "cot"
@@ -241,9 +245,22 @@ class CotConfig(TrainConfig):
     assignment: str = "scipy"
     time_beta: tuple[float, float] | None = None
     coupling_batch_size: int | None = None
+    rows_per_cluster: int | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.rows_per_cluster is not None:
+            _check_int("rows_per_cluster", self.rows_per_cluster, 1)
+            if self.batch_size % self.rows_per_cluster:
+                raise ValueError(
+                    f"rows_per_cluster must divide batch_size {self.batch_size}, got "
+                    f"{self.rows_per_cluster}"
+                )
+            if self.coupling != "cot" or self.n_clusters is None:
+                raise ValueError(
+                    "rows_per_cluster groups rows by COT cluster: it needs coupling='cot' and "
+                    f"n_clusters set, got coupling={self.coupling!r}, n_clusters={self.n_clusters}"
+                )
         if self.coupling_batch_size is not None:
             _check_int("coupling_batch_size", self.coupling_batch_size, self.batch_size)
             if self.coupling_batch_size % self.batch_size:

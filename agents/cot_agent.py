@@ -130,6 +130,7 @@ class CotAgent(BaseAgent):
         return FlowBatchBuilder(
             windows, self.coupling, conditions, self.config.batch_size, shard,
             self.config.time_beta, self.config.coupling_batch_size, self.config.prefix_rows,
+            rows_per_cluster=self.config.rows_per_cluster,
         )  # fmt: skip
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:

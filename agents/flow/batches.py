@@ -9,6 +9,7 @@ import numpy as np
 
 from agents.common.distributed import Shard, shard_rows
 from agents.data import WindowDataset
+from agents.flow.cluster_draw import ClusterDraw
 from agents.flow.coupling import Coupling
 from agents.prefix import draw_known
 
@@ -31,6 +32,10 @@ class FlowBatchBuilder:
             still trained once. A build never repeats a sample unless the set has fewer
             than C.
         prefix_rows: With > 0, ``n_known`` too: each row's known prefix (`agents.prefix`).
+        rows_per_cluster: m: draw each batch as ``B / m`` groups of m rows of one COT
+            cluster (`agents.flow.cluster_draw`; every row still uniform over the samples),
+            so the coupling pairs within clusters that hold several rows. None: rows drawn
+            uniformly without replacement.
     """
 
     windows: WindowDataset
@@ -41,6 +46,7 @@ class FlowBatchBuilder:
     time_beta: tuple[float, float] | None = None
     coupling_batch_size: int | None = None
     prefix_rows: int = 0
+    rows_per_cluster: int | None = None
 
     def __post_init__(self) -> None:
         size = self.coupling_batch_size
@@ -49,6 +55,16 @@ class FlowBatchBuilder:
                 f"coupling_batch_size must be a multiple of batch_size {self.batch_size}, "
                 f"got {size}"
             )
+        self._cluster_draw = None
+        m = self.rows_per_cluster
+        if m is not None:
+            if self.conditions is None:
+                raise ValueError("rows_per_cluster groups rows by COT condition; got no conditions")
+            if m < 1 or self.batch_size % m:
+                raise ValueError(
+                    f"rows_per_cluster must divide batch_size {self.batch_size}, got {m}"
+                )
+            self._cluster_draw = ClusterDraw.from_conditions(self.conditions, m)
 
     @property
     def batches_per_build(self) -> int:
@@ -62,7 +78,10 @@ class FlowBatchBuilder:
         rows = (
             np.arange(0, draw, self.batch_size)[:, None] + np.arange(local.start, local.stop)
         ).reshape(-1)
-        samples = rng.choice(n, draw, replace=n < draw)[rows]
+        if self._cluster_draw is None:
+            samples = rng.choice(n, draw, replace=n < draw)[rows]
+        else:
+            samples = self._cluster_draw(rng, draw)[rows]
         batch = self.windows.batch(samples)
         x1 = batch["actions"]
         x0 = rng.standard_normal((draw, *x1.shape[1:]), dtype=np.float32)[rows]
