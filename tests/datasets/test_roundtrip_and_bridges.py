@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from ecosystem_files import episodes, write_dp_pusht_zarr, write_lerobot_v3
+from lerobot_features import load_frames
 
 import cot_gym  # noqa: F401  (registers cot_gym/PushT-v0)
 from agents.data import Demonstrations, WindowDataset
@@ -51,6 +52,7 @@ def test_minari_to_lerobot_png_gives_the_same_windows(minari_pusht: Path, tmp_pa
     assert main(["export-dataset", "--dataset", str(minari_pusht), "--out", str(tmp_path / "lr"),
                  "--codec", "png", "--data-files-size-in-mb", "0.01"]) == 0  # fmt: skip
     assert len(list((tmp_path / "lr").glob("data/chunk-000/file-*.parquet"))) == 3  # one each
+    assert len(load_frames(tmp_path / "lr", tmp_path / "hf")) == 36  # as LeRobot loads them
     source = open_dataset(tmp_path / "lr", obs_keys=BACK)
     assert source.info["fps"] == 10.0  # PushT's render_fps, found from the Minari env spec
     expected, got = windows(str(minari_pusht)), windows(source)
@@ -66,6 +68,7 @@ def test_minari_to_lerobot_av1_keeps_arrays_and_frames(minari_pusht: Path, tmp_p
     info = open_dataset(folder).reader.info
     assert info["features"]["observation.image"]["info"]["video.codec"] == "av1"
     assert (folder / "videos/observation.image/chunk-000/file-000.mp4").is_file()
+    assert len(load_frames(folder, tmp_path / "hf")) == 36
     stats = json.loads((folder / "meta/stats.json").read_text())  # LeRobot normalises by these
     assert np.shape(stats["observation.image"]["mean"]) == (3, 1, 1)
     assert len(stats["observation.state"]["max"]) == 2 and len(stats["action"]["min"]) == 2
