@@ -1,6 +1,6 @@
 """Pair diagnostics of a coupling on real demos, shared by `pusht_recipe.py couplings` and
-`pusht_pixels.py conditions`: how far apart the (noise, chunk) pairs it builds are, and how
-often COT pairs across clusters."""
+`pusht_pixels.py conditions`: how far apart the (noise, chunk) pairs it builds are, how
+often COT pairs across clusters and how many rows of a batch share a cluster."""
 
 from __future__ import annotations
 
@@ -26,6 +26,27 @@ def record_crossing_pairs(coupling: Any) -> list[float]:
 
     coupling.pair_with_conditions = recording
     return shares
+
+
+def record_cluster_rows(coupling: Any) -> list[float]:
+    """Per batch from now on, the mean over its rows of how many of the batch's rows share
+    the row's cluster (itself included): what COT's assignment has to choose from. Empty for
+    the other couplings."""
+    counts: list[float] = []
+    if not hasattr(coupling, "pair_with_conditions"):
+        return counts
+    pair_with_conditions = coupling.pair_with_conditions
+
+    def recording(x0, x1, cond, rng=None):
+        _, labels, sizes = np.unique(
+            np.asarray(cond).reshape(len(cond), -1), axis=0, return_inverse=True,
+            return_counts=True,
+        )  # fmt: skip
+        counts.append(float(sizes[labels.reshape(-1)].mean()))
+        return pair_with_conditions(x0, x1, cond, rng)
+
+    coupling.pair_with_conditions = recording
+    return counts
 
 
 def mean_pair_cost(builder: Any, batches: int, seed: int) -> float:

@@ -22,7 +22,7 @@ def load_runs(root: Path) -> list[dict[str, Any]]:
         points = [json.loads(line) for line in curve_path.read_text().splitlines() if line]
         if points:
             run = {"config": json.loads(config_path.read_text()), "points": points}
-            for key in ("samplers", "execution"):
+            for key in ("samplers", "execution", "straightness"):
                 extra = config_path.parent / f"{key}.json"
                 if extra.exists():
                     run[key] = json.loads(extra.read_text())

@@ -11,7 +11,10 @@ U-Net, batch 64). Subcommands:
 - ``run``: ``pusht_recipe.py run`` with this recipe's defaults (any of its options may be
   given, e.g. ``--method cfm``, ``--resume``, ``--stop-at``); runs go to ``runs/pusht_pixels``.
 - ``conditions``: the image PCA and K-means conditions on the demos, with the memory and
-  time they take, and how much each coupling shortens the (noise, chunk) pairs.
+  time they take, and how much each coupling, and each of COT's levers (batches drawn
+  cluster by cluster, K, gamma), shortens the (noise, chunk) pairs.
+- ``straightness``: ``pusht_recipe.py straightness`` on these runs: each flow's Euler NFE 1
+  (and midpoint NFE 2) chunk against the dopri5 chunk of the same noise, held-out windows.
 - ``report``: ``docs/results/pusht_pixels.md`` (+ ``.json``, ``.png``) from what exists.
 
 ``benchmarks/run_pusht_pixels.sh`` chains COT, CFM and Diffusion Policy, resuming each.
@@ -32,7 +35,7 @@ import numpy as np
 import pusht_recipe
 import torch
 from _common import describe_machine, repo_relative, write_atomic
-from _pair_costs import mean_pair_cost, record_crossing_pairs
+from _pair_costs import mean_pair_cost, record_cluster_rows, record_crossing_pairs
 from stable_baselines3.common.callbacks import BaseCallback
 
 from agents.config import CotConfig
@@ -191,6 +194,14 @@ def profile(args: argparse.Namespace) -> None:
 
 #: (coupling, K) rows of the conditions diagnostic, at the recipe's batch and 4x it.
 CONDITION_GRID = [("independent", None), ("ot", None), ("cot", 16), ("cot", 64), ("cot", 256)]
+#: (K, rows per cluster, gamma) of COT's levers on images, at the recipe's batch: batches
+#: drawn cluster by cluster (`agents.flow.cluster_draw`), K, and the hard gamma limit.
+LEVER_GRID = [
+    (64, None, "adaptive"), (64, 4, "adaptive"), (64, 8, "adaptive"), (64, 16, "adaptive"),
+    (64, 32, "adaptive"), (64, 64, "adaptive"), (16, 8, "adaptive"), (16, 16, "adaptive"),
+    (256, 8, "adaptive"), (256, 16, "adaptive"), (256, 32, "adaptive"), (64, None, float("inf")),
+    (64, 16, float("inf")),
+]  # fmt: skip
 #: PCA components per frame whose kept variance the diagnostic reports (the agent's: 50).
 PCA_PREFIXES = (8, 16, 32, 50)
 
@@ -254,6 +265,14 @@ def conditions(args: argparse.Namespace) -> None:
     }
     print(json.dumps(record["pca"]), flush=True)
     spread = float(((features - features.mean(0)) ** 2).sum())
+    fits: dict[int, tuple[np.ndarray, float]] = {}  # K -> (conditions, K-means s), fitted once
+
+    def fitted_conditions(agent) -> tuple[np.ndarray, float]:
+        k = agent.config.n_clusters
+        if k not in fits:
+            fits[k] = agent.discretizer.fit_predict(features), agent.discretizer.fit_seconds
+        return fits[k]
+
     rows = []
     recipe_batch = PUSHT_PIXEL_CPU_RECIPE["batch_size"]
     for batch_size in (recipe_batch, 4 * recipe_batch):
@@ -264,11 +283,11 @@ def conditions(args: argparse.Namespace) -> None:
             agent_windows = agent._setup(demos)
             fitted, row = None, {"coupling": coupling, "n_clusters": k, "batch_size": batch_size}
             if coupling == "cot":
-                fitted = agent.discretizer.fit_predict(features)
+                fitted, kmeans_s = fitted_conditions(agent)
                 _, counts = np.unique(fitted, axis=0, return_counts=True)
                 p = counts / counts.sum()
                 row.update(
-                    kmeans_s=agent.discretizer.fit_seconds,
+                    kmeans_s=kmeans_s,
                     within_cluster_variance=float(((features - fitted) ** 2).sum() / spread),
                     batch_rows_per_cluster=float(1 + (batch_size - 1) * np.sum(p**2)),
                 )
@@ -279,6 +298,24 @@ def conditions(args: argparse.Namespace) -> None:
             rows.append(row)
             print(json.dumps(row), flush=True)
     record["couplings"] = rows
+    independent = next(r["pair_cost"] for r in rows if r["coupling"] == "independent")
+    levers = []
+    for k, m, gamma in LEVER_GRID:
+        agent = make_agent(None, "cot", n_clusters=k, rows_per_cluster=m, gamma=gamma)
+        agent.image_pca = pca
+        fitted, _ = fitted_conditions(agent)
+        builder = agent._batch_builder(agent._setup(demos), fitted)
+        crossing = record_crossing_pairs(builder.coupling)
+        sharing = record_cluster_rows(builder.coupling)
+        cost = mean_pair_cost(builder, args.batches, args.seed)
+        row = {
+            "n_clusters": k, "rows_per_cluster": m, "gamma": gamma, "pair_cost": cost,
+            "vs_independent": cost / independent, "batch_rows_per_cluster": float(np.mean(sharing)),
+            "cross_cluster_pairs": float(np.mean(crossing)),
+        }  # fmt: skip
+        levers.append(row)
+        print(json.dumps(row), flush=True)
+    record["levers"] = levers
     path = Path(args.out) / "conditions.json"
     write_atomic(path, json.dumps(record, indent=2) + "\n")
     print(f"wrote {path}")
@@ -291,6 +328,118 @@ TARGETS = [("midpoint-2", "coverage", 0.80), ("midpoint-2", "success", 0.40),
 #: Columns of the final table: the flows' and Diffusion Policy's samplers.
 FINAL_FLOW = ["euler-1", "midpoint-2", "midpoint-4"]
 FINAL_DP = ["ddim-10", "ddim-20", "ddim-100"]
+
+
+#: Runs whose name starts so are the levers' short runs (`lever_run_lines`).
+LEVER_PREFIX = "lever-"
+
+
+def _gamma(value: Any) -> str:
+    return "adaptive" if value in (None, "adaptive") else f"{float(value):g}"
+
+
+def lever_pair_lines(levers: list[dict[str, Any]]) -> list[str]:
+    """The pair-length diagnostic of COT's levers (``conditions``' ``LEVER_GRID``)."""
+    lines = [
+        "### COT's levers: pair lengths",
+        "",
+        "The same demos, image PCA conditions and seeded batches as the table above, COT at "
+        f"batch {PUSHT_PIXEL_CPU_RECIPE['batch_size']}: *rows per cluster* m draws each batch "
+        "as B / m groups of m rows of one cluster (`CotConfig.rows_per_cluster`, "
+        "`agents/flow/cluster_draw.py`; every row is still each sample with probability 1 / N), "
+        "*gamma* inf pairs within clusters only. *batch rows sharing a row's cluster* is "
+        "measured on the batches the coupling saw (the row itself included).",
+        "",
+        "| K | rows per cluster | gamma | batch rows sharing a row's cluster "
+        "| mean squared pair distance | vs independent | pairs across clusters |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in levers:
+        lines.append(
+            f"| {r['n_clusters']} | {r['rows_per_cluster'] or 'uniform'} | {_gamma(r['gamma'])} "
+            f"| {r['batch_rows_per_cluster']:.1f} | {r['pair_cost']:.2f} "
+            f"| {r['vs_independent']:.3f} | {100 * r['cross_cluster_pairs']:.1f} % |"
+        )
+    return [*lines, ""]
+
+
+def _lever_key(config: dict[str, Any]) -> tuple[Any, ...]:
+    return (clusters(config), config.get("rows_per_cluster"), _gamma(config.get("gamma")))
+
+
+def lever_run_lines(runs: list[dict[str, Any]], levers: list[dict[str, Any]]) -> list[str]:
+    """Short training runs of the levers: the last curve point of each, with its pairs'
+    length from the diagnostic and its straightness where measured."""
+    ratio = {
+        (r["n_clusters"], r["rows_per_cluster"], _gamma(r["gamma"])): r["vs_independent"]
+        for r in levers
+    }
+    lines = [
+        "### COT's levers: short training runs",
+        "",
+        "Each: `python benchmarks/pusht_pixels.py run --name NAME --method METHOD --steps "
+        "STEPS --eval-every STEPS` with the lever's options (`--rows-per-cluster`, "
+        "`--n-clusters`, `--gamma`), the recipe otherwise (its 1000 demos, batch, learning "
+        "rate; warm-up and cosine decay over the run's own steps), one training seed; the final "
+        "EMA model on the 50 held-out seeds, coverage / success. *straightness* is the Euler "
+        "NFE 1 chunk's distance from the dopri5 chunk (below).",
+        "",
+        "| run | method | K | rows per cluster | gamma | pairs vs independent | steps "
+        "| train CPU min | euler-1 | midpoint-2 | straightness, euler-1 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        c, last = r["config"], r["points"][-1]
+        cot = c["method"] == "cot"
+        pairs = ratio.get(_lever_key(c)) if cot else None
+        straight = r.get("straightness", {}).get("euler-1", {}).get("distance")
+        lines.append(
+            f"| {c['name']} | {c['method']} | {clusters(c) or ''} "
+            f"| {(c.get('rows_per_cluster') or 'uniform') if cot else ''} "
+            f"| {_gamma(c.get('gamma')) if cot else ''} "
+            f"| {'' if pairs is None else f'{pairs:.3f}'} | {last['step']} "
+            f"| {last['train_cpu_s'] / 60:.1f} | {pusht_recipe._cell(last, 'euler-1')} "
+            f"| {pusht_recipe._cell(last, 'midpoint-2')} "
+            f"| {'' if straight is None else f'{straight:.3f}'} |"
+        )
+    machines = sorted({r["config"]["machine"] for r in runs})
+    dates = sorted(r["config"]["date"] for r in runs)
+    lines += ["", f"Machine: {'; '.join(machines)}; trained {dates[0]} to {dates[-1]}."]
+    return [*lines, ""]
+
+
+def straightness_lines(runs: list[dict[str, Any]]) -> list[str]:
+    """Each measured run's few-step chunks against dopri5 (``straightness``)."""
+    first = runs[0]["straightness"]
+    lines = [
+        "## Straightness",
+        "",
+        f"`python benchmarks/pusht_pixels.py straightness`: on {first['windows']} observation "
+        f"windows drawn from expert demos on the first {first['episodes']} held-out seeds "
+        f"({pusht_recipe.EVAL_SEED} on; no run trains on them), each run's latest EMA model "
+        "integrates one noise draw per window with Euler NFE 1 (midpoint NFE 2) and with "
+        "dopri5 (rtol = atol = 1e-5); *distance* is the mean over windows of the "
+        "root-mean-square difference per chunk entry, in "
+        f"{first['units']}; per dimension (x, y) the same over the chunk rows. 0 is a "
+        "straight flow, where one Euler step is exact.",
+        "",
+        "| run | method | K | step | euler-1 distance | euler-1 per dimension (x, y) "
+        "| midpoint-2 distance | dopri5 NFE per batch of 64 | euler-1 coverage at that step |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        c, m = r["config"], r["straightness"]
+        euler, mid = m["euler-1"], m["midpoint-2"]
+        point = next((p for p in r["points"] if p["step"] == m["step"]), None)
+        coverage = point["euler-1"]["coverage"] if point and "euler-1" in point else None
+        lines.append(
+            f"| {c['name']} | {c['method']} | {clusters(c) or ''} | {m['step']} "
+            f"| {euler['distance']:.3f} "
+            f"| {', '.join(f'{v:.3f}' for v in euler['per_dimension'])} "
+            f"| {mid['distance']:.3f} | {euler['reference_nfe']:.0f} "
+            f"| {'' if coverage is None else f'{coverage:.3f}'} |"
+        )
+    return [*lines, ""]
 
 
 def _cells(scores: dict[str, Any], labels: list[str]) -> list[str]:
@@ -367,14 +516,17 @@ def report(args: argparse.Namespace) -> None:
     ``--out``; a part missing there is kept from the committed JSON."""
     root, results = Path(args.out), Path(args.results)
     committed = results / "pusht_pixels.json"
-    runs = pusht_recipe.merge_committed(pusht_recipe.load_runs(root), committed)
+    all_runs = pusht_recipe.merge_committed(pusht_recipe.load_runs(root), committed)
+    # The levers' short runs have their own table; the curves are the full-schedule runs'.
+    runs = [r for r in all_runs if not r["config"]["name"].startswith(LEVER_PREFIX)]
+    lever_runs = [r for r in all_runs if r["config"]["name"].startswith(LEVER_PREFIX)]
     measured = {}
     for key in ("profile", "conditions"):
         path = root / f"{key}.json"
         measured[key] = (
             json.loads(path.read_text()) if path.exists() else _committed(committed, key)
         )
-    write_atomic(committed, json.dumps({"runs": runs, **measured}, indent=2) + "\n")
+    write_atomic(committed, json.dumps({"runs": all_runs, **measured}, indent=2) + "\n")
     if runs:
         pusht_recipe._plot(runs, results / "pusht_pixels.png")
     md = results / "pusht_pixels.md"
@@ -466,6 +618,13 @@ def report(args: argparse.Namespace) -> None:
                 f"{fmt(r.get('kmeans_s'), '{:.1f}')} |"
             )
         lines.append("")
+        if cond.get("levers"):
+            lines += lever_pair_lines(cond["levers"])
+    if lever_runs:
+        lines += lever_run_lines(lever_runs, (cond or {}).get("levers", []))
+    straight = [r for r in all_runs if "straightness" in r]
+    if straight:
+        lines += straightness_lines(straight)
     if runs:
         lines += [
             "## Learning curves",
@@ -552,9 +711,13 @@ def main(argv: list[str] | None = None) -> None:
         # The recipe's run, with this recipe's defaults before the caller's options.
         pusht_recipe.main(["run", *RUN_DEFAULTS, *argv[1:]])
         return
+    if argv[:1] == ["straightness"]:
+        pusht_recipe.main(["straightness", "--out", str(RUNS), *argv[1:]])
+        return
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("run", help="pusht_recipe.py run with this recipe's defaults")
+    sub.add_parser("straightness", help="pusht_recipe.py straightness on these runs")
     p = sub.add_parser("profile", help="a training step of each candidate, one thread")
     p.add_argument("--episodes", type=int, default=4, help="synthetic demos")
     p.add_argument("--episode-length", type=int, default=100)

@@ -17,7 +17,8 @@ schedule, so the continued run trains exactly as one uninterrupted call would.
 twin and a PNG of the curves (coverage vs steps and vs CPU minutes). ``samplers`` grades
 each run's latest model on the whole sampler grid, ``execution`` with 8, 4 or 2 of each
 chunk's actions executed before the next prediction, ``couplings`` measures how much each
-coupling shortens the (noise, chunk) pairs.
+coupling shortens the (noise, chunk) pairs, ``straightness`` how far each flow's Euler NFE 1
+chunk lands from the dopri5 chunk of the same noise.
 
 Examples::
 
@@ -186,6 +187,11 @@ def demo_episodes(obs: str, episodes: int, pool: int, root: Path) -> list[dict[s
     ]
 
 
+def gamma_setting(text: str) -> float | str:
+    """``--gamma`` as `agents.config.CotConfig` takes it: ``"adaptive"`` or a number."""
+    return text if text == "adaptive" else float(text)
+
+
 def run(args: argparse.Namespace) -> None:
     from agents import CotAgent, DiffusionAgent
 
@@ -218,6 +224,8 @@ def run(args: argparse.Namespace) -> None:
         sys.exit(f"--stop-at must be in 1..--steps ({args.steps}), got {stop}")
     if args.method == "dp" and (args.time_beta, args.coupling_batch) != (None, None):
         sys.exit("--time-beta and --coupling-batch apply to flows, not Diffusion Policy")
+    if args.method != "cot" and (args.rows_per_cluster, args.gamma) != (None, None):
+        sys.exit("--rows-per-cluster and --gamma apply to COT only")
     if args.method == "dp":
         agent = DiffusionAgent(args.policy, nfe=20, **common)
         samplers = DP_SAMPLERS
@@ -227,6 +235,10 @@ def run(args: argparse.Namespace) -> None:
             extra["time_beta"] = tuple(args.time_beta)
         if args.coupling_batch is not None:
             extra["coupling_batch_size"] = args.coupling_batch
+        if args.rows_per_cluster is not None:
+            extra["rows_per_cluster"] = args.rows_per_cluster
+        if args.gamma is not None:
+            extra["gamma"] = gamma_setting(args.gamma)
         agent = CotAgent(args.policy, coupling=METHODS[args.method], **extra, **common)
         samplers = FLOW_SAMPLERS
     config = {
@@ -396,6 +408,73 @@ def sampler_grid(args: argparse.Namespace) -> None:
         print(model, json.dumps(record), flush=True)
 
 
+#: The few-step samplers `straightness` compares with dopri5 from the same noise.
+STRAIGHTNESS_SAMPLERS = [("euler", 1), ("midpoint", 2)]
+
+
+def held_out_windows(
+    obs: str, episodes: int, windows: int, root: Path, layout: tuple[int, int, int]
+) -> dict[str, np.ndarray]:
+    """``windows`` observation windows (env units) drawn, seeded, from expert demos on the
+    first ``episodes`` evaluation seeds (``EVAL_SEED`` on): observations no run trains on.
+    ``layout`` is ``(horizon, n_obs_steps, n_action_steps)``."""
+    import minari
+
+    from agents.data import Demonstrations, WindowDataset
+    from cot_gym.train import ensure_dataset
+
+    folder = ensure_dataset(
+        "pusht", obs, dataset_id=f"cot_gym/pusht-{obs}-heldout{EVAL_SEED}-{episodes}-v0",
+        episodes=episodes, root=root, seed=EVAL_SEED, progress=False,
+    )  # fmt: skip
+    demos = Demonstrations.from_dataset(minari.MinariDataset(folder / "data"))
+    all_windows = WindowDataset(demos, *layout)
+    picked = np.random.default_rng(0).choice(len(all_windows), windows, replace=False)
+    rows = all_windows.obs_rows(np.sort(picked))
+    return {key: value[rows] for key, value in demos.observations.items()}
+
+
+def straightness(args: argparse.Namespace) -> None:
+    """Each flow run's latest model: the distance between its Euler NFE 1 (and midpoint NFE
+    2) chunks and dopri5 chunks from the same noise, on held-out windows
+    (`agents.flow.straightness`). Results go to ``straightness.json`` beside each model; a
+    model already measured at its step is skipped."""
+    import agents
+    from agents.flow.straightness import chunk_straightness
+
+    torch.set_num_threads(1)
+    held_out: dict[tuple[str, tuple[int, int, int]], dict[str, np.ndarray]] = {}
+    for model in sorted(Path(args.out).glob(f"{args.runs}/model.zip")):
+        config = json.loads((model.parent / "config.json").read_text())
+        target = model.parent / "straightness.json"
+        if config["method"] == "dp":
+            continue
+        agent = agents.load(model, device="cpu")
+        if target.exists() and json.loads(target.read_text())["step"] == agent.num_timesteps:
+            continue
+        layout = (agent.horizon, agent.n_obs_steps, agent.n_action_steps)
+        key = (config["obs"], layout)
+        if key not in held_out:
+            held_out[key] = held_out_windows(
+                config["obs"], args.episodes, args.windows, Path(args.out) / "datasets", layout
+            )
+        record: dict[str, Any] = {
+            "step": agent.num_timesteps, "windows": args.windows, "episodes": args.episodes,
+            "units": "normalised actions (each dimension's training range mapped to [-1, 1])",
+        }  # fmt: skip
+        for solver, nfe in STRAIGHTNESS_SAMPLERS:
+            begin = time.process_time()
+            result = chunk_straightness(agent, held_out[key], solver, nfe, seed=args.seed)
+            record[f"{solver}-{nfe}"] = {
+                "distance": result.distance,
+                "per_dimension": result.per_dimension.tolist(),
+                "reference_nfe": result.reference_nfe,
+                "cpu_s": time.process_time() - begin,
+            }
+        write_atomic(target, json.dumps(record, indent=2) + "\n")
+        print(model, json.dumps(record), flush=True)
+
+
 def execution_grid(args: argparse.Namespace) -> None:
     """Each run's latest model executing 8, 4 or 2 actions of every chunk.
 
@@ -530,6 +609,17 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="rows the coupling pairs together, a multiple of --batch-size (flows only)",
     )
+    p.add_argument(
+        "--rows-per-cluster",
+        type=int,
+        default=None,
+        help="COT: draw each batch as groups of this many rows of one cluster (default: uniform)",
+    )
+    p.add_argument(
+        "--gamma",
+        default=None,
+        help="COT's condition weight: 'adaptive' (default), a number or 'inf'",
+    )
     p.add_argument("--steps", type=int, default=30_000)
     p.add_argument("--eval-every", type=int, default=5_000)
     p.add_argument("--eval-episodes", type=int, default=50)
@@ -571,6 +661,12 @@ def main(argv: list[str] | None = None) -> None:
     g.add_argument("--episode-steps", type=int, default=None, help=EPISODE_STEPS_HELP)
     g.add_argument("--runs", default="*/*", help="glob of run folders under --out")
     g.add_argument("--out", default=str(RUNS))
+    s = sub.add_parser("straightness", help="each flow run's one-step chunk against dopri5")
+    s.add_argument("--episodes", type=int, default=50, help="held-out demos (eval seeds)")
+    s.add_argument("--windows", type=int, default=256, help="held-out windows measured")
+    s.add_argument("--seed", type=int, default=0, help="seeds the noise both samplers share")
+    s.add_argument("--runs", default="*/*", help="glob of run folders under --out")
+    s.add_argument("--out", default=str(RUNS))
     x = sub.add_parser("execution", help="each run's latest model executing 8 / 4 / 2")
     x.add_argument("--eval-episodes", type=int, default=50)
     x.add_argument("--episode-steps", type=int, default=None, help=EPISODE_STEPS_HELP)
@@ -578,7 +674,8 @@ def main(argv: list[str] | None = None) -> None:
     x.add_argument("--out", default=str(RUNS))
     args = parser.parse_args(argv)
     commands = {"run": run, "report": report, "couplings": coupling_costs,
-                "samplers": sampler_grid, "execution": execution_grid}  # fmt: skip
+                "samplers": sampler_grid, "execution": execution_grid,
+                "straightness": straightness}  # fmt: skip
     commands[args.command](args)
 
 

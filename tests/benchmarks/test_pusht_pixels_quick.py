@@ -31,6 +31,17 @@ def test_run_conditions_and_report(tmp_path):
     curve = [json.loads(line) for line in (runs / "tiny" / "cot-s0" / "curve.jsonl").open()]
     assert [p["step"] for p in curve] == [10, 20]
 
+    # A lever's short run: batches drawn 4 rows per cluster.
+    lever = [*TINY, "--name", "lever-m4", "--steps", "10", "--rows-per-cluster", "4"]
+    run_script(SCRIPT, "run", *lever, "--out", str(runs), timeout=600)
+    lever_config = json.loads((runs / "lever-m4" / "cot-s0" / "config.json").read_text())
+    assert lever_config["rows_per_cluster"] == 4
+    run_script(SCRIPT, "straightness", "--episodes", "1", "--windows", "6", "--out", str(runs),
+               timeout=600)  # fmt: skip
+    measured = json.loads((runs / "tiny" / "cot-s0" / "straightness.json").read_text())
+    assert measured["step"] == 20 and measured["windows"] == 6
+    assert measured["euler-1"]["distance"] > 0 and len(measured["euler-1"]["per_dimension"]) == 2
+
     run_script(SCRIPT, "conditions", "--episodes", "3", "--pool", "3", "--batches", "1",
                "--held-out", "50", "--out", str(runs), timeout=600)  # fmt: skip
     record = json.loads((runs / "conditions.json").read_text())
@@ -40,15 +51,25 @@ def test_run_conditions_and_report(tmp_path):
     cot = [r for r in record["couplings"] if r["coupling"] == "cot"]
     assert {r["n_clusters"] for r in cot} == {16, 64, 256}
     assert all(0 <= r["within_cluster_variance"] <= 1 for r in cot)
+    # Grouped draws give every cluster in a batch at least its m rows.
+    grouped = [r for r in record["levers"] if r["rows_per_cluster"]]
+    assert grouped and all(r["batch_rows_per_cluster"] >= r["rows_per_cluster"] for r in grouped)
 
     run_script(SCRIPT, "report", "--out", str(runs), "--results", str(results), timeout=300)
     report = (results / "pusht_pixels.md").read_text()
-    for heading in ("## Demos in memory", "## Learning curves", "## Final table"):
+    for heading in ("## Demos in memory", "## Learning curves", "## Final table",
+                    "### COT's levers: pair lengths", "### COT's levers: short training runs",
+                    "## Straightness"):  # fmt: skip
         assert heading in report
     assert "| tiny | cot | 4 | 20 (20) |" in report
+    # The lever's run is in the levers' table, not among the learning curves.
+    assert "| lever-m4 | cot | 4 | 4 | adaptive |" in report
+    assert "| lever-m4 | cot | 4 | 10 (10) |" not in report
     assert (results / "pusht_pixels.png").stat().st_size > 0
     saved = json.loads((results / "pusht_pixels.json").read_text())
-    assert [p["step"] for p in saved["runs"][0]["points"]] == [10, 20]
+    tiny = next(r for r in saved["runs"] if r["config"]["name"] == "tiny")
+    assert [p["step"] for p in tiny["points"]] == [10, 20]
+    assert tiny["straightness"]["step"] == 20
     # Re-runnable: notes written under the marker survive a regeneration.
     (results / "pusht_pixels.md").write_text(report + "A note.\n")
     run_script(SCRIPT, "report", "--out", str(runs), "--results", str(results), timeout=300)
