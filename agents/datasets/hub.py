@@ -65,7 +65,7 @@ def places(repo_id: str) -> list[Path]:
 
     Raises:
         ValueError: If ``repo_id`` is not of the form ``org/name``, or a snapshot cache holds
-            several snapshots and no ``refs/main`` (listing them).
+            several snapshots and none of `REFS` (listing them).
     """
     if not is_repo_id(repo_id):
         raise ValueError(f"{repo_id!r} is not a Hub repo id of the form org/name")
