@@ -22,8 +22,11 @@ SAMPLERS = [
     ("CFM midpoint-4", "cfm", "midpoint", 4),
     ("DP ddim-20", "dp", None, 20),
     ("DP ddim-100", "dp", None, 100),
+    # COT trained with prefix_rows (agents.prefix): the executing rows are a condition.
+    ("COT-prefix euler-1", "cotp", "euler", 1),
+    ("COT-prefix midpoint-2", "cotp", "midpoint", 2),
 ]
-ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n")
+ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
 KEEP_UP_TO = 4  # the delay up to which a joining should keep the d = 0 success
 KEEP_TOLERANCE = 0.05
 

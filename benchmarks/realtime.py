@@ -83,12 +83,14 @@ EVAL_SEED = 100_000
 #: What each sampler is swept over (d is added at its measured delay too): the few-step
 #: flows under every joining, the slow samplers where their cost allows.
 SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
-    "COT midpoint-2": [(join, (0, 2, 4, 1)) for join in ALL_JOINS],
+    "COT midpoint-2": [(join, (0, 2, 4, 1)) for join in ALL_JOINS if join != "prefix"],
     "COT euler-1": [(join, (0, 2, 4)) for join in ("switch", "rtc", "best_of_n")],
     # rtc on DDIM costs a backward pass per network call: at the measured d only.
     "CFM midpoint-4": [("switch", (0, 2, 4)), ("rtc", (2, 4))],
     "DP ddim-20": [("switch", (0, 2, 4)), ("rtc", ())],
     "DP ddim-100": [("switch", ())],
+    "COT-prefix midpoint-2": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4)), ("rtc", (2, 4))],
+    "COT-prefix euler-1": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4))],
 }
 #: Longer delays swept on tasks with a faster control rate than push-T's (PointMaze's 100
 #: Hz puts the many-step samplers tens of steps late), added to every non-empty sweep.
@@ -181,7 +183,7 @@ def load_agents(models: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     from agents import CotAgent, DiffusionAgent
 
     agents, budgets = {}, {}
-    for name in ("cot", "cfm", "dp"):
+    for name in ("cot", "cfm", "dp", "cotp"):
         folder = models / f"{name}-s0"
         budget = recipe_budget(folder)
         if budget is None and not trained_by_cli(folder):
@@ -214,6 +216,7 @@ def quick_agents(bench: Benchmark) -> tuple[dict[str, Any], dict[str, Any]]:
         "cot": CotAgent(policy, coupling="cot", n_clusters=4, **common),
         "cfm": CotAgent(policy, coupling="independent", **common),
         "dp": DiffusionAgent(policy, **common),
+        "cotp": CotAgent(policy, coupling="cot", n_clusters=4, prefix_rows=9, **common),
     }
     for agent in agents.values():
         agent.learn(episodes, n_steps=10, progress_bar=False)
@@ -275,11 +278,15 @@ def join_calls(agent: Any, window: np.ndarray | dict[str, np.ndarray]) -> dict[s
     target = agent.predict_chunks(window)
     weights = np.linspace(1, 0, agent.horizon)
     candidates = stack_observations([window] * N_CANDIDATES)
-    return {
+    calls = {
         "switch": lambda: agent.predict_chunks(window),
         "rtc": lambda: agent.predict_inpainted(window, target, weights),
         "best_of_n": lambda: agent.predict_chunks(candidates),
     }
+    if agent.prefix_rows:
+        known = min(agent.prefix_rows, agent.n_obs_steps)
+        calls["prefix"] = lambda: agent.predict_prefixed(window, target, known)
+    return calls
 
 
 def latency_table(
@@ -375,7 +382,9 @@ def evaluate_config(agent, bench, sampler, join, delay, episodes, max_steps) -> 
         join=join, n_action_steps=max(executed(task), delay), n_candidates=N_CANDIDATES
     )
     # LONG_DELAYS reach past the horizon on purpose: the cliff where every chunk is late.
-    runtime = RecordingRuntime(agent, delay, execution, task.control_hz, allow_unusable_delay=True)
+    runtime = RecordingRuntime(
+        agent, delay, execution, task.control_hz, allow_unusable_delay=True
+    )
     if max_steps is not None:
         task = dataclasses.replace(task, max_episode_steps=max_steps)
     seeds = list(range(EVAL_SEED, EVAL_SEED + episodes))
@@ -435,11 +444,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report-only", action="store_true", help="report the cache, run nothing")
     parser.add_argument("--no-sizes", action="store_true", help="skip the network-size latencies")
     parser.add_argument("--full", action="store_true", help="also DDIM 100 at d = 0 (slow)")
+    parser.add_argument("--stem", help="the report's file name (default: the task's)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     bench = Benchmark.named(args.task)
     task = bench.task
-    out, stem = Path(args.out), stem_of(bench.name, args.quick)
+    out, stem = Path(args.out), args.stem or stem_of(bench.name, args.quick)
     cache = out / f"{stem}_cache.jsonl" if args.quick else Path(args.cache or cache_of(bench.name))
     episodes, max_steps = (2, 30) if args.quick else (args.episodes, None)
     state_path = cache.with_suffix(".state.json")

@@ -217,6 +217,11 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--n-clusters", type=_positive, default=d.n_clusters, help="K-means K of COT conditions"
     )
+    parser.add_argument(
+        "--prefix-rows", type=_non_negative, default=d.prefix_rows,
+        help="train chunks to continue a known prefix of up to this many rows, for "
+        "`eval --join prefix` (n_obs_steps - 1 + the largest delay expected; 0: off)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of weights, batches, noise")
     parser.add_argument("--device", default=d.device, help="torch device: auto, cpu, cuda, ...")
     parser.add_argument(

@@ -78,6 +78,8 @@ class TrainSettings:
         seed: Seed of weights, batches and noise.
         device: Torch device.
         num_workers: DataLoader workers building batches beside training.
+        prefix_rows: Train to continue a known prefix of up to this many rows
+            (`agents.prefix`), for ``join="prefix"`` at run time; 0: off.
     """
 
     task: str = "pusht"
@@ -95,6 +97,7 @@ class TrainSettings:
     seed: int = 0
     device: str = "auto"
     num_workers: int = TrainConfig.num_workers
+    prefix_rows: int = TrainConfig.prefix_rows
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", METHOD_ALIASES.get(self.method, self.method))
@@ -206,6 +209,7 @@ def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
         seed=settings.seed,
         verbose=verbose,
         num_workers=settings.num_workers,
+        prefix_rows=settings.prefix_rows,
     )
     if settings.method == "dp":
         return DiffusionAgent(policy, nfe=settings.nfe or DEFAULT_DP_NFE, **common)

@@ -316,3 +316,21 @@ def test_eval_with_a_delay_records_it_and_rejects_bad_ones(trained, capsys):
     assert "delay must be an int >= 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "--model", str(model), "--delay", "soon"])
+
+
+def test_train_with_prefix_rows_evaluates_with_join_prefix(trained, tmp_path, capsys):
+    out = tmp_path / "prefix"
+    argv = ["train", "--task", "pusht", "--steps", "2", "--episodes", "2", "--policy",
+            "UnetPolicy", "--preset", "tiny", "--batch-size", "16", "--prefix-rows", "5",
+            "--datasets-dir", str(trained / "data"), "--out", str(out), "--eval-episodes", "0",
+            "--device", "cpu", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    assert CotAgent.load(out / "model.zip").prefix_rows == 5
+    record = tmp_path / "prefix.json"
+    assert main(["eval", "--model", str(out / "model.zip"), "--episodes", "1", "--eval-envs",
+                 "1", "--delay", "2", "--join", "prefix", "--json", str(record)]) == 0  # fmt: skip
+    assert json.loads(record.read_text())["realtime"]["execution"]["join"] == "prefix"
+    with pytest.raises(SystemExit):  # a model trained without a prefix
+        main(["eval", "--model", str(trained / "run" / "model.zip"), "--delay", "2",
+              "--join", "prefix"])  # fmt: skip
+    assert "prefix_rows > 0" in capsys.readouterr().err
