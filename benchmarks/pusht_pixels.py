@@ -316,9 +316,64 @@ def conditions(args: argparse.Namespace) -> None:
         levers.append(row)
         print(json.dumps(row), flush=True)
     record["levers"] = levers
+    if args.encoder_from:
+        record["encoder_levers"] = encoder_levers(Path(args.encoder_from), demos, independent, args)
     path = Path(args.out) / "conditions.json"
     write_atomic(path, json.dumps(record, indent=2) + "\n")
     print(f"wrote {path}")
+
+
+#: (K, rows per cluster) of COT's levers on the conditions of a trained policy's encoder.
+ENCODER_LEVER_GRID = [(64, None), (64, 8), (64, 16), (16, 16)]
+
+
+def encoder_features(agent, windows, batch: int = 256) -> np.ndarray:
+    """``(N, G)``: ``agent``'s EMA observation encoder on every window (in eval mode, so
+    images centre-cropped): the features its network is conditioned on."""
+    model = agent.inference_model
+    parts = []
+    with torch.no_grad():
+        for lo in range(0, len(windows), batch):
+            obs = windows.batch(np.arange(lo, min(lo + batch, len(windows))))["obs"]
+            parts.append(model.encode({k: torch.as_tensor(v) for k, v in obs.items()}).numpy())
+    return np.concatenate(parts)
+
+
+def encoder_levers(
+    model_path: Path, demos, independent: float, args: argparse.Namespace
+) -> dict[str, Any]:
+    """The levers' pair lengths with COT's conditions clustered from a trained policy's own
+    encoder features (`encoder_features`) instead of the image PCA."""
+    import agents
+    from agents.flow.conditions import ConditionDiscretizer
+
+    trained = agents.load(model_path, device="cpu")
+    begin = time.process_time()
+    features = encoder_features(trained, trained._setup(demos))
+    record: dict[str, Any] = {
+        "model": repo_relative(model_path), "step": trained.num_timesteps,
+        "feature_dim": int(features.shape[1]), "encode_cpu_s": time.process_time() - begin,
+        "rows": [],
+    }  # fmt: skip
+    spread = float(((features - features.mean(0)) ** 2).sum())
+    fits: dict[int, np.ndarray] = {}
+    for k, m in ENCODER_LEVER_GRID:
+        if k not in fits:
+            fits[k] = ConditionDiscretizer(k, seed=0).fit_predict(features)
+        agent = make_agent(None, "cot", n_clusters=k, rows_per_cluster=m)
+        builder = agent._batch_builder(agent._setup(demos), fits[k])
+        crossing = record_crossing_pairs(builder.coupling)
+        sharing = record_cluster_rows(builder.coupling)
+        cost = mean_pair_cost(builder, args.batches, args.seed)
+        row = {
+            "n_clusters": k, "rows_per_cluster": m, "gamma": "adaptive", "pair_cost": cost,
+            "vs_independent": cost / independent, "batch_rows_per_cluster": float(np.mean(sharing)),
+            "cross_cluster_pairs": float(np.mean(crossing)),
+            "within_cluster_variance": float(((features - fits[k]) ** 2).sum() / spread),
+        }  # fmt: skip
+        record["rows"].append(row)
+        print(json.dumps(row), flush=True)
+    return record
 
 
 #: The issue's targets: COT within 120 minutes of one core (training CPU time).
@@ -338,8 +393,11 @@ def _gamma(value: Any) -> str:
     return "adaptive" if value in (None, "adaptive") else f"{float(value):g}"
 
 
-def lever_pair_lines(levers: list[dict[str, Any]]) -> list[str]:
-    """The pair-length diagnostic of COT's levers (``conditions``' ``LEVER_GRID``)."""
+def lever_pair_lines(
+    levers: list[dict[str, Any]], encoder: dict[str, Any] | None = None
+) -> list[str]:
+    """The pair-length diagnostic of COT's levers (``conditions``' ``LEVER_GRID``, and
+    ``ENCODER_LEVER_GRID`` on a trained encoder's features where measured)."""
     lines = [
         "### COT's levers: pair lengths",
         "",
@@ -349,14 +407,28 @@ def lever_pair_lines(levers: list[dict[str, Any]]) -> list[str]:
         "`agents/flow/cluster_draw.py`; every row is still each sample with probability 1 / N), "
         "*gamma* inf pairs within clusters only. *batch rows sharing a row's cluster* is "
         "measured on the batches the coupling saw (the row itself included).",
-        "",
-        "| K | rows per cluster | gamma | batch rows sharing a row's cluster "
-        "| mean squared pair distance | vs independent | pairs across clusters |",
-        "|---|---|---|---|---|---|---|",
     ]
-    for r in levers:
+    rows = [("image PCA", r) for r in levers]
+    if encoder:
+        lines += [
+            "",
+            f"*EMA encoder*: the conditions clustered (K-means, K as given) from the "
+            f"{encoder['feature_dim']}-D output of the observation encoder of "
+            f"`{encoder['model']}` at step {encoder['step']} (`python benchmarks/pusht_pixels.py "
+            f"conditions --encoder-from {encoder['model']}`; encoding every window took "
+            f"{encoder['encode_cpu_s']:.0f} CPU s) instead of the image PCA.",
+        ]
+        rows += [("EMA encoder", r) for r in encoder["rows"]]
+    lines += [
+        "",
+        "| features | K | rows per cluster | gamma | batch rows sharing a row's cluster "
+        "| mean squared pair distance | vs independent | pairs across clusters |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for features, r in rows:
         lines.append(
-            f"| {r['n_clusters']} | {r['rows_per_cluster'] or 'uniform'} | {_gamma(r['gamma'])} "
+            f"| {features} | {r['n_clusters']} | {r['rows_per_cluster'] or 'uniform'} "
+            f"| {_gamma(r['gamma'])} "
             f"| {r['batch_rows_per_cluster']:.1f} | {r['pair_cost']:.2f} "
             f"| {r['vs_independent']:.3f} | {100 * r['cross_cluster_pairs']:.1f} % |"
         )
@@ -619,7 +691,7 @@ def report(args: argparse.Namespace) -> None:
             )
         lines.append("")
         if cond.get("levers"):
-            lines += lever_pair_lines(cond["levers"])
+            lines += lever_pair_lines(cond["levers"], cond.get("encoder_levers"))
     if lever_runs:
         lines += lever_run_lines(lever_runs, (cond or {}).get("levers", []))
     straight = [r for r in all_runs if "straightness" in r]
@@ -730,6 +802,12 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--batches", type=int, default=20, help="training batches per coupling")
     c.add_argument("--held-out", type=int, default=2000, help="frames the variance is read on")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument(
+        "--encoder-from",
+        default=None,
+        metavar="MODEL",
+        help="also cluster the conditions from this trained agent's EMA encoder features",
+    )
     c.add_argument("--out", default=str(RUNS))
     r = sub.add_parser("report", help="docs/results/pusht_pixels.md from what exists")
     r.add_argument("--out", default=str(RUNS))

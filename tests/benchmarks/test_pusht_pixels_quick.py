@@ -42,8 +42,10 @@ def test_run_conditions_and_report(tmp_path):
     assert measured["step"] == 20 and measured["windows"] == 6
     assert measured["euler-1"]["distance"] > 0 and len(measured["euler-1"]["per_dimension"]) == 2
 
+    model = runs / "tiny" / "cot-s0" / "model.zip"
     run_script(SCRIPT, "conditions", "--episodes", "3", "--pool", "3", "--batches", "1",
-               "--held-out", "50", "--out", str(runs), timeout=600)  # fmt: skip
+               "--held-out", "50", "--encoder-from", str(model), "--out", str(runs),
+               timeout=600)  # fmt: skip
     record = json.loads((runs / "conditions.json").read_text())
     kept = list(record["pca"]["variance_kept_held_out"].values())
     assert kept == sorted(kept) and 0 < kept[0] and kept[-1] <= 1  # more components, more kept
@@ -54,6 +56,10 @@ def test_run_conditions_and_report(tmp_path):
     # Grouped draws give every cluster in a batch at least its m rows.
     grouped = [r for r in record["levers"] if r["rows_per_cluster"]]
     assert grouped and all(r["batch_rows_per_cluster"] >= r["rows_per_cluster"] for r in grouped)
+    # The trained encoder's features: the tiny net's 4 keypoints x 2 frames + agent position.
+    encoder = record["encoder_levers"]
+    assert encoder["step"] == 20 and encoder["feature_dim"] == 2 * (2 * 4 + 2)
+    assert {(r["n_clusters"], r["rows_per_cluster"]) for r in encoder["rows"]} >= {(64, 16)}
 
     run_script(SCRIPT, "report", "--out", str(runs), "--results", str(results), timeout=300)
     report = (results / "pusht_pixels.md").read_text()
@@ -64,6 +70,7 @@ def test_run_conditions_and_report(tmp_path):
     assert "| tiny | cot | 4 | 20 (20) |" in report
     # The lever's run is in the levers' table, not among the learning curves.
     assert "| lever-m4 | cot | 4 | 4 | adaptive |" in report
+    assert "| EMA encoder | 64 | 16 | adaptive |" in report
     assert "| lever-m4 | cot | 4 | 10 (10) |" not in report
     assert (results / "pusht_pixels.png").stat().st_size > 0
     saved = json.loads((results / "pusht_pixels.json").read_text())
