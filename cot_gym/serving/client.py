@@ -8,7 +8,7 @@ with a ``delay``.
 
 What each fault does:
 
-- Every call finishes within ``timeout_s``, connecting included, or raises
+- Every call finishes within ``timeout_s``, connecting and sending included, or raises
   `PolicyTimeoutError` (a `TimeoutError`) naming the server and the timeout; the connection
   is then dropped, so a late answer can never be taken for the next call's.
 - A server that is down, killed or restarted raises `PolicyConnectionError` (a
@@ -26,8 +26,6 @@ from __future__ import annotations
 import contextlib
 import math
 import socket
-import struct
-import sys
 import threading
 import time
 from typing import Any
@@ -55,6 +53,9 @@ __all__ = ["PolicyClient"]
 
 #: Seconds a dropped connection waits for the server's closing handshake.
 CLOSE_TIMEOUT_S = 0.2
+#: Request frames above this many bytes are sent under a watchdog (`PolicyClient._send`);
+#: a push-T pixel window is 55 kB.
+WATCHDOG_BYTES = 64 * 1024
 
 
 class PolicyClient:
@@ -212,7 +213,7 @@ class PolicyClient:
                 f"the server's max_message_bytes={limit} (send fewer windows per call)"
             )
         try:
-            self._connection.send(frame)
+            self._send(frame, deadline)
             data = self._connection.recv(timeout=max(deadline - time.monotonic(), 0.0))
         except TimeoutError:
             self._drop()
@@ -222,10 +223,10 @@ class PolicyClient:
             ) from None
         except (ConnectionClosed, OSError) as err:
             self._drop()
-            if time.monotonic() >= deadline:  # a send that made no progress (see _connect)
+            if time.monotonic() >= deadline:  # the watchdog of `_send` cut a stuck send
                 raise PolicyTimeoutError(
-                    f"policy server {self.url} took no {op} request within timeout_s="
-                    f"{self.timeout_s:g} s; the connection is dropped"
+                    f"policy server {self.url} did not take the {op} request within "
+                    f"timeout_s={self.timeout_s:g} s; the connection is dropped"
                 ) from err
             raise PolicyConnectionError(
                 f"policy server {self.url} closed the connection during {op} ({err}): was it "
@@ -248,6 +249,24 @@ class PolicyClient:
             raise PolicyServerError(f"policy server {self.url} failed on {op}: {message}")
         return reply, reply_arrays
 
+    def _send(self, frame: bytes, deadline: float) -> None:
+        """Send ``frame``, shutting the socket down if that is not done by ``deadline``.
+
+        The websocket library bounds only the receive. A frame of at most
+        :data:`WATCHDOG_BYTES` fits the socket buffers and never waits for the peer; a larger
+        one can, for a server that is frozen but not dead, so a timer cuts it at the deadline.
+        """
+        if len(frame) <= WATCHDOG_BYTES:
+            self._connection.send(frame)
+            return
+        sock = self._connection.socket
+        watchdog = threading.Timer(max(deadline - time.monotonic(), 0.0), _shut, (sock,))
+        watchdog.start()
+        try:
+            self._connection.send(frame)
+        finally:
+            watchdog.cancel()
+
     def _connect(self, deadline: float) -> None:
         """Open a connection and fetch the spec by ``deadline`` (monotonic seconds)."""
         remaining = deadline - time.monotonic()
@@ -262,7 +281,6 @@ class PolicyClient:
         except (OSError, InvalidHandshake, InvalidURI) as err:
             raise PolicyConnectionError(f"cannot reach the policy server at {self.url}: "
                                         f"{err}") from None  # fmt: skip
-        _bound_sends(self._connection.socket, self.timeout_s)
         reply, _ = self._exchange({"op": "spec"}, {}, deadline)
         spec = PolicySpec.from_json(reply["spec"])
         if spec.protocol != PROTOCOL_VERSION:
@@ -284,15 +302,6 @@ class PolicyClient:
         self._closer.close()
 
 
-def _bound_sends(sock: socket.socket, timeout_s: float) -> None:
-    """Make a send that makes no progress for ``timeout_s`` fail (``SO_SNDTIMEO``).
-
-    A request larger than the socket buffers to a server that is frozen (not dead) would
-    otherwise block in ``send``: the websocket library bounds only the receive.
-    """
-    seconds, fraction = divmod(timeout_s, 1.0)
-    if sys.platform == "win32":
-        value = struct.pack("I", max(1, round(1e3 * timeout_s)))
-    else:
-        value = struct.pack("ll", int(seconds), int(1e6 * fraction))
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, value)
+def _shut(sock: socket.socket) -> None:
+    with contextlib.suppress(OSError):  # already closed
+        sock.shutdown(socket.SHUT_RDWR)

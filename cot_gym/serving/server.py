@@ -182,7 +182,10 @@ class PolicyServer:
                                                 deterministic, float(guidance))  # fmt: skip
 
     def _handle(self, connection: ServerConnection) -> None:
-        peer = connection.remote_address
+        try:
+            peer = connection.remote_address
+        except OSError:  # the client left before the handler started
+            return
         logger.info("policy server: client %s connected", peer)
         try:
             for frame in connection:

@@ -447,3 +447,25 @@ def test_a_killed_server_raises_within_the_timeout_and_the_client_reconnects(ser
     np.testing.assert_allclose(chunk, local.predict_chunks(windows(), True), rtol=0, atol=1e-5)
     assert client.connected
     client.close()
+
+
+def test_a_frozen_server_times_out_sending_and_connecting_then_serves_again(serve_process):
+    server = serve_process("pixels")
+    client = PolicyClient("127.0.0.1", server.port, timeout_s=1.0)
+    assert client.predict_chunks(pixel_windows()).shape == (8, 2)
+    # 15 MB: more than the socket buffers hold, so the send itself waits for the server.
+    large = pixel_windows(10_000)
+    server.process.send_signal(signal.SIGSTOP)
+    try:
+        for call, stage in [
+            (lambda: client.predict_chunks(large), "did not take the predict_chunks request"),
+            (lambda: client.predict_chunks(pixel_windows()), "did not accept a connection"),
+        ]:
+            start = time.monotonic()
+            with pytest.raises(PolicyTimeoutError, match=stage):
+                call()
+            assert time.monotonic() - start < client.timeout_s + 0.5
+    finally:
+        server.process.send_signal(signal.SIGCONT)
+    assert client.predict_chunks(pixel_windows()).shape == (8, 2)
+    client.close()
