@@ -282,11 +282,18 @@ class PolicyClient:
             raise PolicyConnectionError(f"cannot reach the policy server at {self.url}: "
                                         f"{err}") from None  # fmt: skip
         reply, _ = self._exchange({"op": "spec"}, {}, deadline)
-        spec = PolicySpec.from_json(reply["spec"])
-        if spec.protocol != PROTOCOL_VERSION:
+        data = reply.get("spec")
+        protocol = data.get("protocol") if isinstance(data, dict) else None
+        if protocol != PROTOCOL_VERSION:
             self._drop()
-            raise PolicyServerError(f"policy server {self.url} speaks protocol {spec.protocol}; "
+            raise PolicyServerError(f"policy server {self.url} speaks protocol {protocol!r}; "
                                     f"this client speaks {PROTOCOL_VERSION}")  # fmt: skip
+        try:
+            spec = PolicySpec.from_json(data)
+        except (KeyError, TypeError, ValueError) as err:
+            self._drop()
+            raise PolicyServerError(f"policy server {self.url} sent a policy spec this client "
+                                    f"cannot read: {err!r}") from None  # fmt: skip
         if self.spec is not None and spec != self.spec:
             self._drop()
             raise PolicyServerError(

@@ -3,8 +3,9 @@ machines (`cot_gym.serving.PolicyClient` on the other side; ``cot-gym serve`` ru
 
 Several clients may be connected at once, each in its own thread; their requests run one at
 a time (the agent's network and noise generator are shared), so a second client's requests
-add to the first's delay. A client that disconnects mid-request costs the server nothing but
-the answer it cannot send. Requests are checked before the agent sees them: a bad frame or an
+add to the first's delay. A client that disconnects mid-request (e.g. on its timeout) costs
+the server the rest of that request, which runs to its end before the next one, and the answer
+it cannot send. Requests are checked before the agent sees them: a bad frame or an
 observation of the wrong dtype, and then the agent's own checks of keys, shapes and values,
 is answered with an ``invalid_request`` error naming the problem, and the server goes on.
 
@@ -73,15 +74,16 @@ class PolicyServer:
         # Per-message deflate would cost more than the whole round trip on a camera frame.
         self._server = serve(self._handle, host, port, compression=None,
                              max_size=max_message_bytes)  # fmt: skip
+        self._address = self._server.socket.getsockname()[:2]
 
     @property
     def host(self) -> str:
-        return self._server.socket.getsockname()[0]
+        return self._address[0]
 
     @property
     def port(self) -> int:
         """The port listened on (the one picked when constructed with ``port=0``)."""
-        return self._server.socket.getsockname()[1]
+        return self._address[1]
 
     @property
     def url(self) -> str:

@@ -342,6 +342,19 @@ def test_a_server_now_serving_another_policy_is_refused(fresh, serve):
     client.close()
 
 
+def test_the_client_refuses_another_protocol_and_requests_over_the_servers_limit(fresh):
+    with PolicyServer(fresh("cot"), port=0, max_message_bytes=2000).start() as server:
+        client = PolicyClient("127.0.0.1", server.port, timeout_s=20)
+        assert client.predict_chunks(windows()).shape == (8, 2)  # 1 window: under the limit
+        with pytest.raises(PolicyRequestError, match="more than the server's max_message_bytes"):
+            client.predict_chunks(windows(8))
+        assert client.connected  # refused before sending: the connection is intact
+        client.close()
+        server.spec = dataclasses.replace(server.spec, protocol=2)
+        with pytest.raises(PolicyServerError, match="speaks protocol 2; this client speaks 1"):
+            PolicyClient("127.0.0.1", server.port, timeout_s=20)
+
+
 def test_several_clients_are_served(serve, fresh):
     server = serve("cot")
     clients = [PolicyClient("127.0.0.1", server.port, timeout_s=20) for _ in range(3)]
