@@ -23,6 +23,7 @@ from typing import Any, Literal
 import numpy as np
 
 from agents.chunking import check_chunk_layout
+from agents.common.resize import ImageSize, parse_image_size
 
 #: Network names, SB3-style (see `agents.policies.build_policy`).
 POLICY_NAMES = ("MlpPolicy", "UnetPolicy", "CnnUnetPolicy")
@@ -139,6 +140,15 @@ class TrainConfig:
             ``join="prefix"`` condition on the rows a robot executes while a chunk is
             computed, at no inference cost. Set it to ``n_obs_steps - 1`` plus the largest
             delay expected (0: off).
+        image_size: Resize camera frames as they are read: one int (square), ``(H, W)``, or
+            a dict of camera key -> either (`agents.common.resize`; Pillow's antialiased
+            bilinear). The network is built for that size, and `predict` resizes frames of
+            the dataset's size the same way (other sizes are refused). None: as stored.
+        frame_store: Keep a LeRobot / robomimic / zarr dataset's camera frames in a
+            memory-mapped cache on disk, written once per dataset, camera and size and
+            read per batch (`agents.datasets.frame_store`): True in the default folder
+            (``$COT_GYM_CACHE/frames``, else ``~/.cache/cot-gym/frames``), a path in that
+            folder; False holds every frame in memory.
         tensorboard_log: Folder for CSV and TensorBoard logs, or None.
         seed: Seeds weights, batches and predict noise, an integer in [0, 2**32 - 1];
             None draws one (and saves it).
@@ -162,6 +172,8 @@ class TrainConfig:
     num_workers: int = 0
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     prefix_rows: int = 0
+    image_size: ImageSize | None = None
+    frame_store: bool | str = False
     tensorboard_log: str | None = None
     seed: int | None = None
     verbose: int = 1
@@ -198,6 +210,15 @@ class TrainConfig:
         if self.policy_kwargs is not None and not isinstance(self.policy_kwargs, dict):
             raise ValueError(
                 f"policy_kwargs must be a dict of network settings, got {self.policy_kwargs!r}"
+            )
+        # A saved config comes back from JSON with lists for tuples.
+        self.image_size = parse_image_size(self.image_size)
+        if isinstance(self.frame_store, Path):
+            self.frame_store = str(self.frame_store)
+        if not isinstance(self.frame_store, (bool, str)) or self.frame_store == "":
+            raise ValueError(
+                "frame_store must be True, False or a cache folder path, got "
+                f"{_described(self.frame_store)}"
             )
         if self.tensorboard_log is not None:
             if not isinstance(self.tensorboard_log, (str, Path)):

@@ -15,16 +15,27 @@ one real action), clipped to ``L - 1``.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agents.chunking import current_row
 from agents.common.normalize import MinMaxNormalizer, normalize_image
 from agents.common.observations import check_values, flatten_obs, is_image
+from agents.common.resize import (
+    ImageSize,
+    ParsedImageSize,
+    check_image_keys,
+    parse_image_size,
+    resize_frames,
+    resized_shape,
+)
+
+if TYPE_CHECKING:
+    from agents.datasets.frame_store import FrameCache
 
 #: What `learn` accepts: a MinariDataset, a Minari id or folder, a LeRobot / robomimic /
 #: Diffusion Policy zarr path or `agents.datasets.DatasetSource`, or a list of episode dicts.
@@ -149,34 +160,112 @@ class Demonstrations:
     """Episodes concatenated along time.
 
     Attributes:
-        observations: key -> ``(N, *shape)`` array, one row per step (raw dtype).
+        observations: key -> ``(N, *shape)`` array, one row per step (raw dtype); a camera
+            read through a frame cache is an `agents.datasets.frame_store.FrameStore`, which
+            gathers rows from disk as an array would.
         actions: ``(N, act_dim)`` float32.
         episode_ends: ``(E,)`` exclusive end row of each episode (cumulative lengths).
+        info: What a LeRobot / robomimic / zarr source records (format, fps, keys).
+        resized_from: The cameras resized on reading (``image_size``), by key: their
+            per-step shape ``(H, W, C)`` in the dataset.
     """
 
-    observations: dict[str, np.ndarray]
+    observations: dict[str, Any]
     actions: np.ndarray
     episode_ends: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
+    resized_from: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     @classmethod
-    def from_dataset(cls, dataset: DatasetLike, min_length: int = 1) -> Demonstrations:
+    def from_dataset(
+        cls,
+        dataset: DatasetLike,
+        min_length: int = 1,
+        image_size: ImageSize | None = None,
+        frame_cache: FrameCache | None = None,
+    ) -> Demonstrations:
         """Read ``dataset``; a LeRobot / robomimic / zarr one drops episodes under
         ``min_length`` steps (`agents.datasets.DatasetSource.iter_episodes`) and gives
-        ``info`` (its format, fps and keys), which a list or Minari dataset leaves empty."""
+        ``info`` (its format, fps and keys), which a list or Minari dataset leaves empty.
+
+        Args:
+            dataset: See :data:`DatasetLike`.
+            min_length: Episodes shorter than this are dropped (sources on disk).
+            image_size: Resize camera frames as each episode is read
+                (`agents.common.resize`); None keeps their size.
+            frame_cache: Keep camera frames in this cache's frame stores instead of memory
+                (`agents.datasets.frame_store`): built on the first read, reused after (the
+                cameras not decoded at all). Needs a LeRobot / robomimic / zarr dataset.
+
+        Raises:
+            ValueError: If ``image_size`` names a key that is no camera, or ``frame_cache``
+                is given for a dataset that is not on disk in one of those formats.
+        """
+        size = parse_image_size(image_size)
         dataset = _open_other_format(dataset)
         info = dict(getattr(dataset, "info", {}))
         capacity = None
-        if hasattr(dataset, "iter_episodes"):
-            episodes = dataset.iter_episodes(min_length)
-            capacity = dataset.total_steps(min_length)
-        else:
-            episodes = _resolve(dataset)
-            if not episodes:
-                raise ValueError("the dataset holds no episodes")
+        stored: dict[str, Any] = {}
+        writers: dict[str, Any] = {}
+        if frame_cache is not None and not hasattr(dataset, "iter_episodes"):
+            raise ValueError(
+                "a frame store is built from a LeRobot, robomimic or zarr dataset on disk (its "
+                f"files key the cache); got a {type(dataset).__name__}, whose frames are in "
+                "memory already"
+            )
+        try:
+            if hasattr(dataset, "iter_episodes"):
+                capacity = dataset.total_steps(min_length)
+                check_image_keys(size, dataset.image_names)
+                plans = frame_cache.stores_for(dataset, min_length, size) if frame_cache else {}
+                for key, (path, shape) in plans.items():
+                    store = frame_cache.open(path, capacity, shape)
+                    if store is not None:
+                        stored[key] = store
+                    else:
+                        writers[key] = frame_cache.writer(path, capacity, shape)
+                episodes = dataset.iter_episodes(min_length, skip=set(stored))
+            else:
+                episodes = _resolve(dataset)
+                if not episodes:
+                    raise ValueError("the dataset holds no episodes")
+            demos = cls._read(episodes, capacity, size, writers, info, str(dataset), set(stored))
+        except BaseException:
+            for writer in writers.values():
+                writer.abort()
+            raise
+        order = list(getattr(dataset, "obs_shapes", demos.observations))
+        observations = {**demos.observations, **stored}
+        for key, writer in writers.items():
+            observations[key] = writer.close()
+        demos.observations = {k: observations[k] for k in order}
+        if size is not None and hasattr(dataset, "obs_shapes"):
+            shapes = dataset.obs_shapes
+            demos.resized_from = {
+                k: shapes[k] for k in dataset.image_names
+                if resized_shape(size, k, shapes[k]) != shapes[k]
+            }  # fmt: skip
+        return demos
+
+    @classmethod
+    def _read(
+        cls,
+        episodes: Iterable[Mapping[str, Any]],
+        capacity: int | None,
+        size: ParsedImageSize | None,
+        writers: Mapping[str, Any],
+        info: dict[str, Any],
+        name: str,
+        skipped: Collection[str] = (),
+    ) -> Demonstrations:
+        """Episodes -> concatenated arrays; the cameras of ``writers`` go to their frame
+        stores (not in the result), every camera resized to ``size`` as it is read.
+        ``name``: the dataset, for the message when no episode is left; ``skipped``: the
+        cameras not read (their stores are complete)."""
         obs_parts: dict[str, _Rows] = {}
         act_parts: list[np.ndarray] = []
         lengths: list[int] = []
+        resized_from: dict[str, tuple[int, ...]] = {}
         for i, episode in enumerate(episodes):
             missing = {"observations", "actions"} - set(episode)
             if missing:
@@ -200,11 +289,13 @@ class Demonstrations:
                 for key, value in flat.items()
             }
             if i == 0:
-                obs_parts = {key: _Rows(capacity) for key in obs}
-            elif set(obs) != set(obs_parts):
+                obs_parts = {key: _Rows(capacity) for key in obs if key not in writers}
+                images = [k for k, v in obs.items() if is_image(v.shape[1:], v.dtype)]
+                check_image_keys(size, [*images, *skipped])
+            elif set(obs) != set(obs_parts) | set(writers):
                 raise KeyError(
                     f"episode {i} has observation keys {sorted(obs)}, episode 0 has "
-                    f"{sorted(obs_parts)}"
+                    f"{sorted(set(obs_parts) | set(writers))}"
                 )
             for key, value in obs.items():
                 if value.ndim == 1:
@@ -214,14 +305,23 @@ class Demonstrations:
                         f"episode {i}: observation {key!r} has {value.shape[0]} rows for "
                         f"{steps} actions; expected {steps} or {steps + 1}"
                     )
-                check_values(f"episode {i}: observation {key!r}", value[:steps])
+                value = value[:steps]
+                check_values(f"episode {i}: observation {key!r}", value)
+                if size is not None and is_image(value.shape[1:], value.dtype):
+                    target = resized_shape(size, key, value.shape[1:])
+                    if target != value.shape[1:]:
+                        resized_from.setdefault(key, value.shape[1:])
+                        value = resize_frames(value, target[:2])
+                if key in writers:
+                    writers[key].append(value)
+                    continue
                 ref = obs_parts[key].row_shape
                 if ref is not None and value.shape[1:] != ref:
                     raise ValueError(
                         f"episode {i}: observation {key!r} has per-step shape {value.shape[1:]},"
                         f" earlier episodes {ref}"
                     )
-                obs_parts[key].append(value[:steps])
+                obs_parts[key].append(value)
             if act_parts and actions.shape[1] != act_parts[0].shape[1]:
                 raise ValueError(
                     f"episode {i}: action dim {actions.shape[1]}, earlier episodes "
@@ -230,12 +330,13 @@ class Demonstrations:
             act_parts.append(actions)
             lengths.append(steps)
         if not lengths:
-            raise ValueError(f"the dataset holds no episodes: {dataset}")
+            raise ValueError(f"the dataset holds no episodes: {name}")
         return cls(
             observations={k: v.array() for k, v in obs_parts.items()},
             actions=np.concatenate(act_parts),
             episode_ends=np.cumsum(lengths),
             info=info,
+            resized_from=resized_from,
         )
 
     @property

@@ -39,6 +39,7 @@ from cot_gym.cli_options import (
 )
 from cot_gym.dataset_bridge import (
     add_dataset_options,
+    add_frame_options,
     dataset_options_given,
     is_other_format,
     selection_options,
@@ -237,6 +238,7 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         "Diffusion Policy zarr (default: cot_gym/<task>-<obs>-v0)",
     )
     add_dataset_options(parser)
+    add_frame_options(parser)
     parser.add_argument(
         "--datasets-dir",
         default=None,
@@ -287,10 +289,10 @@ def _train(args: argparse.Namespace) -> int:
     progress = not args.no_progress and main_rank
     if is_other_format(args.dataset):  # users' own demos: checked against the env, not collected
         dataset = _own_dataset(args, spec, obs_mode)
-    elif dataset_options_given(args):
-        raise ValueError("--obs-keys, --action-key, --filter, --dataset-episodes, --split and "
-                         "--val-ratio apply to a LeRobot, robomimic or zarr --dataset path; "
-                         f"{args.dataset!r} is none")  # fmt: skip
+    elif dataset_options_given(args) or args.frame_store is not False:
+        raise ValueError("--obs-keys, --action-key, --filter, --dataset-episodes, --split, "
+                         "--val-ratio and --frame-store apply to a LeRobot, robomimic or zarr "
+                         f"--dataset path; {args.dataset!r} is none")  # fmt: skip
     else:
         if main_rank:  # one rank collects a missing dataset; the others wait and read it
             ensure_dataset(spec.name, obs_mode, args.dataset, args.episodes,
@@ -324,7 +326,7 @@ def _own_dataset(args: argparse.Namespace, spec: Any, obs_mode: str) -> Any:
         return open_for_task(
             args.dataset, spec.name, obs_mode, env.observation_space, env.action_space,
             args.obs_keys, args.action_key, args.filter_key, env.metadata.get("render_fps"),
-            selection_options(args),
+            selection_options(args), args.image_size,
         )  # fmt: skip
     finally:
         env.close()

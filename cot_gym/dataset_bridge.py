@@ -87,6 +87,50 @@ def add_dataset_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+class _ImageSize(argparse.Action):
+    """``--image-size H W``, ``HxW`` or ``N`` (square) -> ``(H, W)``."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:  # fmt: skip
+        parts = [p for value in values for p in value.lower().split("x")]
+        try:
+            numbers = [int(p) for p in parts]
+        except ValueError:
+            numbers = []
+        if len(numbers) == 1:
+            numbers *= 2
+        if len(numbers) != 2 or min(numbers) < 1:
+            parser.error(f"{option_string}: expected H W, HxW or one size N (ints >= 1), got "
+                         f"{' '.join(values)!r}")  # fmt: skip
+        setattr(namespace, self.dest, tuple(numbers))
+
+
+def add_frame_options(parser: argparse.ArgumentParser) -> None:
+    """``--image-size`` and ``--frame-store`` of ``cot-gym train`` (`agents.config.TrainConfig`'s
+    ``image_size`` and ``frame_store``)."""
+    parser.add_argument(
+        "--image-size",
+        nargs="+",
+        action=_ImageSize,
+        default=None,
+        metavar="SIZE",
+        help="resize every camera's frames to H W (or HxW, or N for NxN) as they are read, "
+        "with Pillow's antialiased bilinear filter; evaluation resizes the env's frames of the "
+        "dataset's size the same way (default: as stored)",
+    )
+    parser.add_argument(
+        "--frame-store",
+        nargs="?",
+        const=True,
+        default=False,
+        metavar="DIR",
+        help="with a LeRobot / robomimic / zarr --dataset: keep the camera frames in a "
+        "memory-mapped cache on disk, written once per dataset, camera and size, and read per "
+        "batch; DIR is its folder (default folder: $COT_GYM_CACHE/frames, else "
+        "~/.cache/cot-gym/frames; default: frames in memory)",
+    )
+
+
 def dataset_options_given(args: argparse.Namespace) -> bool:
     """Whether any of `add_dataset_options`' options differs from its default."""
     chosen = (args.obs_keys, args.action_key, args.filter_key, args.dataset_episodes, args.split)
@@ -155,23 +199,31 @@ def open_for_task(
     filter_key: str | None = None,
     env_fps: float | None = None,
     selection: dict[str, Any] | None = None,
+    image_size: tuple[int, int] | None = None,
 ) -> DatasetSource:
     """``path`` opened with the keys the task's env needs, checked against its spaces;
-    ``selection``: `open_dataset`'s episode-selection keywords.
+    ``selection``: `open_dataset`'s episode-selection keywords; ``image_size``: the size
+    cameras are resized to (the env must give that size or the dataset's).
 
     Raises:
         ValueError: If the mapped observations' keys or shapes differ from the env's, or
             the action dimension from its action space's (each naming both sides).
     """
+    from agents.common.resize import resized_shape
     from agents.datasets import open_dataset
 
     chosen = obs_keys or default_obs_keys(path, task, obs_mode, observation_space)
     source = open_dataset(path, obs_keys=chosen, action_key=action_key, filter_key=filter_key,
                           **(selection or {}))  # fmt: skip
     env_shapes, _, _ = _env_keys(observation_space)
-    if source.obs_shapes != env_shapes:
+    shapes = dict(source.obs_shapes)
+    for key in source.image_names:
+        trained = resized_shape(image_size, key, shapes[key])
+        shapes[key] = shapes[key] if env_shapes.get(key) == shapes[key] else trained
+    if shapes != env_shapes:
         raise ValueError(
-            f"{path}: the observations {source.obs_shapes} (keys {source.info['obs_keys']}) are "
+            f"{path}: the observations {shapes} (keys {source.info['obs_keys']}"
+            f"{', resized' if image_size else ''}) are "
             f"not those {task} ({obs_mode}) observes, {env_shapes}; map the dataset's keys onto "
             f"them with --obs-keys SOURCE=NAME ({source.available_keys})"
         )

@@ -80,6 +80,10 @@ class TrainSettings:
         num_workers: DataLoader workers building batches beside training.
         prefix_rows: Train to continue a known prefix of up to this many rows
             (`agents.prefix`), for ``join="prefix"`` at run time; 0: off.
+        image_size: Resize camera frames to ``(H, W)`` as they are read (`TrainConfig`'s
+            ``image_size``); None: as stored.
+        frame_store: Camera frames from a frame store on disk (`TrainConfig`'s
+            ``frame_store``: True in the default folder, or a folder path); False: in memory.
     """
 
     task: str = "pusht"
@@ -98,6 +102,8 @@ class TrainSettings:
     device: str = "auto"
     num_workers: int = TrainConfig.num_workers
     prefix_rows: int = TrainConfig.prefix_rows
+    image_size: tuple[int, int] | None = None
+    frame_store: bool | str = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", METHOD_ALIASES.get(self.method, self.method))
@@ -210,6 +216,8 @@ def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
         verbose=verbose,
         num_workers=settings.num_workers,
         prefix_rows=settings.prefix_rows,
+        image_size=settings.image_size,
+        frame_store=settings.frame_store,
     )
     if settings.method == "dp":
         return DiffusionAgent(policy, nfe=settings.nfe or DEFAULT_DP_NFE, **common)

@@ -103,6 +103,9 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         self.action_normalizer: MinMaxNormalizer | None = None
         self.obs_shapes: dict[str, tuple[int, ...]] = {}
         self.image_keys: list[str] = []
+        #: The cameras resized for training (``image_size``): their shape in the dataset,
+        #: the one other size `predict` takes (and resizes).
+        self.resized_from: dict[str, tuple[int, ...]] = {}
         #: What the first `learn` call's dataset recorded (format, fps, keys); see
         #: `agents.datasets.DatasetSource.info`. Empty for Minari datasets and lists.
         self.dataset_info: dict[str, Any] = {}

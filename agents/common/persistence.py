@@ -42,6 +42,7 @@ NETWORK_SETTINGS = (
     "num_train_timesteps",
     "pca_components",
     "n_clusters",
+    "image_size",
 )
 
 #: Agent class names, as archives record them, -> where the class lives.
@@ -109,6 +110,7 @@ class PersistenceMixin:
             "action_space": space_to_json(self.action_space),
             "obs_shapes": {k: list(v) for k, v in self.obs_shapes.items()},
             "image_keys": self.image_keys,
+            "resized_from": {k: list(v) for k, v in self.resized_from.items()},
             "dataset_info": self.dataset_info,
             "action_dim": self.action_dim,
             "num_timesteps": self.num_timesteps,
@@ -178,6 +180,8 @@ def _restore(
     with _archive_fields(path):
         agent.obs_shapes = {k: tuple(v) for k, v in metadata["obs_shapes"].items()}
         agent.image_keys = list(metadata["image_keys"])
+        # Archives written before image_size: nothing resized.
+        agent.resized_from = {k: tuple(v) for k, v in metadata.get("resized_from", {}).items()}
         agent.dataset_info = dict(metadata.get("dataset_info", {}))  # older archives: none
         agent.action_dim = int(metadata["action_dim"])
         agent.num_timesteps = int(metadata["num_timesteps"])

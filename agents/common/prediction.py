@@ -41,7 +41,7 @@ from agents.common.inference import (
     policy_metadata,
     trace_sampler,
 )
-from agents.common.observations import check_obs, normalize_obs
+from agents.common.observations import check_obs, flatten_obs, normalize_obs
 from agents.common.onnx_runtime import (
     OnnxSampler,
     export_onnx,
@@ -51,6 +51,7 @@ from agents.common.onnx_runtime import (
     weights_version,
 )
 from agents.common.predict_state import PredictState, check_predict_inputs
+from agents.common.resize import resize_observation
 from agents.common.threads import PREDICT_THREADS, predict_threads_for, torch_threads
 from agents.guidance import MAX_GUIDANCE
 from agents.policies import ChunkPolicy
@@ -187,7 +188,7 @@ class PredictionMixin:
         if self.policy is None:
             raise RuntimeError("the agent has no network yet: call learn() or load() first")
         window = self.n_obs_steps if self.chunked else None
-        obs, batched = check_obs(observation, self.obs_shapes, window)
+        obs, batched = self._check_obs(observation, window)
         if self.chunked:
             chunks = self._predict_chunks(obs, deterministic)
             return (chunks if batched else chunks[0]), state
@@ -225,7 +226,7 @@ class PredictionMixin:
         """
         if self.policy is None:
             raise RuntimeError("the agent has no network yet: call learn() or load() first")
-        obs, batched = check_obs(windows, self.obs_shapes, self.n_obs_steps)
+        obs, batched = self._check_obs(windows, self.n_obs_steps)
         chunks = self._predict_chunks(obs, deterministic)
         return chunks if batched else chunks[0]
 
@@ -331,7 +332,7 @@ class PredictionMixin:
         """Checked windows, whether batched, and ``target`` normalised ``(B, horizon, A)``."""
         if self.policy is None:
             raise RuntimeError("the agent has no network yet: call learn() or load() first")
-        obs, batched = check_obs(windows, self.obs_shapes, self.n_obs_steps)
+        obs, batched = self._check_obs(windows, self.n_obs_steps)
         n = next(iter(obs.values())).shape[0]
         shape = (n, self.horizon, self.action_dim)
         target = np.asarray(target, dtype=np.float32)
@@ -343,6 +344,16 @@ class PredictionMixin:
         normalized = self.action_normalizer.normalize(np.broadcast_to(target, shape))
         return obs, batched, torch.as_tensor(normalized, device=self.device)
 
+    def _check_obs(
+        self: BaseAgent, observation: Any, window: int | None
+    ) -> tuple[dict[str, np.ndarray], bool]:
+        """`check_obs` against the trained shapes, after resizing the cameras trained on
+        resized frames (``image_size``) from the dataset's size (`resize_observation`)."""
+        if self.resized_from:
+            flat = {k: np.asarray(v) for k, v in flatten_obs(observation).items()}
+            observation = resize_observation(flat, self.obs_shapes, self.resized_from)
+        return check_obs(observation, self.obs_shapes, window)
+
     def export(self: BaseAgent, path: str | Path) -> Path:
         """Write the policy at the current solver and NFE as a standalone file.
 
@@ -351,6 +362,10 @@ class PredictionMixin:
         ``(B, n_obs_steps, *shape)``) and ``noise`` ``(B, horizon, A)``, output ``chunks``
         ``(B, horizon, A)`` in env units, normalisation inside, the ``policy.json`` metadata
         in the model's metadata (`agents.common.onnx_runtime`).
+
+        Camera inputs are at the size the agent trained on (``agent.obs_shapes``): an agent
+        trained on resized frames (``image_size``) resizes them in `predict`, an exported
+        file does not.
 
         ``.pt`` (or ``.pth``, ``.torchscript``): a TorchScript file that runs with plain
         torch (``torch.jit.load``), without this package: obs window dict in, chunk out;

@@ -141,7 +141,7 @@ class TrainingMixin:
         warn_if_oversubscribed()
         # Traced samplers share the weights, but not a network or normaliser rebuilt here.
         self._traced_samplers.clear()
-        windows = self._setup(Demonstrations.from_dataset(dataset, min_length=self.horizon))
+        windows = self._setup(self._demonstrations(dataset))
         fitted = self._prepare_training(windows) if first_call else None
         if new_run:
             self.num_timesteps = 0
@@ -239,6 +239,19 @@ class TrainingMixin:
         callback.init_callback(self)
         return callback
 
+    def _demonstrations(self: BaseAgent, dataset: DatasetLike) -> Demonstrations:
+        """``dataset`` read as the config says: episodes of at least ``horizon`` steps,
+        cameras resized to ``image_size``, in a frame store with ``frame_store``."""
+        store = self.config.frame_store
+        cache = None
+        if store is not False:
+            from agents.datasets.frame_store import FrameCache
+
+            cache = FrameCache(None if store is True else store)
+        return Demonstrations.from_dataset(
+            dataset, min_length=self.horizon, image_size=self.config.image_size, frame_cache=cache
+        )
+
     def _setup(self: BaseAgent, demos: Demonstrations) -> WindowDataset:
         """Check the data against the agent; on the first call fit normalisers and build."""
         self._check_demos(demos)
@@ -249,6 +262,7 @@ class TrainingMixin:
             self.action_normalizer = windows.action_normalizer
             self.obs_shapes = demos.obs_shapes
             self.image_keys = demos.image_keys
+            self.resized_from = dict(demos.resized_from)
             self.dataset_info = demos.info
             self.action_dim = demos.actions.shape[1]
             self._build()
@@ -267,7 +281,11 @@ class TrainingMixin:
         if self.obs_shapes:
             expected = self.obs_shapes
         elif self.observation_space is not None:
-            expected = {k: box.shape for k, box in self._step_obs_spaces().items()}
+            # An env giving a resized camera at the dataset's size is what predict resizes.
+            expected = {
+                k: shapes.get(k) if box.shape == demos.resized_from.get(k) else box.shape
+                for k, box in self._step_obs_spaces().items()
+            }
         if expected is not None and shapes != expected:
             raise ValueError(f"dataset observations {shapes} do not match the agent's {expected}")
         act_dim = demos.actions.shape[1]

@@ -21,7 +21,7 @@ images holding 0..255, as Diffusion Policy's push-T ``img``, are converted); low
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -267,14 +267,20 @@ class DatasetSource:
         lengths = self.reader.episode_lengths
         return sum(lengths[i] for i in self._chosen if lengths[i] >= min_length)
 
-    def episode(self, index: int) -> dict[str, Any]:
+    @property
+    def image_names(self) -> list[str]:
+        """The observation names that are camera frames, in `obs_shapes`' order."""
+        return [spec.name for spec in self.obs_specs if self._is_image(spec)]
+
+    def episode(self, index: int, skip: Collection[str] = ()) -> dict[str, Any]:
         """The ``index``-th episode selected: ``{"observations": {name: array}, "actions":
-        (T, A) float32}``."""
+        (T, A) float32}``; the observations named in ``skip`` are not read."""
         position = self._chosen[index]
         name = self.reader.episode_names[position]
-        specs = [*self.obs_specs, self.action_spec]
+        obs_specs = [spec for spec in self.obs_specs if spec.name not in skip]
+        specs = [*obs_specs, self.action_spec]
         raw = self.reader.read(position, sorted({k for s in specs for k in s.keys}))
-        obs = {spec.name: self._build(spec, raw, name) for spec in self.obs_specs}
+        obs = {spec.name: self._build(spec, raw, name) for spec in obs_specs}
         actions = self._build(self.action_spec, raw, name).astype(np.float32)
         rows = {"actions": len(actions), **{k: len(v) for k, v in obs.items()}}
         if len(set(rows.values())) > 1:
@@ -293,8 +299,12 @@ class DatasetSource:
         check_values(where, value)
         return value
 
-    def iter_episodes(self, min_length: int = 1) -> Iterator[dict[str, Any]]:
-        """Episodes in order, one read at a time; those under ``min_length`` steps dropped.
+    def iter_episodes(
+        self, min_length: int = 1, skip: Collection[str] = ()
+    ) -> Iterator[dict[str, Any]]:
+        """Episodes in order, one read at a time; those under ``min_length`` steps dropped;
+        the observations named in ``skip`` not read (`agents.data` skips the cameras whose
+        frames are in a frame store already).
 
         Raises:
             ValueError: If every episode is shorter than ``min_length``, or images of one key
@@ -304,7 +314,7 @@ class DatasetSource:
         dropped = kept = 0
         names = [self.reader.episode_names[i] for i in self._chosen]
         for index, name in enumerate(names):
-            episode = self.episode(index)
+            episode = self.episode(index, skip)
             for key, value in episode["observations"].items():
                 if value.dtype != np.uint8 or value.ndim != 4:
                     continue

@@ -126,4 +126,4 @@ def test_selection_options_need_a_dataset_of_those_formats(tmp_path: Path, capsy
               "--split", "train", "--out", str(tmp_path / "run")])  # fmt: skip
     assert exit_info.value.code == 2
     message = capsys.readouterr().err
-    assert "--split and --val-ratio apply to a LeRobot, robomimic or zarr" in message
+    assert "--split, --val-ratio and --frame-store apply to a LeRobot, robomimic or zarr" in message
