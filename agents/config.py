@@ -145,10 +145,10 @@ class TrainConfig:
             bilinear). The network is built for that size, and `predict` resizes frames of
             the dataset's size the same way (other sizes are refused). None: as stored.
         frame_store: Keep a LeRobot / robomimic / zarr dataset's camera frames in a
-            memory-mapped cache on disk, written once per dataset, camera and size and
-            read per batch (`agents.datasets.frame_store`): True in the default folder
-            (``$COT_GYM_CACHE/frames``, else ``~/.cache/cot-gym/frames``), a path in that
-            folder; False holds every frame in memory.
+            uint8 cache file on disk (``.npy``), written once per dataset, camera and size and
+            read per batch (`agents.datasets.frame_store`). True: in the default folder
+            (``$COT_GYM_CACHE/frames``, else ``~/.cache/cot-gym/frames``); a path: in that
+            folder; False: every frame in memory.
         tensorboard_log: Folder for CSV and TensorBoard logs, or None.
         seed: Seeds weights, batches and predict noise, an integer in [0, 2**32 - 1];
             None draws one (and saves it).

@@ -124,8 +124,8 @@ def add_frame_options(parser: argparse.ArgumentParser) -> None:
         const=True,
         default=False,
         metavar="DIR",
-        help="with a LeRobot / robomimic / zarr --dataset: keep the camera frames in a "
-        "memory-mapped cache on disk, written once per dataset, camera and size, and read per "
+        help="with a LeRobot / robomimic / zarr --dataset: keep the camera frames in a uint8 "
+        "cache file (.npy) on disk, written once per dataset, camera and size, and read per "
         "batch; DIR is its folder (default folder: $COT_GYM_CACHE/frames, else "
         "~/.cache/cot-gym/frames; default: frames in memory)",
     )
