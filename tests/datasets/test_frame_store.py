@@ -3,6 +3,7 @@ the frame store holds what memory would, is built once, rebuilt when the dataset
 and a build that dies leaves nothing a later read would take for a store."""
 
 import os
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -96,6 +97,8 @@ def test_store_holds_what_memory_holds(dataset: Path, tmp_path: Path):
         np.testing.assert_array_equal(store[2:17:3], frames[2:17:3])
         with pytest.raises(IndexError, match="out of range for 20 frames"):
             store[np.array([20])]
+        # DataLoader workers get the store pickled: it reopens its file.
+        np.testing.assert_array_equal(pickle.loads(pickle.dumps(store))[rows], frames[rows])
     np.testing.assert_array_equal(stored.observations["state"], memory.observations["state"])
     # Exactly the first episode's frames, resized, in the first rows.
     first = episodes()[0]["observations"]["top"]
