@@ -157,13 +157,13 @@ def _run(runs: dict[str, Any], task: str, method: str, seed: int) -> dict[str, A
     return next((r for r in runs.get(task, {}).get(method, []) if r["seed"] == seed), None)
 
 
-def unfinished(summary: dict[str, Any], config: dict[str, Any]) -> list[str]:
-    """Per group what the protocol still lacks, e.g. ``"hard: 2 of 6 tasks done at seed 0"``."""
+def unfinished(summary: dict[str, Any]) -> list[str]:
+    """Per group what the protocol still lacks, e.g. ``"hard: tasks done s0 2, s1 0 of 6"``."""
     lines = []
     for group, g in summary["groups"].items():
-        for seed, n in g["done_per_seed"].items():
-            if n < g["included"]:
-                lines.append(f"{group}: {n} of {g['included']} tasks done at training seed {seed}")
+        if any(n < g["included"] for n in g["done_per_seed"].values()):
+            done = ", ".join(f"s{seed} {n}" for seed, n in g["done_per_seed"].items())
+            lines.append(f"{group}: tasks done {done} of {g['included']}")
     return lines
 
 
@@ -206,7 +206,7 @@ def markdown(results: dict[str, Any], command: str) -> str:
     ]
     if c["quick"]:
         lines += ["**Quick mode (tiny budgets): these numbers say nothing about the methods.**", ""]
-    todo = unfinished(s, c)
+    todo = unfinished(s)
     if todo:
         lines += ["**Unfinished:** " + "; ".join(todo) + f". Continue with `{command}`.", ""]
     if c["left_out"]:
