@@ -224,7 +224,7 @@ class Demonstrations:
                         stored[key] = store
                     else:
                         writers[key] = frame_cache.writer(path, capacity, shape)
-                episodes = dataset.iter_episodes(min_length, skip=set(stored))
+                episodes = dataset.iter_episodes(min_length, skip=set(stored), image_size=size)
             else:
                 episodes = _resolve(dataset)
                 if not episodes:

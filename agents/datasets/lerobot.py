@@ -16,7 +16,7 @@ torch than this project installs, so the files are read here with pyarrow and Py
   features live in the mp4 files, image features as PNG bytes in the parquet.
 
 Memory: the low-dim columns of one parquet file (the one the current episode is in) and the
-decoded frames of one episode.
+decoded frames of one episode (resized as each is decoded when a size is asked for).
 
 Checks (a `DatasetFormatError` naming the file): ``info.json`` parses and has the fields
 read; the episode index has its columns, and each v3.0 episode's video span
@@ -33,12 +33,13 @@ import contextlib
 import io
 import itertools
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents.common.resize import resize_frames
 from agents.datasets.errors import DatasetFormatError, few
 from agents.datasets.optional import require
 from agents.datasets.reader import Feature, FormatReader
@@ -154,14 +155,16 @@ def _column_array(column: Any, shape: tuple[int, ...], dtype: np.dtype, where: s
     return array.reshape(rows, *shape).astype(dtype, copy=False)
 
 
-def _png_frames(column: Any) -> np.ndarray:
-    """An image column (structs of PNG ``bytes`` and ``path``) -> ``(T, H, W, C)`` uint8."""
+def _png_frames(column: Any, size: tuple[int, int] | None = None) -> np.ndarray:
+    """An image column (structs of PNG ``bytes`` and ``path``) -> ``(T, H, W, C)`` uint8,
+    each frame resized to ``size`` as it is decoded when given."""
     from PIL import Image
 
     frames = []
     for item in column.to_pylist():
         data = item["bytes"] if isinstance(item, dict) else item
-        frames.append(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")))
+        frame = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        frames.append(frame if size is None else resize_frames(frame, size))
     return np.stack(frames)
 
 
@@ -419,16 +422,18 @@ class LeRobotReader(FormatReader):
                     f"dataset_from_index {first} .. dataset_to_index {first + length}"
                 )
 
-    def read(self, index: int, keys: Iterable[str]) -> dict[str, np.ndarray]:
+    def read(
+        self, index: int, keys: Iterable[str], sizes: Mapping[str, tuple[int, int]] | None = None
+    ) -> dict[str, np.ndarray]:
         episode = self._episodes[index]
-        keys = list(keys)
+        keys, sizes = list(keys), sizes or {}
         stored = [k for k in keys if self._features[k].kind != "video"]
         table, file = self._frame_table(index, stored)
         out: dict[str, np.ndarray] = {}
         for key in stored:
             feature = self._features[key]
             if feature.kind == "image":
-                out[key] = _png_frames(table[key])
+                out[key] = _png_frames(table[key], sizes.get(key))
             else:
                 where = f"{file}: episode {episode['episode_index']}'s {key!r} column"
                 out[key] = _column_array(table[key], feature.shape, feature.dtype, where)
@@ -447,10 +452,12 @@ class LeRobotReader(FormatReader):
                 f"{self.fps:g} fps (0 .. {(length - 1) / self.fps:.4f} s)"
             )
         for key in videos:
-            out[key] = self._video(index, key, timestamps)
+            out[key] = self._video(index, key, timestamps, sizes.get(key))
         return out
 
-    def _video(self, index: int, key: str, timestamps: np.ndarray) -> np.ndarray:
+    def _video(
+        self, index: int, key: str, timestamps: np.ndarray, size: tuple[int, int] | None
+    ) -> np.ndarray:
         episode = self._episodes[index]
         file = self._file("video_path", episode, f"videos/{key}", video_key=key)
         start = float(episode.get(f"videos/{key}/from_timestamp", 0.0))
@@ -459,7 +466,7 @@ class LeRobotReader(FormatReader):
             raise FileNotFoundError(f"{self.path}: video file {file} is missing")
         try:
             # Half a frame period: frames sit on the 1/fps grid, so this finds exactly one.
-            return decode_frames(file, start + timestamps, codec, 0.5 / self.fps)
+            return decode_frames(file, start + timestamps, codec, 0.5 / self.fps, size)
         except VideoDecodeError as err:
             raise VideoDecodeError(
                 f"{err} (episode {episode['episode_index']}'s {key} from from_timestamp "

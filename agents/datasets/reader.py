@@ -8,7 +8,7 @@ A reader knows one file layout (`agents.datasets.lerobot`, `agents.datasets.robo
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,5 +86,13 @@ class FormatReader(ABC):
         """The key holding actions in this layout."""
 
     @abstractmethod
-    def read(self, index: int, keys: Iterable[str]) -> dict[str, np.ndarray]:
-        """Episode ``index``'s arrays for ``keys`` (features), each ``(T, *shape)``."""
+    def read(
+        self, index: int, keys: Iterable[str], sizes: Mapping[str, tuple[int, int]] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Episode ``index``'s arrays for ``keys`` (features), each ``(T, *shape)``.
+
+        ``sizes``: the ``(H, W)`` some image keys are wanted at. A reader that decodes frames
+        one at a time (LeRobot's video and PNG) resizes each as it comes, so the episode is
+        never held at its stored size; one that reads whole arrays (HDF5, zarr) returns them
+        as stored and `agents.datasets.source.DatasetSource` resizes them.
+        """

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +122,9 @@ class RobomimicReader(FormatReader):
     def default_action_key(self) -> str:
         return "actions"
 
-    def read(self, index: int, keys: Iterable[str]) -> dict[str, np.ndarray]:
+    def read(
+        self, index: int, keys: Iterable[str], sizes: Mapping[str, tuple[int, int]] | None = None
+    ) -> dict[str, np.ndarray]:
         with h5py.File(self.path, "r") as file:
             demo = file["data"][self._demos[index]]
             out = {}

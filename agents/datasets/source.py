@@ -21,13 +21,14 @@ images holding 0..255, as Diffusion Policy's push-T ``img``, are converted); low
 from __future__ import annotations
 
 import warnings
-from collections.abc import Collection, Iterator, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agents.common.observations import check_values
+from agents.common.resize import ParsedImageSize, resize_frames, resized_shape
 from agents.datasets import hub
 from agents.datasets.keys import KeySpec, parse_key_spec, parse_key_specs
 from agents.datasets.lerobot import LeRobotReader, is_lerobot
@@ -272,25 +273,43 @@ class DatasetSource:
         """The observation names that are camera frames, in `obs_shapes`' order."""
         return [spec.name for spec in self.obs_specs if self._is_image(spec)]
 
-    def episode(self, index: int, skip: Collection[str] = ()) -> dict[str, Any]:
+    def episode(
+        self, index: int, skip: Collection[str] = (), image_size: ParsedImageSize | None = None
+    ) -> dict[str, Any]:
         """The ``index``-th episode selected: ``{"observations": {name: array}, "actions":
-        (T, A) float32}``; the observations named in ``skip`` are not read."""
+        (T, A) float32}``; the observations named in ``skip`` are not read, the cameras are
+        resized to ``image_size`` (`agents.common.resize`; LeRobot's as they are decoded)."""
         position = self._chosen[index]
         name = self.reader.episode_names[position]
         obs_specs = [spec for spec in self.obs_specs if spec.name not in skip]
         specs = [*obs_specs, self.action_spec]
-        raw = self.reader.read(position, sorted({k for s in specs for k in s.keys}))
-        obs = {spec.name: self._build(spec, raw, name) for spec in obs_specs}
+        shapes = self.obs_shapes
+        sizes = {
+            spec.terms[0].key: resized_shape(image_size, spec.name, shapes[spec.name])[:2]
+            for spec in obs_specs
+            if self._is_image(spec) and image_size is not None
+        }
+        raw = self.reader.read(position, sorted({k for s in specs for k in s.keys}), sizes)
+        obs = {spec.name: self._build(spec, raw, name, sizes) for spec in obs_specs}
         actions = self._build(self.action_spec, raw, name).astype(np.float32)
         rows = {"actions": len(actions), **{k: len(v) for k, v in obs.items()}}
         if len(set(rows.values())) > 1:
             raise ValueError(f"{self._where} {name}: keys have different row counts {rows}")
         return {"observations": obs, "actions": actions}
 
-    def _build(self, spec: KeySpec, raw: dict[str, np.ndarray], name: str) -> np.ndarray:
+    def _build(
+        self,
+        spec: KeySpec,
+        raw: dict[str, np.ndarray],
+        name: str,
+        sizes: Mapping[str, tuple[int, int]] | None = None,
+    ) -> np.ndarray:
         where = f"{self._where} {name}: {spec.name!r}"
         if spec is not self.action_spec and self._is_image(spec):
-            return _as_uint8_image(raw[spec.terms[0].key], where)
+            key = spec.terms[0].key
+            frames = _as_uint8_image(raw[key], where)
+            size = (sizes or {}).get(key)
+            return frames if size is None else resize_frames(frames, size)
         parts = []
         for term in spec.terms:
             value = term.take(np.asarray(raw[term.key]))
@@ -300,11 +319,14 @@ class DatasetSource:
         return value
 
     def iter_episodes(
-        self, min_length: int = 1, skip: Collection[str] = ()
+        self,
+        min_length: int = 1,
+        skip: Collection[str] = (),
+        image_size: ParsedImageSize | None = None,
     ) -> Iterator[dict[str, Any]]:
         """Episodes in order, one read at a time; those under ``min_length`` steps dropped;
         the observations named in ``skip`` not read (`agents.data` skips the cameras whose
-        frames are in a frame store already).
+        frames are in a frame store already); cameras resized to ``image_size``.
 
         Raises:
             ValueError: If every episode is shorter than ``min_length``, or images of one key
@@ -314,7 +336,7 @@ class DatasetSource:
         dropped = kept = 0
         names = [self.reader.episode_names[i] for i in self._chosen]
         for index, name in enumerate(names):
-            episode = self.episode(index, skip)
+            episode = self.episode(index, skip, image_size)
             for key, value in episode["observations"].items():
                 if value.dtype != np.uint8 or value.ndim != 4:
                     continue

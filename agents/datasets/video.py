@@ -2,8 +2,8 @@
 
 Decoding is per episode: `decode_frames` seeks to the keyframe before the episode's first
 timestamp and decodes forward only to its last, so memory holds one episode's frames
-(``T x H x W x 3`` bytes) and the decoder's few reference frames, never a whole file of
-several episodes.
+(``T x H x W x 3`` bytes, at the size asked for when frames are resized as they are decoded)
+and the decoder's few reference frames, never a whole file of several episodes.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.common.resize import resize_frames
 from agents.datasets.errors import DatasetFormatError
 from agents.datasets.optional import require
 
@@ -37,7 +38,13 @@ def _decode_hint(codec: str) -> str:
     )
 
 
-def decode_frames(path: Path, times: Sequence[float], codec: str, tolerance: float) -> np.ndarray:
+def decode_frames(
+    path: Path,
+    times: Sequence[float],
+    codec: str,
+    tolerance: float,
+    size: tuple[int, int] | None = None,
+) -> np.ndarray:
     """The frames shown at ``times`` (seconds from the file's start): ``(T, H, W, 3)`` uint8.
 
     Args:
@@ -45,6 +52,9 @@ def decode_frames(path: Path, times: Sequence[float], codec: str, tolerance: flo
         times: Increasing presentation times of the wanted frames, in seconds.
         codec: The codec the dataset declares (for the error message).
         tolerance: How far (seconds) a frame's time may be from the one asked for.
+        size: ``(H, W)`` to resize each frame to as it is decoded
+            (`agents.common.resize.resize_frames`), so the episode is never held at its
+            stored size; None keeps it.
 
     Raises:
         VideoDecodeError: If the file cannot be opened or decoded (naming the codec and the
@@ -81,6 +91,8 @@ def decode_frames(path: Path, times: Sequence[float], codec: str, tolerance: flo
                         f"(the next frame is at {t:.4f} s): timestamps and video disagree"
                     )
                 image = frame.to_ndarray(format="rgb24")
+                if size is not None:
+                    image = resize_frames(image, size)
                 if out is None:
                     out = np.empty((len(times), *image.shape), np.uint8)
                 out[found] = image

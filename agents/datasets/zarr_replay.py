@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 import zipfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -145,7 +145,9 @@ class ZarrReplayReader(FormatReader):
     def default_action_key(self) -> str:
         return "action"
 
-    def read(self, index: int, keys: Iterable[str]) -> dict[str, np.ndarray]:
+    def read(
+        self, index: int, keys: Iterable[str], sizes: Mapping[str, tuple[int, int]] | None = None
+    ) -> dict[str, np.ndarray]:
         start = int(self._ends[index - 1]) if index > 0 else 0
         end = int(self._ends[index])
         data = self._root["data"]

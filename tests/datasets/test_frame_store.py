@@ -76,6 +76,17 @@ def test_resize_refuses_what_is_not_uint8_frames():
         resize_frames(np.zeros((2, 8, 8, 3), np.float32), (4, 4))
 
 
+def test_video_frames_are_resized_as_they_are_decoded(tmp_path: Path):
+    folder = write_lerobot(episodes()[:1], tmp_path / "av1", fps=10, video_codec="av1")
+    source = open_dataset(folder)
+    full = source.episode(0)["observations"]
+    small = source.episode(0, image_size=SIZE)["observations"]
+    for key in CAMERAS:
+        assert full[key].shape == (LENGTHS[0], *SOURCE, 3)
+        np.testing.assert_array_equal(small[key], resize_frames(full[key], SIZE))
+    np.testing.assert_array_equal(small["state"], full["state"])
+
+
 def read(dataset: Path, cache: FrameCache | None, **options) -> Demonstrations:
     return Demonstrations.from_dataset(open_dataset(dataset), min_length=7, image_size=SIZE,
                                        frame_cache=cache, **options)  # fmt: skip
@@ -116,7 +127,7 @@ def test_store_is_reused_and_rebuilt_when_the_dataset_changes(dataset: Path, tmp
     asked: list[str] = []
     original = source.reader.read
     monkeypatch.setattr(
-        source.reader, "read", lambda i, keys: asked.extend(keys) or original(i, keys)
+        source.reader, "read", lambda i, keys, sizes: asked.extend(keys) or original(i, keys, sizes)
     )
     Demonstrations.from_dataset(source, min_length=7, image_size=SIZE, frame_cache=cache)
     assert not any("images" in key for key in asked), "a stored camera was decoded again"
@@ -146,11 +157,11 @@ def test_a_failed_build_leaves_no_file(dataset: Path, tmp_path: Path, monkeypatc
     source = open_dataset(dataset)
     calls = []
 
-    def read_two(index, keys):
+    def read_two(index, keys, sizes):
         calls.append(index)
         if len(calls) == 2:
             raise RuntimeError("disk gone")
-        return original(index, keys)
+        return original(index, keys, sizes)
 
     original = source.reader.read
     monkeypatch.setattr(source.reader, "read", read_two)
@@ -168,11 +179,11 @@ from agents.datasets.frame_store import FrameCache
 source = open_dataset(sys.argv[1])
 original, calls = source.reader.read, []
 
-def read(index, keys):
+def read(index, keys, sizes):
     calls.append(index)
     if len(calls) == 2:
         os.kill(os.getpid(), signal.SIGKILL)
-    return original(index, keys)
+    return original(index, keys, sizes)
 
 source.reader.read = read
 Demonstrations.from_dataset(source, image_size=(12, 20), frame_cache=FrameCache(sys.argv[2]))
