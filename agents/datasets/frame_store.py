@@ -7,7 +7,7 @@ training reads only the rows of each batch:
 
 - `FrameStore`: a read-only array-like over one ``.npy`` file (``shape``, ``dtype``,
   ``store[rows]`` for ints, slices and integer arrays of any shape). A gather reads just the
-  rows asked for with ``os.preadv`` (consecutive rows in one call) into a fresh array, so the
+  rows asked for (consecutive rows in one read) into a fresh array, so the
   process holds a batch's frames, not the file: the kernel's page cache keeps the rows read
   often and gives them back under memory pressure, and they are no part of the process's
   resident set (a ``np.memmap`` maps every page it has touched into it).
@@ -29,6 +29,7 @@ import hashlib
 import json
 import os
 import re
+import threading
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -96,7 +97,8 @@ class FrameStore:
         self.path = Path(path)
         self.shape, self.dtype, self._offset = _read_header(self.path)
         self._row_bytes = int(np.prod(self.shape[1:])) * self.dtype.itemsize
-        self._fd = os.open(self.path, os.O_RDONLY)
+        self._file = open(self.path, "rb", buffering=0)
+        self._lock = threading.Lock()  # a seek and its read go together
 
     @property
     def ndim(self) -> int:
@@ -147,13 +149,15 @@ class FrameStore:
         return out[inverse].reshape(*rows.shape, *self.shape[1:])
 
     def _read_into(self, view: memoryview, offset: int) -> None:
-        while len(view):
-            got = os.preadv(self._fd, [view], offset)
-            if got == 0:
-                raise OSError(f"{self.path}: ended early at byte {offset} (truncated?)")
-            view, offset = view[got:], offset + got
+        with self._lock:
+            self._file.seek(offset)
+            while len(view):
+                got = self._file.readinto(view)
+                if not got:
+                    raise OSError(f"{self.path}: ended early at byte {offset} (truncated?)")
+                view, offset = view[got:], offset + got
 
-    # A DataLoader worker gets its own descriptor (pickling reopens by path).
+    # A DataLoader worker gets its own file (pickling reopens it by path).
     def __getstate__(self) -> dict[str, Any]:
         return {"path": self.path}
 
@@ -161,10 +165,9 @@ class FrameStore:
         self.__init__(state["path"])
 
     def __del__(self) -> None:
-        fd = getattr(self, "_fd", None)
-        if fd is not None:
-            os.close(fd)
-            self._fd = None
+        file = getattr(self, "_file", None)
+        if file is not None:
+            file.close()
 
 
 class FrameStoreWriter:
