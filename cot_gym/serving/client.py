@@ -71,6 +71,9 @@ class PolicyClient:
 
     Attributes:
         spec: The served policy (`cot_gym.serving.PolicySpec`).
+        last_compute_ms: The time the last chunk call took on the server (checks and the
+            agent's call), in milliseconds: the rest of its latency is the network, the
+            encoding and the handing over between threads.
 
     Raises:
         PolicyConnectionError: From the constructor, if the server cannot be reached.
@@ -101,6 +104,7 @@ class PolicyClient:
         self._connection: ClientConnection | None = None
         self._closer = contextlib.ExitStack()
         self._next_id = 0
+        self.last_compute_ms: float | None = None
         self.spec: PolicySpec | None = None
         with self._lock:
             self._connect(time.monotonic() + (connect_timeout_s or self.timeout_s))
@@ -171,8 +175,9 @@ class PolicyClient:
         extra: dict[str, np.ndarray] | None = None,
     ) -> np.ndarray:
         arrays = {**window_arrays(flatten_obs(windows)), **(extra or {})}
-        _, reply = self._call({"op": op, **fields}, arrays)
-        chunks = reply.get("chunks")
+        header, answer = self._call({"op": op, **fields}, arrays)
+        self.last_compute_ms = header.get("compute_ms")
+        chunks = answer.get("chunks")
         tail = (self.horizon, self.action_dim)
         if chunks is None or chunks.ndim not in (2, 3) or chunks.shape[-2:] != tail:
             got = None if chunks is None else chunks.shape

@@ -7,8 +7,9 @@ frame, every request carrying an ``"id"`` its reply repeats:
   every connection; the client checks :data:`PROTOCOL_VERSION` and the policy's shapes.
 - ``{"op": "predict_chunks", "deterministic": bool}`` with arrays ``window/<key>``
   (``(n_obs_steps, *shape)`` or a batch ``(B, n_obs_steps, *shape)`` per flat observation
-  key) -> ``{"op": "chunks"}`` with the array ``chunks``, ``(horizon, A)`` or
-  ``(B, horizon, A)`` float32, in env units.
+  key) -> ``{"op": "chunks", "compute_ms": float}`` with the array ``chunks``,
+  ``(horizon, A)`` or ``(B, horizon, A)`` float32, in env units; ``compute_ms`` is the time
+  the request took on the server (checks and the agent's call), in milliseconds.
 - ``{"op": "predict_inpainted", "deterministic": bool, "max_guidance": float}`` with the
   windows and the arrays ``target`` and ``weights`` -> ``{"op": "chunks"}`` likewise.
 - Any request may instead get ``{"op": "error", "kind": "invalid_request" | "server_error",

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -147,8 +148,11 @@ class PolicyServer:
                 raise ValueError(
                     f"unknown op {op!r}; expected 'spec', 'predict_chunks' or 'predict_inpainted'"
                 )
+            begin = time.perf_counter()
             chunks = self._predict(op, header, arrays)
-            return encode({"op": "chunks", "id": request_id}, {"chunks": chunks})
+            compute_ms = 1e3 * (time.perf_counter() - begin)
+            return encode({"op": "chunks", "id": request_id, "compute_ms": compute_ms},
+                          {"chunks": chunks})  # fmt: skip
         except (ValueError, KeyError) as err:
             # str(KeyError) quotes its message; its first argument is the message itself.
             text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)

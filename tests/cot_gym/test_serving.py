@@ -315,6 +315,7 @@ def test_the_network_round_trip_is_counted_in_the_measured_delay(fresh, serve):
         for t in range(6):
             actions, state = runtime.predict(obs[None], state, np.array([t == 0]))
             obs, *_ = env.step(actions[0])
+        assert client.last_compute_ms >= 150  # the server's share, which it reports
     assert runtime.latencies_ms and min(runtime.latencies_ms) >= 150
     assert min(runtime.delays) >= 2  # ceil(>= 0.15 s x 10 Hz)
 
