@@ -246,3 +246,24 @@ def test_cli_image_size_refuses_other_forms(capsys):
         with pytest.raises(SystemExit):
             build_parser().parse_args(["train", "--image-size", *bad])
         assert "--image-size: expected H W, HxW or one size N" in capsys.readouterr().err
+
+
+def test_a_task_env_is_checked_against_the_resized_frames(dataset: Path):
+    import gymnasium as gym
+
+    from cot_gym.dataset_bridge import open_for_task
+
+    keys = ["observation.images.top=pixels", "observation.state=agent_pos"]
+    actions = gym.spaces.Box(-1, 1, (2,))
+
+    def env_space(size: tuple[int, int]) -> gym.spaces.Dict:
+        return gym.spaces.Dict({"pixels": gym.spaces.Box(0, 255, (*size, 3), np.uint8),
+                                "agent_pos": gym.spaces.Box(-1, 1, (2,))})  # fmt: skip
+
+    # An env at the resized size, or at the dataset's (predict resizes its frames), is fine.
+    for size in (SIZE, SOURCE):
+        open_for_task(str(dataset), "pusht", "pixels_agent_pos", env_space(size), actions,
+                      obs_keys=keys, image_size=SIZE)  # fmt: skip
+    with pytest.raises(ValueError, match=r"\(12, 20, 3\).*resized\) are not those.*\(8, 8, 3\)"):
+        open_for_task(str(dataset), "pusht", "pixels_agent_pos", env_space((8, 8)), actions,
+                      obs_keys=keys, image_size=SIZE)  # fmt: skip
