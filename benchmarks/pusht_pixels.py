@@ -8,6 +8,8 @@ U-Net, batch 64). Subcommands:
 
 - ``profile``: a training step of each candidate backbone on one thread (CPU and wall ms,
   median), and the chosen one's step split into batch, forward, backward and optimiser.
+- ``speedups``: the recipe's training step against channels-last, unfused-AdamW and
+  ``torch.compile`` variants, A/B in one process (alternating rounds, medians).
 - ``run``: ``pusht_recipe.py run`` with this recipe's defaults (any of its options may be
   given, e.g. ``--method cfm``, ``--resume``, ``--stop-at``); runs go to ``runs/pusht_pixels``.
 - ``conditions``: the image PCA and K-means conditions on the demos, with the memory and
@@ -190,6 +192,143 @@ def profile(args: argparse.Namespace) -> None:
     path = Path(args.out) / "profile.json"
     write_atomic(path, json.dumps(record, indent=2) + "\n")
     print(f"wrote {path}")
+
+
+#: Training-step variants ``speedups`` times against the recipe's own step.
+STEP_VARIANTS = ("recipe", "channels-last encoder", "unfused AdamW", "torch.compile")
+
+
+class StepVariants:
+    """Switches one agent's training step between `STEP_VARIANTS` in place: the
+    convolutional backbone in channels-last memory format (weights and input), AdamW
+    without its fused kernel (the recipe's is fused), or the encoder and U-Net compiled by
+    ``torch.compile`` (compiled on first use; `compile_s` is that first step's wall time)."""
+
+    def __init__(self, agent) -> None:
+        from agents.nets.conv import SmallConvNet
+
+        self.agent = agent
+        self.backbone = next(m for m in agent.policy.modules() if isinstance(m, SmallConvNet))
+        self.eager = (agent.policy.obs_encoder, agent.policy.net)
+        self.fused = agent.optimizer
+        settings = {k: self.fused.defaults[k] for k in ("lr", "betas", "eps", "weight_decay")}
+        self.unfused = torch.optim.AdamW(agent.policy.parameters(), **settings, fused=False)
+        self.compiled: tuple[Any, Any] | None = None
+        self.compile_s: float | None = None
+        self._hook = None
+
+    def set(self, variant: str) -> None:
+        policy = self.agent.policy
+        channels_last = variant == "channels-last encoder"
+        self.backbone.to(memory_format=torch.channels_last if channels_last else
+                         torch.contiguous_format)  # fmt: skip
+        if self._hook is not None:
+            self._hook.remove()
+            self._hook = None
+        if channels_last:
+            self._hook = self.backbone.register_forward_pre_hook(
+                lambda _, inputs: (inputs[0].contiguous(memory_format=torch.channels_last),)
+            )
+        self.agent.optimizer = self.unfused if variant == "unfused AdamW" else self.fused
+        if variant == "torch.compile" and self.compiled is None:
+            self.compiled = (torch.compile(self.eager[0]), torch.compile(self.eager[1]))
+        policy.obs_encoder, policy.net = (
+            self.compiled if variant == "torch.compile" else self.eager
+        )  # fmt: skip
+
+
+def speedups(args: argparse.Namespace) -> None:
+    """A/B of `STEP_VARIANTS` in one process on one thread: rounds of ``--steps`` timed
+    training steps per variant, the variants alternating within each round; medians."""
+    from torch.utils.data import default_convert
+
+    from agents.data import Demonstrations
+
+    torch.set_num_threads(1)
+    demos = synthetic_demos(args.episodes, args.episode_length)
+    agent = make_agent(None)
+    agent.learn(demos, 2, progress_bar=False)
+    windows = agent._setup(Demonstrations.from_dataset(demos))
+    builder = agent._batch_builder(windows, agent._prepare_training(windows))
+    trainer = agent._trainer(1)
+    switch = StepVariants(agent)
+    variants = [v for v in STEP_VARIANTS if not args.only or v in args.only]
+    load_before = os.getloadavg()[0]
+    # The same loss from the same weights and batch: the variants compute the same step.
+    probe = agent._to_device(default_convert(builder(np.random.default_rng(0))))
+    losses = {}
+    for variant in variants:
+        switch.set(variant)
+        begin = time.perf_counter()
+        torch.manual_seed(0)  # the same random crop for every variant
+        losses[variant] = float(trainer(probe))
+        if variant == "torch.compile":
+            trainer(probe).backward()  # compiles the backward graph too
+            agent.optimizer.zero_grad(set_to_none=True)
+            switch.compile_s = time.perf_counter() - begin
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    for r in range(args.rounds):
+        for variant in variants:
+            switch.set(variant)
+            for s in range(args.steps):
+                begin = time.process_time()
+                batch = agent._to_device(default_convert(builder(np.random.default_rng([r, s]))))
+                loss = trainer(batch)
+                agent.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                agent.optimizer.step()
+                agent.ema.update(agent.policy)
+                times[variant].append(1000 * (time.process_time() - begin))
+    recipe_ms = float(np.median(times["recipe"])) if "recipe" in times else None
+    rows = []
+    for variant in variants:
+        median = float(np.median(times[variant]))
+        rows.append({
+            "variant": variant, "cpu_ms_median": median, "cpu_ms_min": float(min(times[variant])),
+            "steps_timed": len(times[variant]),
+            "speedup": None if recipe_ms is None else recipe_ms / median,
+            "probe_loss": losses[variant],
+        })  # fmt: skip
+        print(json.dumps(rows[-1]), flush=True)
+    record = {
+        "machine": describe_machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "load_average": [load_before, os.getloadavg()[0]],
+        "rounds": args.rounds, "steps_per_round": args.steps, "compile_s": switch.compile_s,
+        "rows": rows,
+    }  # fmt: skip
+    path = Path(args.out) / "speedups.json"
+    write_atomic(path, json.dumps(record, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+def speedup_lines(record: dict[str, Any]) -> list[str]:
+    """The ``speedups`` A/B table."""
+    lines = [
+        "### Step variants, A/B",
+        "",
+        f"`python benchmarks/pusht_pixels.py speedups`, {record['machine']}, {record['date']}"
+        f"{_load(record)}: one agent, one process, one thread; {record['rounds']} rounds of "
+        f"{record['steps_per_round']} timed steps per variant, the variants alternating within "
+        "each round (so a change in the machine's load reaches all of them); a step is a whole "
+        "training step (batch, coupling, forward, backward, AdamW, EMA), CPU ms. *probe loss*: "
+        "the loss of one fixed batch from the same weights and crop, per variant (the same "
+        "computation)."
+        + ("" if record["compile_s"] is None else
+           f" `torch.compile`'s first step (compiling forward and backward) took "
+           f"{record['compile_s']:.0f} s."),
+        "",
+        "| variant | CPU ms / step, median | fastest | steps timed | speedup vs recipe "
+        "| probe loss |",
+        "|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in record["rows"]:
+        speedup = "" if r["speedup"] is None else f"{r['speedup']:.2f}x"
+        lines.append(
+            f"| {r['variant']} | {r['cpu_ms_median']:.1f} | {r['cpu_ms_min']:.1f} "
+            f"| {r['steps_timed']} | {speedup} | {r['probe_loss']:.6f} |"
+        )
+    return [*lines, ""]
 
 
 #: (coupling, K) rows of the conditions diagnostic, at the recipe's batch and 4x it.
@@ -593,7 +732,7 @@ def report(args: argparse.Namespace) -> None:
     runs = [r for r in all_runs if not r["config"]["name"].startswith(LEVER_PREFIX)]
     lever_runs = [r for r in all_runs if r["config"]["name"].startswith(LEVER_PREFIX)]
     measured = {}
-    for key in ("profile", "conditions"):
+    for key in ("profile", "conditions", "speedups"):
         path = root / f"{key}.json"
         measured[key] = (
             json.loads(path.read_text()) if path.exists() else _committed(committed, key)
@@ -648,6 +787,8 @@ def report(args: argparse.Namespace) -> None:
             lines += ["", "The recipe's step split (CPU ms, median): "
                       + ", ".join(f"{k} {v:.1f}" for k, v in phases.items()) + "."]  # fmt: skip
         lines.append("")
+    if measured["speedups"]:
+        lines += speedup_lines(measured["speedups"])
     cond = measured["conditions"]
     if cond:
         mem, pca = cond["memory"], cond["pca"]
@@ -796,6 +937,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--phase-repeats", type=int, default=20)
     p.add_argument("--only", nargs="*", default=None, help="candidate names to time")
     p.add_argument("--out", default=str(RUNS))
+    v = sub.add_parser("speedups", help="A/B of training-step variants, one process")
+    v.add_argument("--episodes", type=int, default=4, help="synthetic demos")
+    v.add_argument("--episode-length", type=int, default=100)
+    v.add_argument("--rounds", type=int, default=4, help="rounds, the variants alternating")
+    v.add_argument("--steps", type=int, default=6, help="timed steps per variant and round")
+    v.add_argument("--only", nargs="*", default=None, help="variant names to time")
+    v.add_argument("--out", default=str(RUNS))
     c = sub.add_parser("conditions", help="COT's image PCA + K-means conditions on the demos")
     c.add_argument("--episodes", type=int, default=1000)
     c.add_argument("--pool", type=int, default=1000)
@@ -813,7 +961,9 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--out", default=str(RUNS))
     r.add_argument("--results", default=str(RESULTS), help="folder the report is written to")
     args = parser.parse_args(argv)
-    {"profile": profile, "conditions": conditions, "report": report}[args.command](args)
+    commands = {"profile": profile, "speedups": speedups, "conditions": conditions,
+                "report": report}  # fmt: skip
+    commands[args.command](args)
 
 
 if __name__ == "__main__":
