@@ -261,7 +261,7 @@ def speedups(args: argparse.Namespace) -> None:
         switch.set(variant)
         begin = time.perf_counter()
         torch.manual_seed(0)  # the same random crop for every variant
-        losses[variant] = float(trainer(probe))
+        losses[variant] = trainer(probe).item()
         if variant == "torch.compile":
             trainer(probe).backward()  # compiles the backward graph too
             agent.optimizer.zero_grad(set_to_none=True)
