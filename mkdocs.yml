@@ -75,6 +75,7 @@ nav:
       - Real-time control: results/realtime.md
       - Real-time control, push-T pixels: results/realtime_pusht-pixels.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
+      - Policy server: results/serving.md
   - Reference:
       - Command line: cli.md
       - Agents: api/agents.md
@@ -83,4 +84,5 @@ nav:
       - Policies: api/policies.md
       - Tasks and environments: api/tasks.md
       - Collection and evaluation: api/evaluation.md
+      - Policy server: api/serving.md
       - Datasets: api/datasets.md

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import REPO, describe_machine, write_atomic, write_json
+from _common import REPO, describe_machine, kept_notes, write_atomic, write_json
 
 from cot_gym.serving import PolicyClient
 from cot_gym.serving.encoding import encode
@@ -48,6 +48,7 @@ from cot_gym.train import TrainSettings, load_agent, make_agent
 HORIZON, N_OBS, IMAGE = 16, 2, 96
 #: Seconds the `cot-gym serve` subprocess may take to print its URL.
 STARTUP_S = 180.0
+NOTES_MARKER = "<!-- notes: kept when the benchmark rewrites this file -->"
 
 
 def pixel_window(seed: int = 0) -> dict[str, np.ndarray]:
@@ -411,6 +412,9 @@ def markdown(result: dict[str, Any], command: str) -> str:
         "|---|---|",
         *(f"| {name} | {value:.0f} |" for name, value in result["breakdown"].items()),
         "",
+        "## Notes",
+        "",
+        NOTES_MARKER,
     ]
     return "\n".join(lines)
 
@@ -445,8 +449,9 @@ def main() -> None:
         f" --{k} {getattr(args, k)}" for k in ("calls", "warmup", "block")
         if getattr(args, k) != parser.get_default(k)
     )  # fmt: skip
-    text = markdown(result, command)
-    write_atomic(args.out / "serving.md", text)
+    path = args.out / "serving.md"
+    text = markdown(result, command) + kept_notes(path, NOTES_MARKER)
+    write_atomic(path, text)
     write_json(args.out / "serving.json", {**result, "machine": describe_machine()})
     print(text)
 

@@ -37,7 +37,7 @@ def test_site_builds_strict_with_the_api_reference_and_cli_help(tmp_path):
         assert f'id="{name}"' in agents, name
     # The command-line page is the parser's own help, one section per subcommand.
     cli = (site / "cli" / "index.html").read_text()
-    for verb in ("collect", "train", "eval", "export", "bench", "quickstart"):
+    for verb in ("collect", "train", "eval", "export", "serve", "bench", "quickstart"):
         assert f"usage: cot-gym {verb}" in cli, verb
     # Every results page is reachable from the site.
     for page in (ROOT / "docs" / "results").glob("*.md"):

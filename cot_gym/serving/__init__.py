@@ -5,11 +5,11 @@ the agent, `PolicyClient` is a `cot_gym.wrappers.runtimes.ChunkSource` that the 
 
 from cot_gym.serving.client import PolicyClient
 from cot_gym.serving.protocol import (
-    PolicyConnectionError,
     PolicyRequestError,
     PolicyServerError,
     PolicySpec,
-    PolicyTimeoutError,
+    ServerConnectionError,
+    ServerTimeoutError,
     ServingError,
 )
 from cot_gym.serving.server import DEFAULT_PORT, PolicyServer
@@ -17,11 +17,11 @@ from cot_gym.serving.server import DEFAULT_PORT, PolicyServer
 __all__ = [
     "DEFAULT_PORT",
     "PolicyClient",
-    "PolicyConnectionError",
     "PolicyRequestError",
     "PolicyServer",
     "PolicyServerError",
     "PolicySpec",
-    "PolicyTimeoutError",
+    "ServerConnectionError",
+    "ServerTimeoutError",
     "ServingError",
 ]

@@ -9,9 +9,9 @@ with a ``delay``.
 What each fault does:
 
 - Every call finishes within ``timeout_s``, connecting and sending included, or raises
-  `PolicyTimeoutError` (a `TimeoutError`) naming the server and the timeout; the connection
+  `ServerTimeoutError` (a `TimeoutError`) naming the server and the timeout; the connection
   is then dropped, so a late answer can never be taken for the next call's.
-- A server that is down, killed or restarted raises `PolicyConnectionError` (a
+- A server that is down, killed or restarted raises `ServerConnectionError` (a
   `ConnectionError`) at once, on the call in flight or the next one; each call after that
   tries to reconnect, and succeeds when the server is back (with the same policy: a server
   now serving another one raises `PolicyServerError`).
@@ -40,11 +40,11 @@ from agents.guidance import MAX_GUIDANCE
 from cot_gym.serving.encoding import FrameError, decode, encode
 from cot_gym.serving.protocol import (
     PROTOCOL_VERSION,
-    PolicyConnectionError,
     PolicyRequestError,
     PolicyServerError,
     PolicySpec,
-    PolicyTimeoutError,
+    ServerConnectionError,
+    ServerTimeoutError,
     window_arrays,
 )
 from cot_gym.serving.server import DEFAULT_PORT
@@ -76,13 +76,13 @@ class PolicyClient:
             encoding and the handing over between threads.
 
     Raises:
-        PolicyConnectionError: From the constructor, if the server cannot be reached.
-        PolicyTimeoutError: From the constructor, if it does not answer in time.
+        ServerConnectionError: From the constructor, if the server cannot be reached.
+        ServerTimeoutError: From the constructor, if it does not answer in time.
 
     Example:
         >>> client = PolicyClient("127.0.0.1", 8765, timeout_s=0.5)  # doctest: +SKIP
-        >>> with ThreadedRuntime(client, delay="measured") as runtime:
-        ...     action = runtime.act(obs)
+        >>> with ThreadedRuntime(client, "measured", control_hz=10.0, timeout_s=0.5) as rt:
+        ...     action = rt.act(obs)
     """
 
     def __init__(
@@ -193,7 +193,7 @@ class PolicyClient:
         """One request / reply within ``timeout_s``; raises the server's error as ours."""
         deadline = time.monotonic() + self.timeout_s
         if not self._lock.acquire(timeout=self.timeout_s):
-            raise PolicyTimeoutError(
+            raise ServerTimeoutError(
                 f"policy server {self.url}: another call on this client held it for the whole "
                 f"timeout_s={self.timeout_s:g} s"
             )
@@ -222,18 +222,18 @@ class PolicyClient:
             data = self._connection.recv(timeout=max(deadline - time.monotonic(), 0.0))
         except TimeoutError:
             self._drop()
-            raise PolicyTimeoutError(
+            raise ServerTimeoutError(
                 f"policy server {self.url} did not answer {op} within timeout_s="
                 f"{self.timeout_s:g} s; the connection is dropped and the next call reconnects"
             ) from None
         except (ConnectionClosed, OSError) as err:
             self._drop()
             if time.monotonic() >= deadline:  # the watchdog of `_send` cut a stuck send
-                raise PolicyTimeoutError(
+                raise ServerTimeoutError(
                     f"policy server {self.url} did not take the {op} request within "
                     f"timeout_s={self.timeout_s:g} s; the connection is dropped"
                 ) from err
-            raise PolicyConnectionError(
+            raise ServerConnectionError(
                 f"policy server {self.url} closed the connection during {op} ({err}): was it "
                 "stopped or restarted? The next call reconnects"
             ) from err
@@ -281,10 +281,10 @@ class PolicyClient:
                 compression=None, max_size=None, proxy=None,
             ))  # fmt: skip
         except TimeoutError:
-            raise PolicyTimeoutError(f"policy server {self.url} did not accept a connection "
+            raise ServerTimeoutError(f"policy server {self.url} did not accept a connection "
                                      f"within {remaining:.3g} s") from None  # fmt: skip
         except (OSError, InvalidHandshake, InvalidURI) as err:
-            raise PolicyConnectionError(f"cannot reach the policy server at {self.url}: "
+            raise ServerConnectionError(f"cannot reach the policy server at {self.url}: "
                                         f"{err}") from None  # fmt: skip
         reply, _ = self._exchange({"op": "spec"}, {}, deadline)
         data = reply.get("spec")

@@ -30,11 +30,11 @@ from agents.common.observations import step_obs_spaces
 __all__ = [
     "PROTOCOL_VERSION",
     "ObservationSpec",
-    "PolicyConnectionError",
     "PolicyRequestError",
     "PolicyServerError",
     "PolicySpec",
-    "PolicyTimeoutError",
+    "ServerConnectionError",
+    "ServerTimeoutError",
     "ServingError",
     "check_dtypes",
     "split_windows",
@@ -50,11 +50,11 @@ class ServingError(Exception):
     """Base of the errors a `cot_gym.serving.PolicyClient` raises."""
 
 
-class PolicyTimeoutError(ServingError, TimeoutError):
+class ServerTimeoutError(ServingError, TimeoutError):
     """The server did not answer within the client's timeout."""
 
 
-class PolicyConnectionError(ServingError, ConnectionError):
+class ServerConnectionError(ServingError, ConnectionError):
     """The server cannot be reached, or closed the connection during a request."""
 
 

@@ -25,15 +25,15 @@ from agents import CotAgent, DiffusionAgent
 from cot_gym.evaluate import evaluate
 from cot_gym.serving import (
     PolicyClient,
-    PolicyConnectionError,
     PolicyRequestError,
     PolicyServer,
     PolicyServerError,
-    PolicyTimeoutError,
+    ServerConnectionError,
+    ServerTimeoutError,
 )
 from cot_gym.serving.encoding import FrameError, decode, encode
 from cot_gym.tasks import get_task
-from cot_gym.wrappers import AsyncExecution, SimulatedRuntime
+from cot_gym.wrappers import AsyncExecution, SimulatedRuntime, ThreadedRuntime
 
 TASK = dataclasses.replace(get_task("pusht"), max_episode_steps=24)
 SEEDS = [3, 1, 4]
@@ -256,6 +256,23 @@ def test_an_evaluation_through_the_server_equals_the_in_process_one(join, fresh,
     )
 
 
+def test_the_threaded_runtime_executes_through_the_server_what_it_does_in_process(fresh, serve):
+    server = serve("cot")
+    actions = {}
+    with PolicyClient("127.0.0.1", server.port, timeout_s=20) as client:
+        for name, policy in (("served", client), ("in process", fresh("cot"))):
+            env = TASK.make_env()
+            obs, _ = env.reset(seed=5)
+            executed = []
+            with ThreadedRuntime(policy, 2, timeout_s=20) as runtime:
+                runtime.reset()
+                for _ in range(12):
+                    executed.append(runtime.act(obs))
+                    obs, *_ = env.step(executed[-1])
+            actions[name] = np.stack(executed)
+    np.testing.assert_array_equal(actions["served"], actions["in process"])
+
+
 # ----------------------------------------------------------------------------------- faults
 
 
@@ -292,7 +309,7 @@ def test_a_slow_server_raises_a_timeout_and_survives_the_client_leaving(fresh, s
     server = serve(agent)
     client = PolicyClient("127.0.0.1", server.port, timeout_s=0.3)
     start = time.monotonic()
-    with pytest.raises(PolicyTimeoutError, match=rf"{server.url} did not answer predict_chunks "
+    with pytest.raises(ServerTimeoutError, match=rf"{server.url} did not answer predict_chunks "
                        "within timeout_s=0.3 s") as caught:  # fmt: skip
         client.predict_chunks(windows(), True)
     assert isinstance(caught.value, TimeoutError)
@@ -323,7 +340,7 @@ def test_the_network_round_trip_is_counted_in_the_measured_delay(fresh, serve):
 def test_an_unreachable_server_raises_a_connection_error_at_once():
     port = free_port()
     start = time.monotonic()
-    with pytest.raises(PolicyConnectionError, match=rf"cannot reach the policy server at "
+    with pytest.raises(ServerConnectionError, match=rf"cannot reach the policy server at "
                        rf"ws://127.0.0.1:{port}") as caught:  # fmt: skip
         PolicyClient("127.0.0.1", port, timeout_s=5)
     assert isinstance(caught.value, ConnectionError) and time.monotonic() - start < 2
@@ -437,7 +454,7 @@ def test_cot_gym_serve_answers_and_stops_on_sigterm(serve_process, fresh):
         np.testing.assert_allclose(remote, local, rtol=0, atol=1e-5)
         server.process.send_signal(signal.SIGTERM)
         assert server.process.wait(timeout=30) == 0
-        with pytest.raises(PolicyConnectionError):
+        with pytest.raises(ServerConnectionError):
             client.predict_chunks(pixel_windows())
 
 
@@ -451,10 +468,10 @@ def test_a_killed_server_raises_within_the_timeout_and_the_client_reconnects(ser
     server.process.kill()
     server.process.wait(timeout=30)
     start = time.monotonic()
-    with pytest.raises(PolicyConnectionError, match=f"ws://127.0.0.1:{server.port}"):
+    with pytest.raises(ServerConnectionError, match=f"ws://127.0.0.1:{server.port}"):
         client.predict_chunks(windows())
     assert time.monotonic() - start < client.timeout_s
-    with pytest.raises(PolicyConnectionError, match="cannot reach the policy server"):
+    with pytest.raises(ServerConnectionError, match="cannot reach the policy server"):
         client.predict_chunks(windows())  # still down: each call tries again, and says so
     serve_process("cot", port=server.port)
     chunk = client.predict_chunks(windows(), deterministic=True)
@@ -476,7 +493,7 @@ def test_a_frozen_server_times_out_sending_and_connecting_then_serves_again(serv
             (lambda: client.predict_chunks(pixel_windows()), "did not accept a connection"),
         ]:
             start = time.monotonic()
-            with pytest.raises(PolicyTimeoutError, match=stage):
+            with pytest.raises(ServerTimeoutError, match=stage):
                 call()
             assert time.monotonic() - start < client.timeout_s + 0.5
     finally:
