@@ -1,7 +1,7 @@
 """`PolicyClient`: a policy served by `cot_gym.serving.PolicyServer`, as a `ChunkSource`.
 
-The client does the whole network round trip inside ``predict_chunks`` /
-``predict_inpainted``, so the runtimes (`cot_gym.wrappers.SimulatedRuntime`,
+The client does the whole network round trip inside ``predict_chunks`` (and
+``predict_inpainted``, ``predict_prefixed``), so the runtimes (`cot_gym.wrappers.SimulatedRuntime`,
 `cot_gym.wrappers.ThreadedRuntime`), which time those calls, count the network in the
 measured delay, and `cot_gym.evaluate.evaluate` takes the client wherever it takes an agent
 with a ``delay``.
@@ -59,8 +59,8 @@ WATCHDOG_BYTES = 64 * 1024
 
 
 class PolicyClient:
-    """The chunks of a remote policy: ``horizon``, ``n_obs_steps``, ``n_action_steps`` and
-    the observation keys come from the server when the client connects.
+    """The chunks of a remote policy: ``horizon``, ``n_obs_steps``, ``n_action_steps``,
+    ``prefix_rows`` and the observation keys come from the server when the client connects.
 
     Args:
         host: The server's address.
@@ -111,6 +111,7 @@ class PolicyClient:
         spec = self.spec
         self.horizon, self.n_obs_steps = spec.horizon, spec.n_obs_steps
         self.n_action_steps, self.action_dim = spec.n_action_steps, spec.action_dim
+        self.prefix_rows = spec.prefix_rows
 
     @property
     def connected(self) -> bool:
@@ -152,6 +153,27 @@ class PolicyClient:
         fields = {"deterministic": bool(deterministic), "max_guidance": float(max_guidance)}
         extra = {"target": np.asarray(target), "weights": np.asarray(weights)}
         return self._chunks("predict_inpainted", windows, fields, extra)
+
+    def predict_prefixed(
+        self,
+        windows: Any,
+        prefix: np.ndarray,
+        n_known: int | np.ndarray,
+        deterministic: bool = False,
+    ) -> np.ndarray:
+        """Chunks continuing their first ``n_known`` rows of ``prefix``, as
+        `agents.CotAgent.predict_prefixed` computes them (an agent trained with
+        ``prefix_rows``; see `prefix_rows`), on the server.
+
+        Args:
+            windows: As in `predict_chunks`.
+            prefix: ``(horizon, A)`` or ``(B, horizon, A)`` in env units.
+            n_known: Known rows, an int or ``(B,)`` ints in ``0 .. prefix_rows``.
+            deterministic: As in `predict_chunks`.
+        """
+        extra = {"prefix": np.asarray(prefix), "n_known": np.asarray(n_known)}
+        return self._chunks("predict_prefixed", windows,
+                            {"deterministic": bool(deterministic)}, extra)  # fmt: skip
 
     def close(self) -> None:
         """Close the connection (idempotent; a later call would reconnect)."""

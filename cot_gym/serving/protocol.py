@@ -12,6 +12,9 @@ frame, every request carrying an ``"id"`` its reply repeats:
   the request took on the server (checks and the agent's call), in milliseconds.
 - ``{"op": "predict_inpainted", "deterministic": bool, "max_guidance": float}`` with the
   windows and the arrays ``target`` and ``weights`` -> ``{"op": "chunks"}`` likewise.
+- ``{"op": "predict_prefixed", "deterministic": bool}`` with the windows and the arrays
+  ``prefix`` and ``n_known`` (an int, 0-d, or one per window) -> ``{"op": "chunks"}``
+  likewise (an agent trained with ``prefix_rows``).
 - Any request may instead get ``{"op": "error", "kind": "invalid_request" | "server_error",
   "message": str}``: the request was refused (bad observation, bad frame), or the policy
   failed on the server.
@@ -87,6 +90,8 @@ class PolicySpec:
         n_obs_steps: Frames of an observation window.
         n_action_steps: Rows executed per chunk.
         action_dim: Action size A.
+        prefix_rows: Known leading rows the agent was trained to continue
+            (``predict_prefixed``; 0: none).
         max_message_bytes: The largest request frame the server accepts.
         observations: Flat observation key (nested keys joined with ``/``, a plain array
             under ``"obs"``) -> its `ObservationSpec`.
@@ -99,6 +104,7 @@ class PolicySpec:
     n_obs_steps: int
     n_action_steps: int
     action_dim: int
+    prefix_rows: int
     max_message_bytes: int
     observations: dict[str, ObservationSpec]
     protocol: int = PROTOCOL_VERSION
@@ -118,8 +124,8 @@ class PolicySpec:
             dtype = "uint8" if image else (None if space is None else space.dtype.name)
             observations[key] = ObservationSpec(tuple(shape), dtype, image)
         return cls(type(agent).__name__, label, agent.horizon, agent.n_obs_steps,
-                   agent.n_action_steps, agent.action_dim, max_message_bytes,
-                   observations)  # fmt: skip
+                   agent.n_action_steps, agent.action_dim, agent.config.prefix_rows,
+                   max_message_bytes, observations)  # fmt: skip
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -144,10 +144,9 @@ class PolicyServer:
             op = header.get("op")
             if op == "spec":
                 return encode({"op": "spec", "id": request_id, "spec": self.spec.to_json()})
-            if op not in ("predict_chunks", "predict_inpainted"):
-                raise ValueError(
-                    f"unknown op {op!r}; expected 'spec', 'predict_chunks' or 'predict_inpainted'"
-                )
+            if op not in ("predict_chunks", "predict_inpainted", "predict_prefixed"):
+                raise ValueError(f"unknown op {op!r}; expected 'spec', 'predict_chunks', "
+                                 "'predict_inpainted' or 'predict_prefixed'")  # fmt: skip
             begin = time.perf_counter()
             chunks = self._predict(op, header, arrays)
             compute_ms = 1e3 * (time.perf_counter() - begin)
@@ -172,6 +171,13 @@ class PolicyServer:
         if op == "predict_chunks":
             with self._policy_lock:
                 return self.agent.predict_chunks(windows, deterministic)
+        if op == "predict_prefixed":
+            prefix, n_known = _needed(op, arrays, "prefix", "n_known")
+            if n_known.dtype.kind not in "iu":
+                raise ValueError(f"n_known must be integers, got {n_known.dtype}")
+            known = int(n_known) if n_known.ndim == 0 else n_known
+            with self._policy_lock:
+                return self.agent.predict_prefixed(windows, prefix, known, deterministic)
         guidance = header.get("max_guidance")
         if (
             isinstance(guidance, bool)
@@ -179,13 +185,10 @@ class PolicyServer:
             or not (math.isfinite(guidance) and guidance >= 0)
         ):
             raise ValueError(f"max_guidance must be a finite number >= 0, got {guidance!r}")
-        missing = [name for name in ("target", "weights") if name not in arrays]
-        if missing:
-            raise ValueError(f"predict_inpainted needs the arrays 'target' and 'weights'; "
-                             f"{missing} missing")  # fmt: skip
+        target, weights = _needed(op, arrays, "target", "weights")
         with self._policy_lock:
-            return self.agent.predict_inpainted(windows, arrays["target"], arrays["weights"],
-                                                deterministic, float(guidance))  # fmt: skip
+            return self.agent.predict_inpainted(windows, target, weights, deterministic,
+                                                float(guidance))  # fmt: skip
 
     def _handle(self, connection: ServerConnection) -> None:
         try:
@@ -200,3 +203,11 @@ class PolicyServer:
             # A client that timed out or was stopped mid-request: nothing to answer.
             logger.info("policy server: client %s left mid-request (%s)", peer, closed)
         logger.info("policy server: client %s disconnected", peer)
+
+
+def _needed(op: str, arrays: dict[str, np.ndarray], *names: str) -> list[np.ndarray]:
+    """``arrays[name]`` for each of ``names``; a ValueError naming those missing."""
+    missing = [name for name in names if name not in arrays]
+    if missing:
+        raise ValueError(f"{op} needs the arrays {list(names)}; {missing} missing")
+    return [arrays[name] for name in names]

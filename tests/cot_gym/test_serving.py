@@ -85,9 +85,12 @@ def image_episodes(n: int = 3, length: int = 12) -> list[dict]:
 @functools.cache
 def saved_agent(kind: str, folder: str) -> str:
     """A tiny agent trained for a few steps, saved: ``cot`` / ``dp`` on push-T states,
-    ``pixels`` (a COT CNN) on 16 x 16 images and a position, ``short`` a horizon-4 COT."""
+    ``pixels`` (a COT CNN) on 16 x 16 images and a position, ``short`` a horizon-4 COT,
+    ``prefix`` a COT trained to continue known rows."""
     cls = DiffusionAgent if kind == "dp" else CotAgent
     extra = {"nfe": 4} if kind == "dp" else {"n_clusters": 4}
+    if kind == "prefix":  # trained to continue up to 3 known rows (join="prefix")
+        extra["prefix_rows"] = 3
     policy, kwargs, data = "MlpPolicy", TINY, pusht_episodes
     if kind == "pixels":
         kwargs = {"preset": "tiny", "obs_encoder_kwargs": {"crop_shape": (12, 12)}}
@@ -240,16 +243,18 @@ def test_dict_pixel_observations_round_trip_exactly(fresh, serve):
             np.testing.assert_array_equal(remote, local.predict_chunks(window))
 
 
-@pytest.mark.parametrize("join", ["switch", "rtc"])
+@pytest.mark.parametrize("join", ["switch", "rtc", "prefix"])
 def test_an_evaluation_through_the_server_equals_the_in_process_one(join, fresh, serve):
-    server = serve("cot")
+    kind = "prefix" if join == "prefix" else "cot"
+    server = serve(kind)
     run = functools.partial(
         evaluate, task=TASK, seeds=SEEDS, n_envs=2, vectorization="sync", tv_max_iter=0,
         delay=2, execution=AsyncExecution(join=join),
     )  # fmt: skip
     with PolicyClient("127.0.0.1", server.port, timeout_s=20) as client:
+        assert client.prefix_rows == (3 if kind == "prefix" else 0)
         remote = run(client)
-    local = run(fresh("cot"))
+    local = run(fresh(kind))
     assert remote.episodes == local.episodes  # rewards, coverages, lengths, bit for bit
     assert (
         remote.realtime["delays"] == local.realtime["delays"] == [2] * len(local.realtime["delays"])
