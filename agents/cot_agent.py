@@ -23,6 +23,8 @@ from agents.prefix import known_rows, masked_mse, prefixed_field, with_prefix
 
 #: Images are PCA-encoded this many frames at a time (bounded memory).
 _PCA_CHUNK = 1024
+#: Frames normalised at a time into `_image_frames`' result.
+_NORMALIZE_ROWS = 256
 
 
 class CotAgent(BaseAgent):
@@ -231,11 +233,22 @@ class CotAgent(BaseAgent):
 
 
 def _image_frames(windows: WindowDataset, rows: np.ndarray) -> np.ndarray:
-    """Normalised frames ``(len(rows), sum_cameras C*H*W)``, cameras concatenated."""
+    """Normalised frames ``(len(rows), sum_cameras C*H*W)`` float32, cameras side by side.
+
+    Filled `_NORMALIZE_ROWS` rows of one camera at a time: the PCA fit loads thousands of
+    frames at once, and memory then holds the result and one slice's float copy, not a copy
+    per camera besides it (nor every frame, when they come from a frame store).
+    """
     images = windows.demos.observations
-    parts = [normalize_image(images[k][rows]).reshape(len(rows), -1) for k in windows.image_keys]
-    # One camera: no concatenation copy (the PCA fit loads thousands of frames at once).
-    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+    widths = [int(np.prod(images[k].shape[1:])) for k in windows.image_keys]
+    out = np.empty((len(rows), sum(widths)), np.float32)
+    start = 0
+    for key, width in zip(windows.image_keys, widths, strict=True):
+        for lo, hi in _chunks(len(rows), _NORMALIZE_ROWS):
+            frames = normalize_image(images[key][rows[lo:hi]])
+            out[lo:hi, start : start + width] = frames.reshape(hi - lo, width)
+        start += width
+    return out
 
 
 def _chunks(n: int, size: int) -> list[tuple[int, int]]:

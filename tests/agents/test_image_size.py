@@ -94,3 +94,22 @@ def test_bad_settings_are_refused():
         CotAgent(image_size={"top": "96"})
     with pytest.raises(ValueError, match="frame_store must be True, False or a cache folder"):
         CotAgent(frame_store=3)
+
+
+def test_pca_frames_are_the_cameras_side_by_side():
+    """COT's PCA input, filled a slice at a time, is every camera's normalised frames."""
+    from agents.common.normalize import normalize_image
+    from agents.cot_agent import _image_frames
+    from agents.data import Demonstrations, WindowDataset
+
+    rng = np.random.default_rng(0)
+    n = 600  # more rows than one slice
+    cameras = {"a": rng.integers(0, 256, (n, 6, 5, 3), np.uint8),
+               "b": rng.integers(0, 256, (n, 4, 4, 1), np.uint8)}  # fmt: skip
+    demos = Demonstrations({**cameras, "s": rng.normal(size=(n, 2))}, np.zeros((n, 2), np.float32),
+                           np.array([n]))  # fmt: skip
+    windows = WindowDataset(demos, 16, 2, 8)
+    rows = rng.permutation(n)[:550]
+    expected = np.concatenate([normalize_image(v[rows]).reshape(550, -1) for v in cameras.values()],
+                              axis=1)  # fmt: skip
+    np.testing.assert_array_equal(_image_frames(windows, rows), expected)
