@@ -18,7 +18,7 @@ from _stats import compare
 
 from cot_gym.train import EVAL_SEED
 
-#: 3D Diffusion Policy's published success per group [%] (point-cloud observations).
+#: 3D Diffusion Policy's published success per group [%] (10 demos, point-cloud observations).
 DP3_ANCHORS = {"easy": 90.9, "medium": 72.7, "hard": 38.0}
 #: The published one-step anchors: means over their own Adroit + Meta-World task sets [%].
 ONE_STEP_ANCHORS = (
@@ -222,10 +222,10 @@ def markdown(results: dict[str, Any], command: str) -> str:
         "",
         "Success [%]: per training seed the mean over the group's tasks with every cell done "
         "at that seed, then the mean over seeds ± its standard error (none for one seed). "
-        "DP3: 3D Diffusion Policy's published group mean on point clouds.",
+        "DP3: 3D Diffusion Policy's published group mean (10 demos, point clouds).",
         "",
         "| group | tasks done / in group | CPU min |" + "".join(f" {h} |" for h in grid)
-        + " DP3 (point clouds) |",
+        + " DP3, 10 demos (point clouds) |",
         "|---|---|---|" + "---|" * (len(grid) + 1),
     ]  # fmt: skip
     for group, g in s["groups"].items():
@@ -309,7 +309,13 @@ def plot(results: dict[str, Any], path: Path) -> None:
                     label=METHODS[method],
                 )
         if group in DP3_ANCHORS:
-            ax.axhline(DP3_ANCHORS[group], color="gray", ls="--", lw=1, label="DP3 (point clouds)")
+            ax.axhline(
+                DP3_ANCHORS[group],
+                color="gray",
+                ls="--",
+                lw=1,
+                label="DP3, 10 demos (point clouds)",
+            )
         done = ", ".join(f"s{k} {n}" for k, n in g["done_per_seed"].items())
         ax.set_title(f"{group} ({done} of {g['included']} tasks)", fontsize=9)
         ax.set_xscale("log")
