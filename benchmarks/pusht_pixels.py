@@ -588,25 +588,27 @@ def lever_run_lines(runs: list[dict[str, Any]], levers: list[dict[str, Any]]) ->
     lines = [
         "### COT's levers: short training runs",
         "",
-        "Each: `python benchmarks/pusht_pixels.py run --name NAME --method METHOD --steps "
-        "STEPS --eval-every STEPS` with the lever's options (`--rows-per-cluster`, "
-        "`--n-clusters`, `--gamma`), the recipe otherwise (its 1000 demos, batch, learning "
-        "rate; warm-up and cosine decay over the run's own steps), one training seed; the final "
-        "EMA model on the 50 held-out seeds, coverage / success. *straightness* is the Euler "
-        "NFE 1 chunk's distance from the dopri5 chunk (below).",
+        "Each: `python benchmarks/pusht_pixels.py run --name NAME --method METHOD --seed SEED "
+        "--episodes DEMOS --steps STEPS --eval-every STEPS` with the lever's options "
+        "(`--rows-per-cluster`, `--n-clusters`, `--gamma`), the recipe otherwise (batch, "
+        "learning rate; warm-up and cosine decay over the run's own steps), on the first DEMOS "
+        "of the 1000 collected demos; the final EMA model on the 50 held-out seeds, coverage "
+        "/ success. *pairs vs independent*: the lever's row of the pair table above; "
+        "*straightness*: the Euler NFE 1 chunk's distance from the dopri5 chunk (below).",
         "",
-        "| run | method | K | rows per cluster | gamma | pairs vs independent | steps "
-        "| train CPU min | euler-1 | midpoint-2 | straightness, euler-1 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | method | seed | demos | K | rows per cluster | gamma | pairs vs independent "
+        "| steps | train CPU min | euler-1 | midpoint-2 | straightness, euler-1 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         c, last = r["config"], r["points"][-1]
         cot = c["method"] == "cot"
-        pairs = ratio.get(_lever_key(c)) if cot else None
+        # Independent pairing is the reference length itself.
+        pairs = ratio.get(_lever_key(c)) if cot else 1.0 if c["method"] == "cfm" else None
         straight = r.get("straightness", {}).get("euler-1", {}).get("distance")
         lines.append(
-            f"| {c['name']} | {c['method']} | {clusters(c) or ''} "
-            f"| {(c.get('rows_per_cluster') or 'uniform') if cot else ''} "
+            f"| {c['name']} | {c['method']} | {c['seed']} | {c['episodes']} "
+            f"| {clusters(c) or ''} | {(c.get('rows_per_cluster') or 'uniform') if cot else ''} "
             f"| {_gamma(c.get('gamma')) if cot else ''} "
             f"| {'' if pairs is None else f'{pairs:.3f}'} | {last['step']} "
             f"| {last['train_cpu_s'] / 60:.1f} | {pusht_recipe._cell(last, 'euler-1')} "
@@ -634,9 +636,9 @@ def straightness_lines(runs: list[dict[str, Any]]) -> list[str]:
         f"{first['units']}; per dimension (x, y) the same over the chunk rows. 0 is a "
         "straight flow, where one Euler step is exact.",
         "",
-        "| run | method | K | step | euler-1 distance | euler-1 per dimension (x, y) "
+        "| run | method | seed | K | step | euler-1 distance | euler-1 per dimension (x, y) "
         "| midpoint-2 distance | dopri5 NFE per batch of 64 | euler-1 coverage at that step |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         c, m = r["config"], r["straightness"]
@@ -644,7 +646,7 @@ def straightness_lines(runs: list[dict[str, Any]]) -> list[str]:
         point = next((p for p in r["points"] if p["step"] == m["step"]), None)
         coverage = point["euler-1"]["coverage"] if point and "euler-1" in point else None
         lines.append(
-            f"| {c['name']} | {c['method']} | {clusters(c) or ''} | {m['step']} "
+            f"| {c['name']} | {c['method']} | {c['seed']} | {clusters(c) or ''} | {m['step']} "
             f"| {euler['distance']:.3f} "
             f"| {', '.join(f'{v:.3f}' for v in euler['per_dimension'])} "
             f"| {mid['distance']:.3f} | {euler['reference_nfe']:.0f} "
@@ -749,7 +751,8 @@ def report(args: argparse.Namespace) -> None:
         "# push-T from pixels on a CPU budget",
         "",
         "Written by `python benchmarks/pusht_pixels.py report` from `runs/pusht_pixels` "
-        "(`profile`, `conditions` and the runs of `benchmarks/run_pusht_pixels.sh`). "
+        "(`profile`, `speedups`, `conditions`, `straightness`, the runs of "
+        "`benchmarks/run_pusht_pixels.sh` and the levers' short runs). "
         f"Recipe (`cot_gym.tasks.PUSHT_PIXEL_CPU_RECIPE`): `CnnUnetPolicy` with "
         f"`policy_kwargs={json.dumps(recipe['policy_kwargs'])}` (the `SmallConvNet` backbone "
         "of `agents/nets/conv.py`: 4x4 patchify stem, 3x3 stride-2 convolutions, GroupNorm, "

@@ -77,7 +77,7 @@ def test_run_conditions_and_report(tmp_path):
         assert heading in report
     assert "| tiny | cot | 4 | 20 (20) |" in report
     # The lever's run is in the levers' table, not among the learning curves.
-    assert "| lever-m4 | cot | 4 | 4 | adaptive |" in report
+    assert "| lever-m4 | cot | 0 | 3 | 4 | 4 | adaptive |" in report
     assert "| EMA encoder | 64 | 16 | adaptive |" in report
     assert "| lever-m4 | cot | 4 | 10 (10) |" not in report
     assert (results / "pusht_pixels.png").stat().st_size > 0
