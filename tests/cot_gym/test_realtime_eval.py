@@ -131,17 +131,31 @@ def test_every_task_states_its_control_rate():
 
 
 class RecordingSource:
-    """An agent's chunk calls, each kept with the step it was requested at."""
+    """An agent's chunks, in the order they were computed."""
 
     def __init__(self, agent):
-        self.agent, self.step, self.chunks = agent, 0, []
+        self.agent, self.chunks = agent, []
         self.horizon, self.n_obs_steps = agent.horizon, agent.n_obs_steps
         self.n_action_steps = agent.n_action_steps
 
     def predict_chunks(self, windows, deterministic=False):
         chunks = self.agent.predict_chunks(windows, deterministic)
-        self.chunks.append((self.step, chunks[0]))
+        self.chunks.append(chunks[0])
         return chunks
+
+
+def recording_requests(scheduler, steps: list[int]):
+    """``scheduler.request`` that also notes each request's step (in the caller's thread:
+    a threaded runtime computes the chunk later, in its own)."""
+    request = scheduler.request
+
+    def noted(*args, **kwargs):
+        made = request(*args, **kwargs)
+        if made is not None:
+            steps.append(made.step)
+        return made
+
+    return noted
 
 
 @pytest.mark.parametrize("runtime_kind", ["simulated", "threaded"])
@@ -155,23 +169,27 @@ def test_each_executed_action_comes_from_the_last_chunk_arrived_delay_steps_afte
     obs, _ = env.reset(seed=5)
     simulated = SimulatedRuntime(source, delay, execution)
     threaded = ThreadedRuntime(source, delay, execution, timeout_s=30)
+    threaded.scheduler.request = recording_requests(threaded.scheduler, steps := [])
     state, executed = None, []
     for t in range(20):
-        source.step = t
         if runtime_kind == "threaded":
             action = threaded.act(obs)
         else:
             batch, state = simulated.predict(obs[None], state, np.array([t == 0]))
+            if t == 0:
+                state[0].request = recording_requests(state[0], steps)
+                steps.append(0)  # the first request was made before the recording began
             action = batch[0]
         executed.append(action)
         obs, *_ = env.step(action)
     threaded.close()
-    assert len(source.chunks) >= 4
+    assert len(source.chunks) == len(steps) >= 4
     # The oracle: the chunk requested at r joins at r + delay (the episode's first at once);
     # step t runs row To - 1 + t - r of the last chunk joined, or holds once its rows run out.
     to = source.n_obs_steps
+    requested = list(zip(steps, source.chunks, strict=True))
     for t, action in enumerate(executed):
-        joined = [(r, c) for r, c in source.chunks if (r if r == 0 else r + delay) <= t]
+        joined = [(r, c) for r, c in requested if (r if r == 0 else r + delay) <= t]
         r, chunk = joined[-1]
         start = r if r == 0 else r + delay
         if t < start + execution.n_action_steps:
