@@ -138,8 +138,8 @@ class TrainConfig:
             clean, replace the noisy ones the network sees, the network is told ``k``, and the
             loss is on the other rows (`agents.prefix`). Then ``predict_prefixed`` and
             ``join="prefix"`` condition on the rows a robot executes while a chunk is
-            computed, at no inference cost. Set it to ``n_obs_steps - 1`` plus the largest
-            delay expected (0: off).
+            computed, with the network calls of a plain chunk. Set it to
+            ``n_obs_steps - 1`` plus the largest delay expected (0: off).
         image_size: Resize camera frames as they are read: one int (square), ``(H, W)``, or
             a dict of camera key -> either (`agents.common.resize`; Pillow's antialiased
             bilinear). The network is built for that size, and `predict` resizes frames of

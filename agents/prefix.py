@@ -9,7 +9,8 @@ trains the policy on the case directly: each training chunk's first ``k`` rows (
 uniform in ``0 .. prefix_rows``) are given clean in the sample the network sees, the
 network is told ``k`` (`agents.policies.ChunkPolicy`), and the loss is on the other rows.
 At run time the executed prefix is put in place of those rows at every network call, so it
-is a condition, not a target to steer towards, and a chunk costs what a plain one does.
+is a condition, not a target to steer towards, and a chunk takes the network calls of a
+plain one (no backward pass).
 
 Chunks are ``(B, horizon, A)`` tensors in the agent's normalised action space.
 """

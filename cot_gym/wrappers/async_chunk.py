@@ -39,8 +39,8 @@ Joining the new chunk with the one executing (``join``):
   same weighted target is kept (Bidirectional Decoding's backward coherence).
 - ``"prefix"``: for a policy trained with ``prefix_rows`` (`agents.prefix`), the frozen rows
   (executed, and executing while the chunk is computed) are given to the policy as a known
-  prefix it continues (``predict_prefixed``), at the cost of a plain chunk; as many as it
-  was trained with.
+  prefix it continues (``predict_prefixed``), with the network calls of a plain chunk; as
+  many as it was trained with.
 """
 
 from __future__ import annotations
