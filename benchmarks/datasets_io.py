@@ -12,6 +12,13 @@
 Writes ``docs/results/datasets.md`` and ``.json``.
 
     python benchmarks/datasets_io.py --episodes 20 --steps 300 --eval-episodes 20
+
+``--large E T C H W`` measures instead camera datasets larger than memory
+(`benchmarks/_large_cameras.py`): a synthetic LeRobot folder of ``E`` episodes x ``T``
+frames x ``C`` cameras of ``H x W`` trained at 96x96 in memory and from a frame store (peak
+memory, step time, the store's one-off cost), added to the report of the last run.
+
+    python benchmarks/datasets_io.py --large 50 500 2 480 640 --large-steps 60
 """
 
 from __future__ import annotations
@@ -186,7 +193,62 @@ def report(record: dict[str, Any]) -> str:
     info = record["training"]["LeRobot v3.0 (AV1)"]["dataset_info"]
     lines += ["", f"The agent records what it learned from: `dataset_info` gives fps "
               f"{info['fps']:g} and keys `{info['obs_keys']}`.", ""]  # fmt: skip
+    if "large_cameras" in record:
+        lines += large_report(record["large_cameras"], record["large_command"])
     return "\n".join(lines)
+
+
+def large_report(large: dict[str, Any], command: str) -> list[str]:
+    """The section of `benchmarks/_large_cameras.py`'s measurements."""
+    size, export, runs = large["size"], large["export"], large["runs"]
+    frames = size["episodes"] * size["frames"]
+    side = large["train_size"]
+    memory = runs["in memory"]
+    lines = [
+        "## Camera datasets larger than memory",
+        "",
+        f"Measured by `{command}` ({large['date']}; {large['note']}). A synthetic LeRobot "
+        f"v3.0 folder written by our exporter (`write_lerobot`, {export['encoder']}, crf 30, "
+        f"keyframe every 2 frames): {size['episodes']} episodes x {size['frames']} frames x "
+        f"{size['cameras']} cameras of {size['height']}x{size['width']}, "
+        f"{frames * size['cameras']:,} frames, {export['raw_gib']:.1f} GiB as uint8 "
+        f"({export['mib']:.0f} MiB of AV1), written in {export['seconds'] / 60:.1f} min "
+        f"({export['cpu_seconds'] / 60:.1f} CPU min). Each run trains COT with the CPU image "
+        f"recipe (`PUSHT_PIXEL_CPU_RECIPE`: small CNN, batch 64) on frames resized to "
+        f"{side}x{side} as they are read (`image_size={side}`, Pillow's antialiased "
+        f"bilinear), {memory['steps']} steps, torch with 1 thread, in a fresh process. "
+        "The first step ends after reading (AV1 decoding and resizing, or the store), COT's "
+        "image PCA and K-means. Step time: median of the steps after the first fifth. Peak "
+        "memory: the process's peak resident set (`VmHWM`).",
+        "",
+        "| frames from | to the first step's end s | step s | vs in memory | peak RSS MiB |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for label, run in runs.items():
+        lines.append(
+            f"| {label} | {run['to_first_step_s']:.0f} | {run['step_s_median']:.3f} | "
+            f"{run['step_s_median'] / memory['step_s_median']:.2f}x | {run['peak_rss_mib']:.0f} |"
+        )
+    built, reused = runs["frame store, built in this run"], runs["frame store, reused"]
+    resized_mib = frames * size["cameras"] * side * side * 3 / 2**20
+    pca_mib = min(frames, 4000) * size["cameras"] * side * side * 3 * 4 / 2**20
+    lines += [
+        "",
+        f"The store is {large['store_mib']:.0f} MiB on disk (one `.npy` per camera, "
+        f"{side}x{side} uint8). Its one-off cost is the first run's time to its first step's "
+        f"end, {built['to_first_step_s']:.0f} s (decoding and resizing every frame, as the "
+        f"in-memory run does, and writing the store), against {reused['to_first_step_s']:.0f} s "
+        "once it is built (no frame decoded). Without resizing, the frames would need "
+        f"{export['raw_gib']:.1f} GiB in memory; resized, the in-memory run holds "
+        f"{resized_mib:.0f} MiB of them, the frame store's runs a batch's rows (what the "
+        "page cache keeps of the store is the kernel's, not the process's). Every run's "
+        "video is resized as each frame is decoded, so no episode is held at 480x640. "
+        f"COT's image PCA, fitted on at most 4,000 frames, holds them as float32 "
+        f"({pca_mib:.0f} MiB) at the peak of every run. The machine was shared with "
+        "other jobs: step times differ by its load as much as by the frames' source.",
+        "",
+    ]
+    return lines
 
 
 def main() -> None:
@@ -203,11 +265,39 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--compare-minari", action="store_true")
     parser.add_argument(
+        "--large",
+        type=int,
+        nargs=5,
+        metavar=("E", "T", "C", "H", "W"),
+        help="measure a synthetic dataset of E episodes x T frames x C cameras of H x W "
+        "(frame store against memory) and add it to the report of the last run",
+    )
+    parser.add_argument("--large-steps", type=int, default=60, help="training steps per run")
+    parser.add_argument(
         "--reads-only",
         action="store_true",
         help="measure the reads again and rewrite the report of the last run (its training kept)",
     )
     args = parser.parse_args()
+    if args.large:
+        from _large_cameras import measure
+
+        from agents.datasets.video import pick_encoder
+
+        record = json.loads((RESULTS / "datasets.json").read_text())
+        names = ("episodes", "frames", "cameras", "height", "width")
+        load = os.getloadavg()[0]
+        large = measure(RUNS, dict(zip(names, args.large, strict=True)), args.large_steps)
+        large["export"]["encoder"] = pick_encoder("av1")
+        large["date"] = time.strftime("%Y-%m-%d")
+        large["note"] = f"1-minute load average at the start: {load:.1f}"
+        large["folder"] = repo_relative(large["folder"])
+        record["large_cameras"] = large
+        record["large_command"] = "python benchmarks/datasets_io.py " + " ".join(sys.argv[1:])
+        write_json(RESULTS / "datasets.json", record)
+        write_atomic(RESULTS / "datasets.md", report(record))
+        print("\n".join(large_report(large, record["large_command"])))
+        return
     if args.reads_only:
         record = json.loads((RESULTS / "datasets.json").read_text())
         record["reads"] = measure_reads(Path(record["minari"]), Path(record["lerobot"]),
