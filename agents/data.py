@@ -35,7 +35,7 @@ from agents.common.resize import (
 )
 
 if TYPE_CHECKING:
-    from agents.datasets.frame_store import FrameCache
+    from agents.datasets.frame_store import FrameCache, FrameStore, FrameStoreWriter
 
 #: What `learn` accepts: a MinariDataset, a Minari id or folder, a LeRobot / robomimic /
 #: Diffusion Policy zarr path or `agents.datasets.DatasetSource`, or a list of episode dicts.
@@ -205,8 +205,8 @@ class Demonstrations:
         dataset = _open_other_format(dataset)
         info = dict(getattr(dataset, "info", {}))
         capacity = None
-        stored: dict[str, Any] = {}
-        writers: dict[str, Any] = {}
+        stored: dict[str, FrameStore] = {}
+        writers: dict[str, FrameStoreWriter] = {}
         if frame_cache is not None and not hasattr(dataset, "iter_episodes"):
             raise ValueError(
                 "a frame store is built from a LeRobot, robomimic or zarr dataset on disk (its "
@@ -253,7 +253,7 @@ class Demonstrations:
         episodes: Iterable[Mapping[str, Any]],
         capacity: int | None,
         size: ParsedImageSize | None,
-        writers: Mapping[str, Any],
+        writers: Mapping[str, FrameStoreWriter],
         info: dict[str, Any],
         name: str,
         skipped: Collection[str] = (),
