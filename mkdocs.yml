@@ -75,6 +75,7 @@ nav:
       - Real-time control: results/realtime.md
       - Real-time control, push-T pixels: results/realtime_pusht-pixels.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
+      - Real-time control, prefix-trained chunks: results/realtime_prefix.md
       - Policy server: results/serving.md
   - Reference:
       - Command line: cli.md

@@ -45,6 +45,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -166,7 +167,7 @@ def train_budget(folder: Path, agent: Any) -> dict[str, Any]:
         "steps": settings["steps"],
         "train_cpu_min": f"{record['train_wall_s'] / 60:.1f} (wall)",
         "demos": demos,
-        "network": f"{settings['policy']} {json.dumps(network)}",
+        "network": f"{settings['policy'] or agent.config.policy} {json.dumps(network)}",
         "batch": agent.config.batch_size,
         "lr": agent.config.learning_rate,
     }
@@ -445,6 +446,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-sizes", action="store_true", help="skip the network-size latencies")
     parser.add_argument("--full", action="store_true", help="also DDIM 100 at d = 0 (slow)")
     parser.add_argument("--stem", help="the report's file name (default: the task's)")
+    parser.add_argument("--samplers", nargs="+", help="only these sampler labels (default: all)")
+    parser.add_argument("--joins", nargs="+", choices=ALL_JOINS, help="only these joinings")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     bench = Benchmark.named(args.task)
@@ -453,7 +456,7 @@ def main(argv: list[str] | None = None) -> None:
     cache = out / f"{stem}_cache.jsonl" if args.quick else Path(args.cache or cache_of(bench.name))
     episodes, max_steps = (2, 30) if args.quick else (args.episodes, None)
     state_path = cache.with_suffix(".state.json")
-    command = " ".join(["python benchmarks/realtime.py", *(argv or sys.argv[1:])])
+    command = shlex.join(["python", "benchmarks/realtime.py", *(argv or sys.argv[1:])])
     about = dict(
         task=bench.name, title=TITLES[bench.name], rate_title=TITLES[task.name],
         obs_mode=bench.obs_mode,
@@ -463,7 +466,9 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     if args.report_only:
         if state_path.exists():
-            data = {**json.loads(state_path.read_text()), **about}
+            state = json.loads(state_path.read_text())
+            data = {**state, **about, "trained_with": state.get("trained_with",
+                                                               about["trained_with"])}  # fmt: skip
             data["results"] = list(load_cache(cache).values())
         else:  # no cache on this machine: the committed results, in this version's report
             data = {"command": "python benchmarks/realtime.py", **json.loads(
@@ -472,6 +477,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     models = Path(args.models or MODELS[bench.name])
     agents, budgets = quick_agents(bench) if args.quick else load_agents(models)
+    if not args.quick and not any(recipe_budget(models / f"{n}-s0") for n in agents):
+        about["trained_with"] = "cot-gym train"  # --models of cot-gym train runs
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
     resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
@@ -493,6 +500,11 @@ def main(argv: list[str] | None = None) -> None:
         configs = [c for c in configs if c not in FULL_ONLY]
     if args.quick:
         configs = [(label, join, d) for label, join, d in configs if d in (0, 2)]
+    configs = [
+        (label, join, d) for label, join, d in configs
+        if (args.samplers is None or label in args.samplers)
+        and (args.joins is None or join in args.joins)
+    ]  # fmt: skip
     samplers = {s[0]: s for s in SAMPLERS}
     for label, join, delay in configs:
         key = cache_key(label, join, delay, episodes)

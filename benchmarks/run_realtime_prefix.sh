@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Training-time prefix conditioning against the joinings, on push-T keypoints
+# (docs/results/realtime_prefix.md): COT trained plainly and COT trained with
+# --prefix-rows 9 (chunks that continue up to 9 known rows: the observed step and d <= 8),
+# same demos, network and steps, side by side (one core each), then realtime.py evaluates
+# both at fixed d = 0, 1, 2, 4 with switch / rtc / best_of_n / prefix on 50 held-out seeds.
+# A finished model is kept and the evaluation's cache resumes, so the same command restarts
+# the work wherever it was:
+#
+#   nohup benchmarks/run_realtime_prefix.sh >> runs/realtime/prefix/chain.log 2>&1 &
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+. .venv/bin/activate
+OUT=runs/realtime/prefix
+mkdir -p "$OUT"
+common=(--task pusht --obs keypoints --method cot --preset small --steps 12000
+        --eval-episodes 0 --no-progress --checkpoint-every 2000)
+# The demos first, once: runs started side by side must not both collect.
+python -c "from cot_gym.train import ensure_dataset; ensure_dataset('pusht', 'keypoints', episodes=200)"
+for name in cot cotp; do
+  [ -f "$OUT/$name-s0/model.zip" ] && continue
+  extra=()
+  [ "$name" = cotp ] && extra=(--prefix-rows 9)
+  cot-gym train "${common[@]}" "${extra[@]}" --out "$OUT/$name-s0" > "$OUT/$name.log" 2>&1 &
+done
+wait
+python benchmarks/realtime.py --task pusht --models "$OUT" --episodes 50 --no-sizes \
+  --cache "$OUT/cache.jsonl" --stem realtime_prefix \
+  --samplers "COT midpoint-2" "COT-prefix midpoint-2" --joins switch rtc best_of_n prefix
