@@ -19,6 +19,17 @@ frames x ``C`` cameras of ``H x W`` trained at 96x96 in memory and from a frame 
 memory, step time, the store's one-off cost), added to the report of the last run.
 
     python benchmarks/datasets_io.py --large 50 500 2 480 640 --large-steps 60
+
+``--lerobot-python PATH`` measures instead the round trip ours -> LeRobot -> ours
+(`benchmarks/_lerobot_roundtrip.py`) with LeRobot's own code, run by ``PATH``, a Python with
+``lerobot[dataset,diffusion]==0.6.1`` (LeRobot pins its own torch: never install it here):
+``--lerobot-episodes`` push-T pixel demos exported as PNG and as AV1, read by
+``LeRobotDataset``, written again by LeRobot's writer and read back by our reader; added to the
+report of the last run. Without it that section is skipped (the report keeps the last one).
+
+    python3.12 -m venv /tmp/lerobot-venv
+    /tmp/lerobot-venv/bin/pip install "lerobot[dataset,diffusion]==0.6.1"
+    python benchmarks/datasets_io.py --lerobot-python /tmp/lerobot-venv/bin/python
 """
 
 from __future__ import annotations
@@ -40,6 +51,15 @@ RESULTS = Path("docs/results")
 OBS = "pixels_agent_pos"
 #: How the LeRobot folder's features map back onto the env's observation keys.
 KEYS = ["observation.image=pixels", "observation.state=agent_pos"]
+#: Sections measured by runs of their own (``--large``, ``--lerobot-python``), with their
+#: commands: a full run keeps them from the report it replaces.
+SEPARATE_SECTIONS = ("large_cameras", "large_command", "lerobot_roundtrip", "lerobot_command")
+#: What the report says, and a full run prints, when no LeRobot Python was given.
+LEROBOT_SKIPPED = (
+    "The LeRobot round trip was not measured: no LeRobot Python was given. Rerun with "
+    "`python benchmarks/datasets_io.py --lerobot-python PATH`, PATH a Python with "
+    "`lerobot[dataset,diffusion]==0.6.1` (a separate environment: LeRobot pins its own torch)."
+)
 
 
 def read_once(reader: str, path: str) -> dict[str, Any]:
@@ -195,6 +215,10 @@ def report(record: dict[str, Any]) -> str:
               f"{info['fps']:g} and keys `{info['obs_keys']}`.", ""]  # fmt: skip
     if "large_cameras" in record:
         lines += large_report(record["large_cameras"], record["large_command"])
+    if "lerobot_roundtrip" in record:
+        lines += roundtrip_report(record["lerobot_roundtrip"], record["lerobot_command"])
+    else:
+        lines += ["## The LeRobot round trip", "", LEROBOT_SKIPPED, ""]
     return "\n".join(lines)
 
 
@@ -251,6 +275,87 @@ def large_report(large: dict[str, Any], command: str) -> list[str]:
     return lines
 
 
+def low_dim_summary(low_dim: dict[str, dict[str, Any]]) -> str:
+    """``low_dim`` (key -> `_lerobot_roundtrip.difference`) in words: which keys are exact,
+    and the largest error of the others (and whether it is float32 rounding)."""
+    exact = [key for key, d in low_dim.items() if d["exact"]]
+    words = [f"{len(exact)} of {len(low_dim)} exact"]
+    for key, d in low_dim.items():
+        if not d["exact"]:
+            rounding = " (float32 rounding)" if d["equal_as_float32"] else ""
+            words.append(f"`{key}` max {d['max_abs']:.2g}{rounding}")
+    return "; ".join(words)
+
+
+def float32_note(codecs: dict[str, Any]) -> str:
+    """A sentence on the float64 features LeRobot's ``ds[i]`` gave as float32, if any."""
+    keys = sorted({key for c in codecs.values()
+                   for key, d in c["lerobot_reads_ours"]["low_dim"].items()
+                   if d["dtypes"] == ["float32", "float64"]})  # fmt: skip
+    if not keys:
+        return ""
+    names = ", ".join(f"`{key}`" for key in keys)
+    return (f" {names}: float64 in the demos, in our export and in its `info.json`, LeRobot's "
+            "`ds[i]` gives as float32 (its `hf_transform_to_torch` makes each value "
+            "`torch.tensor(x)`, and Python floats become torch's default float32); its writer "
+            "stores those rounded values in its copy, hence the float32 rounding in both "
+            "directions.")  # fmt: skip
+
+
+def roundtrip_report(trip: dict[str, Any], command: str) -> list[str]:
+    """The section of `benchmarks/_lerobot_roundtrip.py`'s measurements."""
+    codecs = trip["codecs"]
+    height, width, channels = trip["image_shape"]
+    files = ", ".join(f"{name.upper()}: {c['files']['data']} data and {c['files']['video']} "
+                      "video files" for name, c in codecs.items())  # fmt: skip
+    lines = [
+        f"## The LeRobot round trip: ours -> LeRobot {trip['lerobot_version']} -> ours",
+        "",
+        f"Measured by `{command}` ({trip['date']}; {trip['note']}), with LeRobot "
+        f"{trip['lerobot_version']}'s own code in a separate Python (`benchmarks/_lerobot_side.py`"
+        f", the same script tests/datasets/test_lerobot_interop.py runs). Data: "
+        f"{trip['episodes']} push-T `{OBS}` expert episodes (`{trip['minari']}`), "
+        f"{trip['frames']} frames of {height}x{width}x{channels} at {trip['fps']} fps, exported "
+        "by `cot-gym export-dataset`'s code twice, with PNG frames in the parquet and with AV1 "
+        f"video ({trip['encoder']}, crf 30, keyframe every 2 frames), files split at "
+        f"{trip['data_files_size_in_mb']} MiB of frames and {trip['video_files_size_in_mb']} "
+        f"MiB of video ({files}). LeRobot opens each with `LeRobotDataset(repo_id, root=...)` "
+        "(PyAV video backend) and reads every frame `ds[i]`; LeRobot's writer "
+        "(`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`) writes those frames "
+        "as a new dataset, which our reader reads back (`open_dataset` -> `Demonstrations`). "
+        "Low-dim arrays: LeRobot's against the columns we wrote (every frame column: action, "
+        "state, reward, done, timestamps, indices); ours from LeRobot's copy against the demos "
+        "(actions, state) and against our columns. Pixels: mean, 99th percentile and max "
+        "absolute error in levels of 255 against the demos' exact frames.",
+        "",
+        "| export | read by | task | low-dim arrays | pixels mean | p99 | max |",
+        "|---|---|---|---|---:|---:|---:|",
+    ]
+    for name, c in codecs.items():
+        for label, side in [("LeRobot (`ds[i]`)", c["lerobot_reads_ours"]),
+                            ("ours, LeRobot's copy", c["ours_reads_lerobots_copy"])]:  # fmt: skip
+            px = side["pixels"]
+            task = "the task string" if side["task_is_string"] else "**not the task string**"
+            lines.append(
+                f"| {name.upper()} | {label} | {task} | {low_dim_summary(side['low_dim'])} | "
+                f"{px['mean_abs']:.2f} | {px['p99_abs']:.0f} | {px['max_abs']:.0f} |"
+            )
+    lengths = all(c["ours_reads_lerobots_copy"]["episode_lengths_equal"] for c in codecs.values())
+    seconds = ", ".join(f"{c['lerobot_seconds']:.0f} s ({name.upper()})"
+                        for name, c in codecs.items())  # fmt: skip
+    lines += [
+        "",
+        f'Task: LeRobot\'s `ds[i]["task"]` for every frame, and the tasks our reader finds in '
+        f"LeRobot's copy, against our export's task, \"{codecs['png']['tasks'][0]}\". Episode "
+        f"lengths of the copy {'equal' if lengths else '**differ from**'} the demos'. "
+        "AV1's pixels pass through the encoder once when LeRobot reads our export and twice "
+        "in LeRobot's copy (our encode, then LeRobot's after decoding ours). LeRobot's side "
+        f"(reading every frame and writing the copy) took {seconds}." + float32_note(codecs),
+        "",
+    ]
+    return lines
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "_read":
         print(json.dumps(read_once(sys.argv[2], sys.argv[3])))
@@ -273,6 +378,15 @@ def main() -> None:
         "(frame store against memory) and add it to the report of the last run",
     )
     parser.add_argument("--large-steps", type=int, default=60, help="training steps per run")
+    parser.add_argument(
+        "--lerobot-python",
+        metavar="PATH",
+        help="measure the round trip ours -> LeRobot -> ours with LeRobot's code run by this "
+        "Python (with lerobot 0.6.1) and add it to the report of the last run",
+    )
+    parser.add_argument(
+        "--lerobot-episodes", type=int, default=20, help="push-T demos in the round trip"
+    )
     parser.add_argument(
         "--reads-only",
         action="store_true",
@@ -297,6 +411,23 @@ def main() -> None:
         write_json(RESULTS / "datasets.json", record)
         write_atomic(RESULTS / "datasets.md", report(record))
         print("\n".join(large_report(large, record["large_command"])))
+        return
+    if args.lerobot_python:
+        from _lerobot_roundtrip import measure as roundtrip
+
+        from agents.datasets.video import pick_encoder
+
+        record = json.loads((RESULTS / "datasets.json").read_text())
+        load = os.getloadavg()[0]
+        trip = roundtrip(args.lerobot_python, RUNS, args.lerobot_episodes)
+        trip.update(encoder=pick_encoder("av1"), date=time.strftime("%Y-%m-%d"),
+                    note=f"1-minute load average at the start: {load:.1f}",
+                    minari=repo_relative(trip["minari"]))  # fmt: skip
+        record["lerobot_roundtrip"] = trip
+        record["lerobot_command"] = "python benchmarks/datasets_io.py " + " ".join(sys.argv[1:])
+        write_json(RESULTS / "datasets.json", record)
+        write_atomic(RESULTS / "datasets.md", report(record))
+        print("\n".join(roundtrip_report(trip, record["lerobot_command"])))
         return
     if args.reads_only:
         record = json.loads((RESULTS / "datasets.json").read_text())
@@ -335,6 +466,10 @@ def main() -> None:
     }  # fmt: skip
     # Other jobs on a shared machine slow every row alike; the load says how busy it was.
     record["note"] = f"1-minute load average at the start: {os.getloadavg()[0]:.1f}."
+    earlier = RESULTS / "datasets.json"
+    if earlier.is_file():
+        kept = json.loads(earlier.read_text())
+        record |= {key: kept[key] for key in SEPARATE_SECTIONS if key in kept}
     record["reads"] = measure_reads(minari_path, lerobot_path, args.repeats)
     record["frames"] = record["reads"]["minari"]["frames"]
     record["frame_error"] = frame_error(minari_path, lerobot_path)
@@ -351,6 +486,8 @@ def main() -> None:
     write_json(RESULTS / "datasets.json", record)
     write_atomic(RESULTS / "datasets.md", report(record))
     print(report(record))
+    if "lerobot_roundtrip" not in record:
+        print(LEROBOT_SKIPPED)
 
 
 if __name__ == "__main__":

@@ -7,14 +7,13 @@ Needs a separate Python with LeRobot (it pins its own torch), named by ``LEROBOT
     export LEROBOT_PYTHON=/tmp/lerobot-venv/bin/python
     pytest -m slow -n0 tests/datasets/test_lerobot_interop.py
 
-LeRobot's half runs in that Python (`lerobot_side.py`): ``LeRobotDataset(repo_id, root=...)``
+LeRobot's half runs in that Python (`benchmarks/_lerobot_side.py`, which
+`benchmarks/datasets_io.py --lerobot-python` runs too): ``LeRobotDataset(repo_id, root=...)``
 reads every frame of our export, then LeRobot's writer writes them as a new dataset, which our
 reader reads back.
 """
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,13 +24,13 @@ from test_lerobot_export import KEYS, TASK, concat, demos
 
 from agents.datasets import open_dataset
 from agents.datasets.lerobot_writer import write_lerobot
+from benchmarks._lerobot_roundtrip import through_lerobot
 
 LEROBOT_PYTHON = os.environ.get("LEROBOT_PYTHON")
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(not LEROBOT_PYTHON, reason="LEROBOT_PYTHON names no Python with lerobot"),
 ]
-SIDE = Path(__file__).with_name("lerobot_side.py")
 #: Mean absolute pixel error (0..255) of one AV1 encode at LeRobot's crf 30, and of two.
 AV1_ERROR, AV1_TWICE_ERROR = 4.0, 6.0
 
@@ -45,16 +44,6 @@ def schema(file: Path) -> dict[str, str]:
     return {field.name: str(field.type) for field in pq.read_schema(file)}
 
 
-def through_lerobot(tmp_path: Path, folder: Path) -> tuple[dict, Path]:
-    """What LeRobot reads from ``folder`` (by key), and the folder LeRobot's writer made."""
-    dump, copy = tmp_path / "lerobot.npz", tmp_path / "lerobot-copy"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "home")}
-    subprocess.run([LEROBOT_PYTHON, str(SIDE), str(folder), str(dump), str(copy)], check=True,
-                   env=env, stdout=sys.stderr)  # fmt: skip
-    with np.load(dump) as frames:
-        return dict(frames), copy
-
-
 @pytest.mark.parametrize("codec", [None, "av1"])
 def test_lerobot_opens_our_export_and_writes_what_we_read(tmp_path: Path, codec) -> None:
     eps = demos([30, 36, 32, 28], size=32)
@@ -64,7 +53,7 @@ def test_lerobot_opens_our_export_and_writes_what_we_read(tmp_path: Path, codec)
     # Several files for LeRobot to follow by the episode index's chunk and file indices.
     assert len(list(folder.glob("data/*/*.parquet"))) > 2
     assert codec is None or len(list(folder.glob("videos/*/*/*.mp4"))) > 1
-    frames, copy = through_lerobot(tmp_path, folder)
+    frames, copy = through_lerobot(LEROBOT_PYTHON, folder, tmp_path)
     assert set(frames["task"]) == {TASK}
     np.testing.assert_array_equal(frames["action"], concat(eps, "actions"))
     np.testing.assert_array_equal(frames["observation.agent_pos"], concat(eps, "agent_pos"))

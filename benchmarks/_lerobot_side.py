@@ -1,7 +1,8 @@
-"""The LeRobot half of test_lerobot_interop.py, run with LeRobot 0.6.1's own Python
-(``$LEROBOT_PYTHON``; it imports lerobot, never cot-gym).
+"""The LeRobot half of the round trip ours -> LeRobot -> ours (`benchmarks/_lerobot_roundtrip.py`,
+used by `benchmarks/datasets_io.py --lerobot-python` and tests/datasets/test_lerobot_interop.py),
+run with LeRobot 0.6.1's own Python (``$LEROBOT_PYTHON``; it imports lerobot, never cot-gym).
 
-``python lerobot_side.py SRC DUMP DST``: open the folder SRC with ``LeRobotDataset``, save every
+``python _lerobot_side.py SRC DUMP DST``: open the folder SRC with ``LeRobotDataset``, save every
 frame as LeRobot gives it (``ds[i]``: cameras back to ``(H, W, C)`` uint8, the ``task`` strings)
 to the ``.npz`` file DUMP, then write those frames as a new dataset DST with LeRobot's own
 writer (``LeRobotDataset.create``, ``add_frame``, ``save_episode``, ``finalize``).
