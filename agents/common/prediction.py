@@ -262,7 +262,9 @@ class PredictionMixin:
             raise ValueError(f"weights must be ({self.horizon},) or {shape[:2]}, got "
                              f"{weights.shape}")  # fmt: skip
         if not ((weights >= 0) & (weights <= 1)).all():
-            raise ValueError("weights must be in [0, 1]")
+            raise ValueError(
+                f"weights must be in [0, 1], got values in [{weights.min()}, {weights.max()}]"
+            )
         model = self.inference_model
         noise = self._initial_noise(shape[0], deterministic)
         weights_t = torch.as_tensor(np.broadcast_to(weights, shape[:2]).copy(), device=self.device)

@@ -57,5 +57,5 @@ def test_bad_targets_and_weights_are_refused():
         agent.predict_inpainted(window, target[:2], WEIGHTS)
     with pytest.raises(ValueError, match="weights must be"):
         agent.predict_inpainted(window, target, WEIGHTS[:2])
-    with pytest.raises(ValueError, match="weights in \\[0, 1\\]"):
+    with pytest.raises(ValueError, match="weights must be in \\[0, 1\\], got values in"):
         agent.predict_inpainted(window, target, 2 * WEIGHTS)
