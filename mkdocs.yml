@@ -59,6 +59,7 @@ nav:
   - Results:
       - results.md
       - Success vs NFE: results/success_vs_nfe.md
+      - Meta-World, ten demos: results/metaworld.md
       - push-T recipe: results/pusht_recipe.md
       - push-T from pixels: results/pusht_pixels.md
       - push-T coupling diagnostics: results/pusht_recipe_couplings.md
