@@ -47,7 +47,7 @@ from cot_gym.dataset_bridge import (
 from cot_gym.export_dataset import add_export_dataset_command
 from cot_gym.quickstart import add_quickstart_command
 from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
-from cot_gym.wrappers.async_chunk import JOINS
+from cot_gym.wrappers.async_chunk import JOINS, AsyncExecution
 
 __all__ = ["SUBCOMMANDS", "USER_ERRORS", "build_parser", "main"]
 
@@ -432,32 +432,33 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_eval)
 
 
+#: ``--delay``'s execution options: (flag, type, help); each sets the `AsyncExecution` field
+#: of its name, whose default it shows.
+_ASYNC_OPTIONS = (
+    ("--threshold", int, "request the next chunk when this many actions remain (default: the "
+     "expected delay, so that it arrives as the last action runs out)"),
+    ("--n-action-steps", int, "actions a chunk supplies from its arrival (default: the "
+     "agent's); give at least the delay, or the robot holds still part of every chunk"),
+    ("--max-guidance", float, "with --join rtc: the cap on the guidance weight (Real-Time "
+     "Chunking's beta)"),
+    ("--delay-quantile", float, "with --delay measured: the quantile of recent delays that "
+     "sets the expected one (1: their maximum, as LeRobot's RTC; 0.5: the median)"),
+    ("--delay-window", int, "with --delay measured: how many recent delays the estimate "
+     "looks back over"),
+)  # fmt: skip
+
+
+def _async_field(flag: str) -> str:
+    return flag.removeprefix("--").replace("-", "_")
+
+
 def _add_async_options(parser: argparse.ArgumentParser) -> None:
     """How chunks are requested and joined with ``--delay`` (`AsyncExecution`'s fields)."""
     group = parser.add_argument_group("asynchronous execution (with --delay)")
-    group.add_argument(
-        "--threshold", type=int, default=None,
-        help="request the next chunk when this many actions remain (default: the expected "
-        "delay, so that it arrives as the last action runs out)",
-    )  # fmt: skip
-    group.add_argument(
-        "--n-action-steps", type=int, default=None,
-        help="actions a chunk supplies from its arrival (default: the agent's); give at least "
-        "the delay, or the robot holds still part of every chunk",
-    )  # fmt: skip
-    group.add_argument(
-        "--max-guidance", type=float, default=5.0,
-        help="with --join rtc: the cap on the guidance weight (Real-Time Chunking's beta)",
-    )  # fmt: skip
-    group.add_argument(
-        "--delay-quantile", type=float, default=1.0,
-        help="with --delay measured: the quantile of recent delays that sets the expected one "
-        "(1: their maximum, as LeRobot's RTC; 0.5: the median)",
-    )  # fmt: skip
-    group.add_argument(
-        "--delay-window", type=int, default=10,
-        help="with --delay measured: how many recent delays the estimate looks back over",
-    )  # fmt: skip
+    defaults = AsyncExecution()
+    for flag, kind, text in _ASYNC_OPTIONS:
+        default = getattr(defaults, _async_field(flag))
+        group.add_argument(flag, type=kind, default=default, help=text)
 
 
 def _delay_arg(text: str) -> int | str:
@@ -475,7 +476,6 @@ def _delay_arg(text: str) -> int | str:
 def _eval(args: argparse.Namespace) -> int:
     from cot_gym.tasks import get_task
     from cot_gym.train import evaluate_agent, load_agent
-    from cot_gym.wrappers import AsyncExecution
 
     overrides = _sampler_overrides(args)
     spec = get_task(args.task)
@@ -484,11 +484,8 @@ def _eval(args: argparse.Namespace) -> int:
     agent.fast_predict = args.backend != "eager"
     if agent.fast_predict:
         agent.predict_backend = args.backend
-    execution = AsyncExecution(
-        join=args.join, n_action_steps=args.n_action_steps, threshold=args.threshold,
-        max_guidance=args.max_guidance, delay_quantile=args.delay_quantile,
-        delay_window=args.delay_window,
-    )  # fmt: skip
+    fields = {_async_field(flag): getattr(args, _async_field(flag)) for flag, *_ in _ASYNC_OPTIONS}
+    execution = AsyncExecution(join=args.join, **fields)
     if args.delay is None and execution != AsyncExecution():
         raise ValueError(
             "--join, --threshold, --n-action-steps, --max-guidance and --delay-* apply to "
