@@ -1,35 +1,18 @@
 """Delay-aware evaluation with real agents: d = 0 is the synchronous run, delays are
 deterministic and recorded, and the threaded runtime executes what the simulated one does."""
 
-import dataclasses
 import functools
 
 import numpy as np
 import pytest
+from realtime_test_utils import TASK, random_pusht_episodes
 
 from agents import CotAgent, DiffusionAgent
 from cot_gym.evaluate import evaluate
 from cot_gym.tasks import get_task
 from cot_gym.wrappers import AsyncExecution, SimulatedRuntime, ThreadedRuntime
 
-TASK = dataclasses.replace(get_task("pusht"), max_episode_steps=24)
 SEEDS = [3, 1, 4]
-
-
-def random_pusht_episodes(n: int = 3, length: int = 20) -> list[dict[str, np.ndarray]]:
-    env = TASK.make_env()
-    rng = np.random.default_rng(0)
-    episodes = []
-    for i in range(n):
-        obs, _ = env.reset(seed=i)
-        observations, actions = [obs], []
-        for _ in range(length):
-            action = rng.uniform(100, 400, 2).astype(np.float32)
-            obs, *_ = env.step(action)
-            observations.append(obs)
-            actions.append(action)
-        episodes.append({"observations": np.stack(observations), "actions": np.stack(actions)})
-    return episodes
 
 
 @functools.cache

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from realtime_test_utils import TASK, random_pusht_episodes
 
 from agents import CotAgent, DiffusionAgent
 from cot_gym.evaluate import evaluate
@@ -32,10 +33,8 @@ from cot_gym.serving import (
     ServerTimeoutError,
 )
 from cot_gym.serving.encoding import FrameError, decode, encode
-from cot_gym.tasks import get_task
 from cot_gym.wrappers import AsyncExecution, SimulatedRuntime, ThreadedRuntime
 
-TASK = dataclasses.replace(get_task("pusht"), max_episode_steps=24)
 SEEDS = [3, 1, 4]
 #: The longest any test may run before its process is stopped with every thread's traceback.
 TEST_TIMEOUT_S = 180
@@ -50,22 +49,6 @@ def _hang_guard():
     faulthandler.dump_traceback_later(TEST_TIMEOUT_S, exit=True, file=sys.__stderr__)
     yield
     faulthandler.cancel_dump_traceback_later()
-
-
-def pusht_episodes(n: int = 3, length: int = 20) -> list[dict[str, np.ndarray]]:
-    env = TASK.make_env()
-    rng = np.random.default_rng(0)
-    episodes = []
-    for i in range(n):
-        obs, _ = env.reset(seed=i)
-        observations, actions = [obs], []
-        for _ in range(length):
-            action = rng.uniform(100, 400, 2).astype(np.float32)
-            obs, *_ = env.step(action)
-            observations.append(obs)
-            actions.append(action)
-        episodes.append({"observations": np.stack(observations), "actions": np.stack(actions)})
-    return episodes
 
 
 def image_episodes(n: int = 3, length: int = 12) -> list[dict]:
@@ -91,7 +74,7 @@ def saved_agent(kind: str, folder: str) -> str:
     extra = {"nfe": 4} if kind == "dp" else {"n_clusters": 4}
     if kind == "prefix":  # trained to continue up to 3 known rows (join="prefix")
         extra["prefix_rows"] = 3
-    policy, kwargs, data = "MlpPolicy", TINY, pusht_episodes
+    policy, kwargs, data = "MlpPolicy", TINY, random_pusht_episodes
     if kind == "pixels":
         kwargs = {"preset": "tiny", "obs_encoder_kwargs": {"crop_shape": (12, 12)}}
         policy, data = "CnnUnetPolicy", image_episodes
