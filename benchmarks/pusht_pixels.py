@@ -448,7 +448,7 @@ def conditions(args: argparse.Namespace) -> None:
         sharing = record_cluster_rows(builder.coupling)
         cost = mean_pair_cost(builder, args.batches, args.seed)
         row = {
-            "n_clusters": k, "rows_per_cluster": m, "gamma": gamma, "pair_cost": cost,
+            "n_clusters": k, "rows_per_cluster": m, "gamma": _gamma(gamma), "pair_cost": cost,
             "vs_independent": cost / independent, "batch_rows_per_cluster": float(np.mean(sharing)),
             "cross_cluster_pairs": float(np.mean(crossing)),
         }  # fmt: skip
