@@ -24,8 +24,9 @@ Runs are cached under ``--out`` (default ``runs/metaworld/d<demos>``) as
 ``<task>/<method>-s<seed>/``; units run seed by seed, then group by group in ``--groups``
 order (default hard, very-hard, medium, easy: the groups that separate methods first), so
 a stopped run leaves whole tasks done and the same command continues it. The report is
-rewritten after every task, and keeps the run records in its JSON twin (a deleted cache
-keeps its tables).
+rewritten after every task, and keeps the run records in its JSON twin: a deleted cache
+keeps its tables, and a fresh clone skips every unit the committed JSON records (same
+budget, samplers and evaluation episodes) instead of training it again.
 
     python benchmarks/metaworld_suite.py                # the whole protocol, resumable
     python benchmarks/metaworld_suite.py --groups hard --eval-episodes 20
@@ -44,7 +45,7 @@ from typing import Any
 import torch
 from _metaworld_experts import TRIES_PER_DEMO, check_experts, episodes_for
 from _metaworld_report import write_report
-from _nfe_records import kept_runs, merged_runs
+from _nfe_records import kept_record_covers, kept_runs, merged_runs
 from _runs import Budget, demo_dataset
 from success_vs_nfe import load_runs, run_one
 
@@ -198,10 +199,14 @@ def main(argv: list[str] | None = None) -> None:
         "quick": args.quick,
     }
 
+    json_path = results / f"{stem(args.demos)}.json"
+
+    def recorded() -> dict[str, Any]:
+        """The run records the committed report keeps (they outlive a deleted cache)."""
+        return kept_runs(json.loads(json_path.read_text())) if json_path.exists() else {}
+
     def report() -> None:
-        json_path = results / f"{stem(args.demos)}.json"
-        previous = json.loads(json_path.read_text()) if json_path.exists() else {}
-        runs = merged_runs(load_runs(out), kept_runs(previous))
+        runs = merged_runs(load_runs(out), recorded())
         write_report(runs, experts, config, out, results, stem(args.demos), reproduce_command(args))
 
     if args.command == "run":
@@ -211,10 +216,19 @@ def main(argv: list[str] | None = None) -> None:
                     continue
                 for task in [t for t in kept[group] if t in names]:
                     budget = Budget(demos=episodes[task], steps=steps)
+                    units = [
+                        (task, method, seed, budget, eval_episodes, out, args.quick,
+                         SAMPLERS[method])
+                        for method in args.methods
+                    ]  # fmt: skip
+                    previous = recorded()
+                    todo = [u for u in units if not kept_record_covers(previous, u)]
+                    if not todo:
+                        print(f"kept {task} s{seed}: recorded in {json_path}", flush=True)
+                        continue
                     demo_dataset(task, "state", budget.demos, out / "datasets")
-                    for method in args.methods:
-                        run_one(task, method, seed, budget, eval_episodes, out, args.quick,
-                                SAMPLERS[method])  # fmt: skip
+                    for unit in todo:
+                        run_one(*unit)
                     report()
     report()
 

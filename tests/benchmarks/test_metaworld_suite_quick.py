@@ -1,9 +1,11 @@
 """The Meta-World protocol end to end on tiny budgets: the expert check decides which tasks
 enter their group (a group whose expert fails is left out, with a message), each included
 task trains every method on exactly its demo count and fills its sampler grid, the group
-and task tables carry standard errors over seeds, and a rerun retrains nothing."""
+and task tables carry standard errors over seeds, and a rerun retrains nothing, even where the run cache is gone
+(a fresh clone resumes from the records the committed JSON keeps)."""
 
 import json
+import shutil
 
 from benchmark_test_utils import ROOT, run_script
 
@@ -86,3 +88,14 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
     stdout = run_script(SCRIPT, *args).stdout
     assert not [line for line in stdout.splitlines() if line.startswith(("trained", "evaluated"))]
     assert {p: p.stat().st_mtime_ns for p in runs.glob("*/*/model.zip")} == models
+
+    # A fresh clone: the cache is gone, the report's JSON kept the records. Nothing is
+    # trained or collected again, and the tables are the same.
+    tables = (results / "metaworld.json").read_text()
+    shutil.rmtree(runs)
+    stdout = run_script(SCRIPT, *args).stdout
+    assert "kept mw-push s0" in stdout and "kept mw-push s1" in stdout
+    assert not [line for line in stdout.splitlines() if line.startswith(("trained", "evaluated"))]
+    assert not list(runs.glob("*/*/model.zip")) and not (runs / "datasets").exists()
+    assert json.loads((results / "metaworld.json").read_text())["summary"]["tasks"]["mw-push"] \
+        == json.loads(tables)["summary"]["tasks"]["mw-push"]
