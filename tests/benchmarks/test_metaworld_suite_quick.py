@@ -1,8 +1,8 @@
 """The Meta-World protocol end to end on tiny budgets: the expert check decides which tasks
 enter their group (a group whose expert fails is left out, with a message), each included
 task trains every method on exactly its demo count and fills its sampler grid, the group
-and task tables carry standard errors over seeds, and a rerun retrains nothing, even where the run cache is gone
-(a fresh clone resumes from the records the committed JSON keeps)."""
+and task tables carry standard errors over seeds, and a rerun retrains nothing, even where
+the run cache is gone (a fresh clone resumes from the records the committed JSON keeps)."""
 
 import json
 import shutil
