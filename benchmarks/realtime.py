@@ -383,9 +383,7 @@ def evaluate_config(agent, bench, sampler, join, delay, episodes, max_steps) -> 
         join=join, n_action_steps=max(executed(task), delay), n_candidates=N_CANDIDATES
     )
     # LONG_DELAYS reach past the horizon on purpose: the cliff where every chunk is late.
-    runtime = RecordingRuntime(
-        agent, delay, execution, task.control_hz, allow_unusable_delay=True
-    )
+    runtime = RecordingRuntime(agent, delay, execution, task.control_hz, allow_unusable_delay=True)
     if max_steps is not None:
         task = dataclasses.replace(task, max_episode_steps=max_steps)
     seeds = list(range(EVAL_SEED, EVAL_SEED + episodes))

@@ -97,5 +97,7 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
     assert "kept mw-push s0" in stdout and "kept mw-push s1" in stdout
     assert not [line for line in stdout.splitlines() if line.startswith(("trained", "evaluated"))]
     assert not list(runs.glob("*/*/model.zip")) and not (runs / "datasets").exists()
-    assert json.loads((results / "metaworld.json").read_text())["summary"]["tasks"]["mw-push"] \
+    assert (
+        json.loads((results / "metaworld.json").read_text())["summary"]["tasks"]["mw-push"]
         == json.loads(tables)["summary"]["tasks"]["mw-push"]
+    )
