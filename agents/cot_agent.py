@@ -16,6 +16,7 @@ from agents.data import WindowDataset
 from agents.flow.batches import FlowBatchBuilder
 from agents.flow.conditions import ConditionDiscretizer, ImagePCA
 from agents.flow.coupling import make_coupling
+from agents.flow.reflow import ReflowTeacher
 from agents.flow.sampling import integrate
 from agents.guidance import guided_field, step_capped
 from agents.policies import ChunkPolicy
@@ -64,6 +65,8 @@ class CotAgent(BaseAgent):
         self.discretizer = ConditionDiscretizer(config.n_clusters)
         self.discretizer.seed = self.seed
         self.image_pca: ImagePCA | None = None
+        #: Set by `agents.flow.reflow.reflow` while it trains: the targets come from it.
+        self.reflow_teacher: ReflowTeacher | None = None
 
     # The sampler is read at every predict: plain attributes that write through the config.
     @property
@@ -143,6 +146,8 @@ class CotAgent(BaseAgent):
 
     def _loss(self, model: ChunkPolicy, batch: dict[str, Any]) -> torch.Tensor:
         x1, x0, t = batch["actions"], batch["noise"], batch["t"]
+        if self.reflow_teacher is not None:
+            x1 = self.reflow_teacher.chunks(batch["obs"], x0)
         tt = t[:, None, None]
         xt = tt * x1 + (1.0 - tt) * x0
         n_known = batch.get("n_known")

@@ -1,5 +1,5 @@
-"""The ``cot-gym`` command line: ``collect``, ``train``, ``eval``, ``export``, ``serve``,
-``bench``, ``quickstart``.
+"""The ``cot-gym`` command line: ``collect``, ``train``, ``reflow``, ``eval``, ``export``,
+``serve``, ``bench``, ``quickstart``.
 
 Each subcommand is one ``_add_<name>(subparsers)`` function that declares its arguments
 and sets ``func`` to the function that runs it, ``(args) -> exit status``; listing it in
@@ -46,6 +46,7 @@ from cot_gym.dataset_bridge import (
 )
 from cot_gym.export_dataset import add_export_dataset_command
 from cot_gym.quickstart import add_quickstart_command
+from cot_gym.reflow_command import add_reflow_command
 from cot_gym.train import METHOD_ALIASES, METHODS, TrainSettings
 from cot_gym.wrappers.async_chunk import JOINS, AsyncExecution
 
@@ -641,6 +642,7 @@ def _bench(args: argparse.Namespace) -> int:
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_collect,
     _add_train,
+    add_reflow_command,
     _add_eval,
     _add_export,
     add_export_dataset_command,

@@ -46,6 +46,8 @@ METHOD_ALIASES = {"independent": "cfm"}
 DEFAULT_DP_NFE = 10
 #: The run's record in its folder: settings, dataset, checkpoint cadence, resumptions.
 RUN_RECORD = "train.json"
+#: What `reflow_run` writes beside the student it saves.
+REFLOW_RECORD = "reflow.json"
 #: Reset seeds of evaluation episodes start here, far from the demo seeds (0, 1, ...).
 EVAL_SEED = 100_000
 _UNET_POLICIES = ("UnetPolicy", "CnnUnetPolicy")
@@ -288,15 +290,7 @@ def resume_training(
         ValueError: If no ``train.json`` is found, or the checkpoint is not of that run.
     """
     checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise ValueError(f"checkpoint {str(checkpoint)!r} does not exist")
-    folders = [checkpoint.parent, checkpoint.parent.parent]
-    out_dir = next((f for f in folders if (f / RUN_RECORD).is_file()), None)
-    if out_dir is None:
-        raise ValueError(
-            f"no {RUN_RECORD} in {[str(f) for f in folders]}: --resume continues a run of "
-            "`cot-gym train`, whose folder holds the run's record"
-        )
+    out_dir = run_folder(checkpoint, "--resume continues")
     record = json.loads((out_dir / RUN_RECORD).read_text())
     settings = TrainSettings(**record["settings"])
     agent = load_agent(checkpoint, device=device or settings.device)
@@ -310,6 +304,80 @@ def resume_training(
     remaining = settings.steps - agent.num_timesteps
     agent = _train(agent, remaining, record["dataset"], out_dir, record, progress, callbacks)
     return agent, settings, out_dir
+
+
+def run_folder(model: Path, purpose: str) -> Path:
+    """The `train_agent` run folder that saved ``model``: its own folder or, for
+    ``<run>/checkpoints/model_<step>_steps.zip``, the one above (whichever holds
+    ``train.json``); ``purpose`` starts the error's explanation."""
+    if not model.is_file():
+        raise ValueError(f"model {str(model)!r} does not exist")
+    folders = [model.parent, model.parent.parent]
+    out_dir = next((f for f in folders if (f / RUN_RECORD).is_file()), None)
+    if out_dir is None:
+        raise ValueError(
+            f"no {RUN_RECORD} in {[str(f) for f in folders]}: {purpose} a run of "
+            "`cot-gym train`, whose folder holds the run's record"
+        )
+    return out_dir
+
+
+def reflow_run(
+    model: str | Path,
+    out_dir: str | Path,
+    steps: int,
+    teacher_solver: str = "midpoint",
+    teacher_nfe: int = 4,
+    learning_rate: float | None = None,
+    solver: str = "euler",
+    nfe: int = 1,
+    progress: bool = True,
+) -> tuple[BaseAgent, dict[str, Any]]:
+    """`agents.flow.reflow.reflow` of the `CotAgent` a `train_agent` run saved at ``model``.
+
+    The student trains on the teacher run's recorded dataset and is saved as
+    ``out_dir/model.zip`` sampling with ``solver`` / ``nfe``; ``out_dir/reflow.json``
+    records the teacher, the settings and the CPU and wall seconds the stage took.
+
+    Returns:
+        The student and its record.
+
+    Raises:
+        ValueError: If ``model`` is not a flow agent of a `cot-gym train` run.
+    """
+    from agents import CotAgent
+    from agents.config import check_solver
+    from agents.flow.reflow import reflow
+
+    check_solver(solver, nfe)
+    check_solver(teacher_solver, teacher_nfe)
+    model, out_dir = Path(model), Path(out_dir)
+    teacher_folder = run_folder(model, "reflow retrains")
+    if (out_dir / "model.zip").resolve() == model.resolve():
+        raise ValueError(f"--out {str(out_dir)!r} would overwrite the teacher {str(model)!r}")
+    teacher_run = json.loads((teacher_folder / RUN_RECORD).read_text())
+    teacher = load_agent(model)
+    if not isinstance(teacher, CotAgent):
+        raise ValueError(
+            f"{str(model)!r} holds a {type(teacher).__name__}; reflow retrains a flow agent "
+            "(--method cot, ot or cfm)"
+        )
+    dataset = _as_dataset(teacher_run["dataset"], teacher_run.get("dataset_options"))
+    cpu, wall = time.process_time(), time.perf_counter()
+    student = reflow(teacher, dataset, steps, teacher_solver, teacher_nfe, learning_rate,
+                     progress_bar=progress)  # fmt: skip
+    record = {
+        "teacher": str(model), "teacher_steps": teacher.num_timesteps,
+        "teacher_solver": teacher_solver, "teacher_nfe": teacher_nfe, "steps": steps,
+        "learning_rate": student.config.learning_rate, "dataset": teacher_run["dataset"],
+        "solver": solver, "nfe": nfe, "cpu_s": time.process_time() - cpu,
+        "wall_s": time.perf_counter() - wall, "model": str(out_dir / "model.zip"),
+    }  # fmt: skip
+    student.solver, student.nfe = solver, nfe
+    out_dir.mkdir(parents=True, exist_ok=True)
+    student.save(out_dir / "model.zip")
+    _write_json(out_dir / REFLOW_RECORD, record)
+    return student, record
 
 
 def _train(

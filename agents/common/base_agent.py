@@ -238,7 +238,13 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
             config.policy_kwargs,
             config.prefix_rows,
         ).to(self.device)
-        self.optimizer = torch.optim.AdamW(
+        self.optimizer = self._make_optimizer()
+        self.ema = EMA(self.policy) if config.ema else None
+
+    def _make_optimizer(self) -> torch.optim.AdamW:
+        """A fresh AdamW over the network's parameters at the config's settings."""
+        config = self.config
+        return torch.optim.AdamW(
             self.policy.parameters(),
             lr=config.learning_rate,
             betas=(0.95, 0.999),
@@ -247,4 +253,3 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
             # Python loop over parameters (docs/results/speed.md, optimiser table).
             fused=_fused_adamw(self.device),
         )
-        self.ema = EMA(self.policy) if config.ema else None

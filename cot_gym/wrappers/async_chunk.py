@@ -112,8 +112,10 @@ class AsyncExecution:
         if not _is_int(self.delay_window) or self.delay_window < 1:
             raise ValueError(f"delay_window must be an int >= 1, got {self.delay_window!r}")
         quantile = self.delay_quantile
-        if isinstance(quantile, bool) or not isinstance(quantile, (int, float)) or not (
-            0.0 <= quantile <= 1.0
+        if (
+            isinstance(quantile, bool)
+            or not isinstance(quantile, (int, float))
+            or not (0.0 <= quantile <= 1.0)
         ):
             raise ValueError(f"delay_quantile must be a number in [0, 1], got {quantile!r}")
 

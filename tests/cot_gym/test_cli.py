@@ -17,7 +17,8 @@ from cot_gym.quickstart import _probe_step_s, _steps_in_budget, _train_all
 from cot_gym.train import TrainSettings, load_agent
 
 SUBCOMMAND_NAMES = [
-    "collect", "train", "eval", "export", "export-dataset", "serve", "bench", "quickstart",
+    "collect", "train", "reflow", "eval", "export", "export-dataset", "serve", "bench",
+    "quickstart",
 ]  # fmt: skip
 
 
@@ -164,6 +165,27 @@ def test_train_and_eval_diffusion_policy(trained, capsys):
     assert (run / "model.eval.json").is_file()
     with pytest.raises(SystemExit, match="DDIM: solver applies to flow agents only"):
         main(["eval", "--model", str(model), "--solver", "euler"])
+
+
+def test_reflow_saves_a_one_step_student_and_records_the_stage(trained, capsys):
+    teacher = trained / "run" / "model.zip"
+    before = teacher.read_bytes()
+    argv = ["reflow", "--model", str(teacher), "--steps", "3", "--teacher-nfe", "2",
+            "--eval-episodes", "1", "--eval-envs", "1", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    out = trained / "run-reflow"  # beside the teacher's run, which is left as it was
+    assert teacher.read_bytes() == before
+    student = CotAgent.load(out / "model.zip", device="cpu")
+    assert (student.solver, student.nfe, student.num_timesteps) == ("euler", 1, 3)
+    record = json.loads((out / "reflow.json").read_text())
+    assert (record["teacher_solver"], record["teacher_nfe"], record["steps"]) == ("midpoint", 2, 3)
+    assert record["teacher_steps"] == 4 and record["cpu_s"] > 0
+    assert json.loads((out / "eval.json").read_text())["n_episodes"] == 1
+    assert "euler NFE 1" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="would overwrite the teacher"):
+        main(["reflow", "--model", str(teacher), "--out", str(trained / "run"), "--steps", "1"])
+    with pytest.raises(SystemExit, match=r"no train\.json"):
+        main(["reflow", "--model", str(out / "model.zip"), "--steps", "1"])
 
 
 @pytest.mark.parametrize("command", ["train", "eval", "collect"])
