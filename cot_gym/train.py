@@ -399,7 +399,7 @@ def _train(
                 record["checkpoint_every"], str(out_dir / "checkpoints"), name_prefix="model"
             )
         )
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     if n_steps > 0:
         agent.learn(
             _as_dataset(dataset, record.get("dataset_options")), n_steps, callback=callbacks,
@@ -407,6 +407,8 @@ def _train(
             reset_num_timesteps=not record["resumed_from"],
         )  # fmt: skip
     record["train_wall_s"] = record.get("train_wall_s", 0.0) + time.perf_counter() - start
+    # CPU seconds of this process (all its threads): a budget on a shared machine.
+    record["train_cpu_s"] = record.get("train_cpu_s", 0.0) + time.process_time() - cpu
     model = out_dir / "model.zip"
     if _is_main_process():
         agent.save(model)  # atomic: temp file renamed into place

@@ -93,8 +93,9 @@ def test_train_collects_trains_checkpoints_and_evaluates(trained):
     assert agent.policy_kwargs == {"preset": "tiny"}
     for step in (2, 4):
         assert CotAgent.load(run / "checkpoints" / f"model_{step}_steps.zip").num_timesteps == step
-    settings = json.loads((run / "train.json").read_text())["settings"]
-    assert settings["steps"] == 4 and settings["batch_size"] == 16
+    record = json.loads((run / "train.json").read_text())
+    assert record["settings"]["steps"] == 4 and record["settings"]["batch_size"] == 16
+    assert 0 < record["train_cpu_s"] and 0 < record["train_wall_s"]
     assert json.loads((run / "eval.json").read_text())["n_episodes"] == 1
 
 
