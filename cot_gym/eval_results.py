@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -96,10 +97,13 @@ class EvalResult:
         return asdict(self)
 
     def save_json(self, path: str | Path) -> Path:
-        """Write :meth:`to_dict` as JSON (parents created); returns the path."""
+        """Write :meth:`to_dict` as JSON (parents created, atomically: a killed write
+        leaves the previous file or none, never half of one); returns the path."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
+        partial.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        os.replace(partial, path)
         return path
 
 
