@@ -1,0 +1,46 @@
+"""`benchmarks/cli_seeds.py` on its quick configuration: every run is a `cot-gym` command,
+a cell of two seeds takes its standard error over seeds and a cell of one over episodes,
+the reflow run retrains the same seed's COT run, and neither a rerun nor a fresh clone (the
+cache gone, the report's JSON kept) runs a command again."""
+
+import json
+import shutil
+
+from benchmark_test_utils import run_script
+
+SCRIPT = "cli_seeds.py"
+
+
+def test_quick_config_runs_each_cell_once_and_reports_seed_means(tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    args = ("run", "--config", "quick", "--runs", str(runs), "--results", str(results))
+    stdout = run_script(SCRIPT, *args).stdout
+    commands = [line for line in stdout.splitlines() if line.startswith("$ ")]
+    assert len(commands) == 8  # 4 runs (cot s0, s1, cfm s0, reflow s0), one cell each
+    assert all(" cot-gym " in f" {c} " for c in commands)
+
+    report = json.loads((results / "cli_seeds_quick.json").read_text())
+    cells = report["summary"]["cells"]
+    cot, cfm = cells["cot"]["euler-1"]["coverage"], cells["cfm"]["euler-1"]["coverage"]
+    assert (cot["seeds"], cot["se_over"]) == (2, "seeds")
+    assert (cfm["seeds"], cfm["se_over"]) == (1, "episodes")
+    assert cot["mean"] == sum(cot["per_seed"]) / 2
+    record = report["runs"]["cot-s1"]
+    assert record["evals"]["euler-1"]["first_seed"] == 100_000
+    assert len(record["evals"]["euler-1"]["coverage"]) == 2 and record["cpu_s"] > 0
+    reflowed = json.loads((runs / "quick" / "reflow-s0" / "reflow.json").read_text())
+    assert reflowed["teacher"].endswith("cot-s0/model.zip") and reflowed["steps"] == 2
+    assert set(report["summary"]["verdicts"]) == {
+        "cot euler-1 vs cfm euler-1", "reflow euler-1 vs cfm euler-1",
+    }  # fmt: skip
+    md = (results / "cli_seeds_quick.md").read_text()
+    assert "| cot | 2 of 2 | euler-1 |" in md and "*ep*" in md
+
+    # A rerun runs nothing; so does a fresh clone, from the records the JSON keeps.
+    assert "$ " not in run_script(SCRIPT, *args).stdout
+    shutil.rmtree(runs)
+    stdout = run_script(SCRIPT, *args).stdout
+    assert "$ " not in stdout and "kept cot-s1" in stdout
+    assert (
+        json.loads((results / "cli_seeds_quick.json").read_text())["summary"] == (report["summary"])
+    )
