@@ -62,6 +62,7 @@ nav:
       - Meta-World, ten demos: results/metaworld.md
       - push-T recipe: results/pusht_recipe.md
       - push-T from pixels: results/pusht_pixels.md
+      - push-T from pixels, seeds a cell: results/cli_seeds_pusht-pixels.md
       - push-T coupling diagnostics: results/pusht_recipe_couplings.md
       - Toy (paper Table 5): results/toy.md
       - Speed: results/speed.md
