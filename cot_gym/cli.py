@@ -409,6 +409,13 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
         "eager sampler, else TorchScript), the traced TorchScript graph (bit-equal to eager), "
         "ONNX Runtime (CPU; equal within 1e-5) or step by step",
     )
+    parser.add_argument(
+        "--weights",
+        choices=("ema", "raw"),
+        default="ema",
+        help="which saved weights predict: the exponential moving average (what every "
+        "evaluation uses) or the last optimiser step's (a diagnostic: what the EMA adds)",
+    )
     parser.add_argument("--gif", default=None, help="write a GIF of 3 rollouts to this path")
     parser.add_argument(
         "--delay",
@@ -482,6 +489,10 @@ def _eval(args: argparse.Namespace) -> int:
     spec = get_task(args.task)
     spec.make_env(args.obs).close()
     agent = load_agent(args.model, device=args.device, **overrides)
+    if args.weights == "raw":
+        if agent.ema is None:
+            raise ValueError(f"{args.model!r} was trained without EMA: its weights are raw")
+        agent.ema = None  # predict then runs the trained network itself
     agent.fast_predict = args.backend != "eager"
     if agent.fast_predict:
         agent.predict_backend = args.backend
@@ -498,7 +509,8 @@ def _eval(args: argparse.Namespace) -> int:
         deterministic=args.deterministic, **asynchronous,
     )  # fmt: skip
     model = Path(args.model)
-    _print_eval(result, _label(agent), Path(args.json or model.with_suffix(".eval.json")))
+    label = _label(agent) + (" (raw weights)" if args.weights == "raw" else "")
+    _print_eval(result, label, Path(args.json or model.with_suffix(".eval.json")))
     return 0
 
 

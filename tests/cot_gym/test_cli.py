@@ -168,6 +168,20 @@ def test_train_and_eval_diffusion_policy(trained, capsys):
         main(["eval", "--model", str(model), "--solver", "euler"])
 
 
+def test_eval_with_raw_weights_predicts_with_the_trained_network_not_the_ema(trained, capsys):
+    model = trained / "run" / "model.zip"
+    argv = ["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1", "--weights",
+            "raw", "--deterministic", "--json", str(trained / "raw.json")]  # fmt: skip
+    assert main(argv) == 0
+    assert "cot midpoint NFE 2 (raw weights)" in capsys.readouterr().out
+    raw = json.loads((trained / "raw.json").read_text())["episodes"][0]
+    argv[argv.index("raw")] = "ema"
+    argv[-1] = str(trained / "ema.json")
+    assert main(argv) == 0
+    ema = json.loads((trained / "ema.json").read_text())["episodes"][0]
+    assert raw["seed"] == ema["seed"] and raw["total_reward"] != ema["total_reward"]
+
+
 def test_reflow_saves_a_one_step_student_and_records_the_stage(trained, capsys):
     teacher = trained / "run" / "model.zip"
     before = teacher.read_bytes()
