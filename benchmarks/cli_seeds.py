@@ -70,7 +70,7 @@ CONFIGS: dict[str, Config] = {
         seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1},
         samplers={"cot": FLOW_SAMPLERS, "cfm": FLOW_SAMPLERS, "ot": FLOW_SAMPLERS,
                   "reflow": (("euler", 1), ("midpoint", 2)), "dp": (("ddim", 20), ("ddim", 100))},
-        reflow_args=("--steps", "4000", "--teacher-solver", "midpoint", "--teacher-nfe", "2"),
+        reflow_args=("--steps", "10000", "--teacher-solver", "midpoint", "--teacher-nfe", "2"),
         title="push-T from pixels (CPU image recipe, 1000 demos)",
     ),
     # Seconds, for the tests: tiny networks on two collected demos.
