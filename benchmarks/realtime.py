@@ -156,8 +156,8 @@ def recipe_budget(folder: Path) -> dict[str, Any] | None:
 
 
 def train_budget(folder: Path, agent: Any) -> dict[str, Any]:
-    """What a finished ``cot-gym train`` folder was trained with (its wall time: the run
-    records no CPU time)."""
+    """What a finished ``cot-gym train`` folder was trained with (its CPU time; wall time
+    where the run is older than ``train_cpu_s``)."""
     record = json.loads((folder / "train.json").read_text())
     settings = record["settings"]
     metadata = Path(record["dataset"]) / "data" / "metadata.json"
@@ -165,7 +165,9 @@ def train_budget(folder: Path, agent: Any) -> dict[str, Any]:
     network = {"preset": settings["preset"], **(settings["policy_kwargs"] or {})}
     return {
         "steps": settings["steps"],
-        "train_cpu_min": f"{record['train_wall_s'] / 60:.1f} (wall)",
+        "train_cpu_min": f"{record['train_cpu_s'] / 60:.1f}"
+        if "train_cpu_s" in record
+        else f"{record['train_wall_s'] / 60:.1f} (wall)",
         "demos": demos,
         "network": f"{settings['policy'] or agent.config.policy} {json.dumps(network)}",
         "batch": agent.config.batch_size,
