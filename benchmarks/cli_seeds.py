@@ -14,6 +14,7 @@ different ``--methods`` / ``--seeds``); each run's files are cached under
 stopped run continues and a fresh clone skips what the committed JSON records.
 
     python benchmarks/cli_seeds.py run --config pusht-pixels --methods cot --seeds 0
+    python benchmarks/cli_seeds.py run --config pusht-keypoints --methods cfm
     python benchmarks/cli_seeds.py report --config pusht-pixels
 """
 
@@ -72,6 +73,15 @@ CONFIGS: dict[str, Config] = {
                   "reflow": (("euler", 1), ("midpoint", 2)), "dp": (("ddim", 20), ("ddim", 100))},
         reflow_args=("--steps", "10000", "--teacher-solver", "midpoint", "--teacher-nfe", "2"),
         title="push-T from pixels (CPU image recipe, 1000 demos)",
+    ),
+    # The README's keypoint row: the task's own recipe (cot_gym.tasks.PUSHT_RECIPE: the
+    # "small" U-Net, batch 64, 2 of 16 actions executed), 1000 demos the CLI collects.
+    "pusht-keypoints": Config(
+        task="pusht", obs="keypoints", steps=30_000,
+        train_args=("--datasets-dir", "{runs}/datasets", "--episodes", "1000",
+                    "--checkpoint-every", "10000"),
+        seeds={"cot": 3, "cfm": 3}, samplers={"cot": FLOW_SAMPLERS, "cfm": FLOW_SAMPLERS},
+        title="push-T keypoints (\"small\" U-Net, 1000 demos)",
     ),
     # Seconds, for the tests: tiny networks on two collected demos.
     "quick": Config(
