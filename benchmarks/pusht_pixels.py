@@ -195,14 +195,19 @@ def profile(args: argparse.Namespace) -> None:
 
 
 #: Training-step variants ``speedups`` times against the recipe's own step.
-STEP_VARIANTS = ("recipe", "channels-last encoder", "unfused AdamW", "torch.compile")
+STEP_VARIANTS = (
+    "recipe", "channels-last encoder", "unfused AdamW", "torch.compile", "bf16 autocast",
+    "bf16 autocast, channels-last",
+)  # fmt: skip
 
 
 class StepVariants:
     """Switches one agent's training step between `STEP_VARIANTS` in place: the
     convolutional backbone in channels-last memory format (weights and input), AdamW
-    without its fused kernel (the recipe's is fused), or the encoder and U-Net compiled by
-    ``torch.compile`` (compiled on first use; `compile_s` is that first step's wall time)."""
+    without its fused kernel (the recipe's is fused), the encoder and U-Net compiled by
+    ``torch.compile`` (compiled on first use; `compile_s` is that first step's wall time),
+    or the forward pass and loss under CPU autocast to bfloat16 (`autocast`; weights,
+    gradients and AdamW stay float32), alone or with the channels-last backbone."""
 
     def __init__(self, agent) -> None:
         from agents.nets.conv import SmallConvNet
@@ -215,11 +220,16 @@ class StepVariants:
         self.unfused = torch.optim.AdamW(agent.policy.parameters(), **settings, fused=False)
         self.compiled: tuple[Any, Any] | None = None
         self.compile_s: float | None = None
+        self.bf16 = False
         self._hook = None
+
+    def autocast(self) -> torch.autocast:
+        """The context the variant's forward pass and loss run in."""
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16)
 
     def set(self, variant: str) -> None:
         policy = self.agent.policy
-        channels_last = variant == "channels-last encoder"
+        channels_last = variant in ("channels-last encoder", "bf16 autocast, channels-last")
         self.backbone.to(memory_format=torch.channels_last if channels_last else
                          torch.contiguous_format)  # fmt: skip
         if self._hook is not None:
@@ -230,6 +240,7 @@ class StepVariants:
                 lambda _, inputs: (inputs[0].contiguous(memory_format=torch.channels_last),)
             )
         self.agent.optimizer = self.unfused if variant == "unfused AdamW" else self.fused
+        self.bf16 = variant.startswith("bf16 autocast")
         if variant == "torch.compile" and self.compiled is None:
             self.compiled = (torch.compile(self.eager[0]), torch.compile(self.eager[1]))
         policy.obs_encoder, policy.net = (
@@ -261,7 +272,8 @@ def speedups(args: argparse.Namespace) -> None:
         switch.set(variant)
         begin = time.perf_counter()
         torch.manual_seed(0)  # the same random crop for every variant
-        losses[variant] = trainer(probe).item()
+        with switch.autocast():
+            losses[variant] = trainer(probe).item()
         if variant == "torch.compile":
             trainer(probe).backward()  # compiles the backward graph too
             agent.optimizer.zero_grad(set_to_none=True)
@@ -273,7 +285,8 @@ def speedups(args: argparse.Namespace) -> None:
             for s in range(args.steps):
                 begin = time.process_time()
                 batch = agent._to_device(default_convert(builder(np.random.default_rng([r, s]))))
-                loss = trainer(batch)
+                with switch.autocast():
+                    loss = trainer(batch)
                 agent.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 agent.optimizer.step()
@@ -313,7 +326,7 @@ def speedup_lines(record: dict[str, Any]) -> list[str]:
         "each round (so a change in the machine's load reaches all of them); a step is a whole "
         "training step (batch, coupling, forward, backward, AdamW, EMA), CPU ms. *probe loss*: "
         "the loss of one fixed batch from the same weights and crop, per variant (the same "
-        "computation)."
+        "computation; bf16 rounds its matmuls and convolutions)."
         + ("" if record["compile_s"] is None else
            f" `torch.compile`'s first step (compiling forward and backward) took "
            f"{record['compile_s']:.0f} s."),
