@@ -6,8 +6,9 @@ Conventions (Ho et al., 2020; Song et al., 2021): integer steps ``t in [0, T)``,
 from ``(x_t, t)``; the raw step index ``t`` is what it is given as time.
 
 Sampling with ``nfe`` evaluations uses the steps ``t_k = k * (T // nfe)``, ``k = nfe-1..0``
-("leading" spacing, as Diffusion Policy's DDIM does), and the last update jumps to the clean
-sample (``alpha_bar = 1`` before step 0).
+("leading" spacing, as Diffusion Policy's DDIM does; ``spacing="trailing"`` spreads them from
+``T - 1`` down to 0 instead), and the last update jumps to the clean sample
+(``alpha_bar = 1`` before step 0).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from torch import Tensor
 
 #: ``(x_t (B, ...), t (B,) int64) -> predicted eps (B, ...)``.
 EpsModel = Callable[[Tensor, Tensor], Tensor]
+#: How a DDIM grid of ``nfe`` steps is laid over the ``T`` training steps.
+SPACINGS = ("leading", "trailing")
 
 
 def squaredcos_cap_v2_betas(num_train_timesteps: int, max_beta: float = 0.999) -> Tensor:
@@ -42,13 +45,22 @@ class DiffusionScheduler:
         clip_sample: clamp each step's predicted ``x0`` to ``[-clip_range, clip_range]``
             (actions are normalised to ``[-1, 1]``, so this only removes overshoot).
         clip_range: see ``clip_sample``.
+        spacing: ``"leading"`` (``k * (T // nfe)``: the first of 10 steps of 100 is 90) or
+            ``"trailing"`` (``round(linspace(T - 1, 0, nfe))``: every grid starts at ``T - 1``).
     """
 
     def __init__(
-        self, num_train_timesteps: int = 100, clip_sample: bool = True, clip_range: float = 1.0
+        self,
+        num_train_timesteps: int = 100,
+        clip_sample: bool = True,
+        clip_range: float = 1.0,
+        spacing: str = "leading",
     ) -> None:
         if num_train_timesteps < 1:
             raise ValueError(f"num_train_timesteps must be >= 1, got {num_train_timesteps}")
+        if spacing not in SPACINGS:
+            raise ValueError(f"spacing must be one of {SPACINGS}, got {spacing!r}")
+        self.spacing = spacing
         self.num_train_timesteps = num_train_timesteps
         self.clip_sample = clip_sample
         self.clip_range = clip_range
@@ -87,6 +99,9 @@ class DiffusionScheduler:
         """The ``nfe`` steps a DDIM sample visits, descending, ``(nfe,)`` int64."""
         if not 1 <= nfe <= self.num_train_timesteps:
             raise ValueError(f"nfe must be in [1, {self.num_train_timesteps}], got {nfe}")
+        if self.spacing == "trailing":
+            top = self.num_train_timesteps - 1
+            return torch.round(torch.linspace(top, 0, nfe, dtype=torch.float64)).long()
         stride = self.num_train_timesteps // nfe
         return torch.arange(nfe - 1, -1, -1, dtype=torch.long) * stride
 

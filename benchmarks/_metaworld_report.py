@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 from _common import describe_machine, repo_relative, save_figure, write_atomic, write_json
+from _metaworld_ddim import DDIM_FILE, ddim_lines
 from _metaworld_experts import TRIES_PER_DEMO, success_within
 from _nfe_report import RECORDS_KEY
 from _runs import METHODS, label_of, shared_settings
@@ -357,6 +358,7 @@ def write_report(
     results = {"config": config, "summary": summarise(runs, experts, config), RECORDS_KEY: runs}
     results_dir.mkdir(parents=True, exist_ok=True)
     write_json(results_dir / f"{stem}.json", results)
-    write_atomic(results_dir / f"{stem}.md", markdown(results, command))
+    ddim = ddim_lines(results_dir / DDIM_FILE) if stem == "metaworld" else []
+    write_atomic(results_dir / f"{stem}.md", markdown(results, command) + "\n".join(ddim))
     plot(results, results_dir / f"{stem}.png")
     print(f"wrote {results_dir / stem}.md, .json and .png", flush=True)

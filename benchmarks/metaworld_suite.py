@@ -32,6 +32,7 @@ budget, samplers and evaluation episodes) instead of training it again.
     python benchmarks/metaworld_suite.py --groups hard --eval-episodes 20
     python benchmarks/metaworld_suite.py report         # expert check and tables only
     python benchmarks/metaworld_suite.py --demos 50     # the hard groups on 50 demos
+    python benchmarks/metaworld_suite.py ddim --tasks mw-push --eval-episodes 20
     python benchmarks/metaworld_suite.py --quick --tasks mw-push --out /tmp/q   # a minute
 """
 
@@ -43,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from _metaworld_ddim import ddim_grid
 from _metaworld_experts import TRIES_PER_DEMO, check_experts, episodes_for
 from _metaworld_report import write_report
 from _nfe_records import kept_record_covers, kept_runs, merged_runs
@@ -149,10 +151,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "command",
         nargs="?",
-        choices=["run", "report"],
+        choices=["run", "report", "ddim"],
         default="run",
         help="run: the expert check, then train, evaluate and report (default); report: the "
-        "expert check where its record is missing, then the tables from the cached runs",
+        "expert check where its record is missing, then the tables from the cached runs; "
+        "ddim: Diffusion Policy's cached seed-0 models of --tasks on a grid of DDIM steps, "
+        "spacings and clamping, then the report",
     )
     parser.add_argument("--groups", nargs="+", choices=list(GROUPS), default=None)
     parser.add_argument("--tasks", nargs="+", default=None, help="only these (e.g. mw-push)")
@@ -209,6 +213,8 @@ def main(argv: list[str] | None = None) -> None:
         runs = merged_runs(load_runs(out), recorded())
         write_report(runs, experts, config, out, results, stem(args.demos), reproduce_command(args))
 
+    if args.command == "ddim":
+        ddim_grid(args.tasks or names, out, results, eval_episodes)
     if args.command == "run":
         for seed in range(max(config["seeds"].values())):
             for group in groups:

@@ -71,6 +71,32 @@ def test_ddim_timesteps_use_leading_spacing(nfe: int, expected: list[int]) -> No
     assert DiffusionScheduler(T).ddim_timesteps(nfe).tolist() == expected
 
 
+@pytest.mark.parametrize(
+    ("nfe", "expected"),
+    [
+        (1, [99]),
+        (2, [99, 0]),
+        (10, [99, 88, 77, 66, 55, 44, 33, 22, 11, 0]),
+        (100, list(range(99, -1, -1))),
+    ],
+)
+def test_trailing_spacing_starts_every_grid_at_the_last_training_step(nfe, expected) -> None:
+    sched = DiffusionScheduler(T, spacing="trailing")
+    assert sched.ddim_timesteps(nfe).tolist() == expected
+    g = torch.Generator().manual_seed(nfe)
+    x0 = torch.rand(4, 8, 2, generator=g, dtype=torch.float64) * 2 - 1
+    noise = torch.randn(4, 8, 2, generator=g, dtype=torch.float64)
+    calls: list[int] = []
+    out = sched.ddim_sample(oracle(x0, sched, calls), noise, nfe)
+    assert calls == expected
+    torch.testing.assert_close(out, x0, rtol=0, atol=1e-9)
+
+
+def test_an_unknown_spacing_is_rejected() -> None:
+    with pytest.raises(ValueError, match="spacing must be one of"):
+        DiffusionScheduler(T, spacing="linear")
+
+
 @pytest.mark.parametrize("nfe", [0, T + 1])
 def test_bad_nfe_is_rejected(nfe: int) -> None:
     with pytest.raises(ValueError, match=rf"nfe must be in \[1, {T}\], got {nfe}"):

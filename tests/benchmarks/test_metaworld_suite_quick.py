@@ -31,7 +31,12 @@ def test_groups_hold_every_meta_world_task_once_as_3d_diffusion_policy_sizes_the
     assert names == sorted(n.removesuffix("-v3") for n in metaworld_env_names())
 
 
-def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_group(tmp_path):
+def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_group(
+    tmp_path, monkeypatch
+):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from _metaworld_ddim import DDIM_GRID
+
     runs, results = tmp_path / "runs", tmp_path / "results"
     # An expert record of a task whose expert succeeds 5 times in its 40 tries: too few for
     # 10 demos, so its task (the very-hard group's only one asked for) must be left out.
@@ -88,6 +93,14 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
     stdout = run_script(SCRIPT, *args).stdout
     assert not [line for line in stdout.splitlines() if line.startswith(("trained", "evaluated"))]
     assert {p: p.stat().st_mtime_ns for p in runs.glob("*/*/model.zip")} == models
+
+    # Diffusion Policy's DDIM grid on the cached seed-0 model: one cell per grid setting.
+    run_script(SCRIPT, "ddim", "--quick", "--tasks", "mw-push", "--seeds", "2",
+               "--eval-episodes", "2", "--out", str(runs), "--results", str(results))  # fmt: skip
+    grid = json.loads((results / "metaworld_ddim.json").read_text())["rows"]
+    assert {(r["nfe"], r["clip_sample"], r["spacing"]) for r in grid} == set(DDIM_GRID)
+    assert {r["task"] for r in grid} == {"mw-push"} and all(r["episodes"] == 2 for r in grid)
+    assert "| mw-push | " in (results / "metaworld.md").read_text().split("DDIM grid")[1]
 
     # A fresh clone: the cache is gone, the report's JSON kept the records. Nothing is
     # trained or collected again, and the tables are the same.
