@@ -108,6 +108,10 @@ def check_ddim_nfe(nfe: Any, num_train_timesteps: int) -> None:
         )
 
 
+#: `TrainConfig.precision` choices: what the training step's forward pass computes in.
+PRECISIONS = ("float32", "bfloat16")
+
+
 @dataclass
 class TrainConfig:
     """Settings every chunk-policy agent shares.
@@ -149,6 +153,9 @@ class TrainConfig:
             read per batch (`agents.datasets.frame_store`). True: in the default folder
             (``$COT_GYM_CACHE/frames``, else ``~/.cache/cot-gym/frames``); a path: in that
             folder; False: every frame in memory.
+        precision: ``"float32"``, or ``"bfloat16"``: the training step's forward pass and
+            loss under autocast to bfloat16 (matmuls and convolutions; weights, gradients,
+            AdamW and the EMA stay float32). Prediction is float32 either way.
         tensorboard_log: Folder for CSV and TensorBoard logs, or None.
         seed: Seeds weights, batches and predict noise, an integer in [0, 2**32 - 1];
             None draws one (and saves it).
@@ -174,6 +181,7 @@ class TrainConfig:
     prefix_rows: int = 0
     image_size: ImageSize | None = None
     frame_store: bool | str = False
+    precision: str = "float32"
     tensorboard_log: str | None = None
     seed: int | None = None
     verbose: int = 1
@@ -196,6 +204,8 @@ class TrainConfig:
             )
         if self.lr_schedule_steps is not None:
             _check_int("lr_schedule_steps", self.lr_schedule_steps, 1)
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         self.learning_rate = _check_real("learning_rate", self.learning_rate, positive=True)
         self.weight_decay = _check_real("weight_decay", self.weight_decay, positive=False)
         if self.max_grad_norm is not None:

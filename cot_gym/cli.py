@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from agents.config import POLICY_NAMES, UNET_PRESETS
+from agents.config import POLICY_NAMES, PRECISIONS, UNET_PRESETS
 from cot_gym.cli_options import (
     HelpFormatter,
     _add_eval_options,
@@ -224,6 +224,13 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         help="train chunks to continue a known prefix of up to this many rows, for "
         "`eval --join prefix` (n_obs_steps - 1 + the largest delay expected; 0: off)",
     )  # fmt: skip
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=d.precision,
+        help="the training step's forward pass: float32, or bfloat16 autocast (faster on CPUs "
+        "with bf16 instructions: docs/results/pusht_pixels.md; predict stays float32)",
+    )
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of weights, batches, noise")
     parser.add_argument("--device", default=d.device, help="torch device: auto, cpu, cuda, ...")
     parser.add_argument(

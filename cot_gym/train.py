@@ -86,6 +86,8 @@ class TrainSettings:
             ``image_size``); None: as stored.
         frame_store: Camera frames from a frame store on disk (`TrainConfig`'s
             ``frame_store``: True in the default folder, or a folder path); False: in memory.
+        precision: The training step's forward pass in ``"float32"`` or ``"bfloat16"``
+            autocast (`TrainConfig`'s ``precision``).
     """
 
     task: str = "pusht"
@@ -106,6 +108,7 @@ class TrainSettings:
     prefix_rows: int = TrainConfig.prefix_rows
     image_size: tuple[int, int] | None = None
     frame_store: bool | str = False
+    precision: str = TrainConfig.precision
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", METHOD_ALIASES.get(self.method, self.method))
@@ -220,6 +223,7 @@ def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
         prefix_rows=settings.prefix_rows,
         image_size=settings.image_size,
         frame_store=settings.frame_store,
+        precision=settings.precision,
     )
     if settings.method == "dp":
         return DiffusionAgent(policy, nfe=settings.nfe or DEFAULT_DP_NFE, **common)

@@ -210,7 +210,9 @@ class TrainingMixin:
         model = self.policy
         # A callback may have called predict (which puts a non-EMA network in eval mode).
         model.train()
-        loss = trainer(self._to_device(batch))
+        bf16 = self.config.precision == "bfloat16"
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
+            loss = trainer(self._to_device(batch))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.max_grad_norm is not None:

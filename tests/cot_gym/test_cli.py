@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from agents import CotAgent
+from agents import CotAgent, DiffusionAgent
 from cot_gym import cli
 from cot_gym.cli import HelpFormatter, build_parser, main
 from cot_gym.quickstart import _probe_step_s, _steps_in_budget, _train_all
@@ -157,8 +157,10 @@ def test_train_and_eval_diffusion_policy(trained, capsys):
     run = trained / "dp"
     argv = ["train", "--coupling", "dp", "--steps", "2", "--preset", "tiny", "--batch-size", "16",
             "--datasets-dir", str(trained / "data"), "--out", str(run), "--checkpoint-every", "0",
-            "--eval-episodes", "0", "--device", "cpu", "--no-progress"]  # fmt: skip
+            "--eval-episodes", "0", "--device", "cpu", "--no-progress",
+            "--precision", "bfloat16"]  # fmt: skip
     assert main(argv) == 0  # reuses the collected dataset
+    assert DiffusionAgent.load(run / "model.zip").config.precision == "bfloat16"
     assert not (run / "checkpoints").exists() and not (run / "eval.json").exists()
     model = run / "model.zip"
     assert main(["eval", "--model", str(model), "--episodes", "1", "--eval-envs", "1"]) == 0
