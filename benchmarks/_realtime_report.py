@@ -97,8 +97,8 @@ def _header(data: dict[str, Any]) -> list[str]:
         "numbers mean nothing):"
         if data["quick"]
         else f"Models (trained with `{data['trained_with']}`, same demos, network and budget "
-        "for every method, at a reduced budget"
-        + (": where success is low at every d, the score is the informative number):"
+        "for every method, the budget as below"
+        + ("; where success is low at every d, the score is the informative number):"
            if score else "):")
     )  # fmt: skip
     return [

@@ -40,6 +40,8 @@ RECORDS = "runs"
 #: Notes written by hand below this heading survive a rewrite of the report.
 NOTES = "## Notes"
 FLOW_SAMPLERS = (("euler", 1), ("midpoint", 2), ("midpoint", 4))
+#: ``--along``: the methods whose checkpoints are evaluated, and at which samplers.
+ALONG, ALONG_SAMPLERS = ("cot", "cfm", "ot"), (("euler", 1), ("midpoint", 2))
 
 
 @dataclass(frozen=True)
@@ -162,6 +164,7 @@ def record_of(config: Config, method: str, seed: int, out: Path) -> dict[str, An
             }
     return {
         "method": method, "seed": seed, "steps": stage.get("steps", config.steps),
+        "along": diagnostics(out),
         "cpu_s": cpu, "cpu_source": stage.get("train_cpu_s_source", "process CPU time"),
         "wall_s": stage.get("wall_s", stage.get("train_wall_s")), "evals": evals,
         "train": shown(train_command(config, method, seed, out), out.parent.parent),
@@ -170,6 +173,36 @@ def record_of(config: Config, method: str, seed: int, out: Path) -> dict[str, An
         ),
         "machine": describe_machine(),
     }  # fmt: skip
+
+
+def diagnostics(out: Path) -> dict[str, dict[str, float]]:
+    """The run's checkpoint and raw-weight cells, where evaluated (`evaluate_along`):
+    ``{"<step>" or "raw": {"<sampler>": [coverage, success]}}``."""
+    found: dict[str, dict[str, list[float]]] = {}
+    for path in sorted(out.glob("ckpt-*.json")) + sorted(out.glob("raw-*.json")):
+        parts = path.stem.split("-")
+        where, key = ("raw", "-".join(parts[1:])) if parts[0] == "raw" else (
+            parts[1], "-".join(parts[2:])
+        )  # fmt: skip
+        result = json.loads(path.read_text())
+        found.setdefault(where, {})[key] = [result["mean_score"], result["success_rate"]]
+    return found
+
+
+def evaluate_along(config: Config, out: Path, samplers: tuple[tuple[str, int], ...]) -> None:
+    """Each checkpoint and the final model's raw (non-EMA) weights at ``samplers``: how the
+    cells move along the schedule, and what the EMA adds."""
+    checkpoints = sorted((out / "checkpoints").glob("model_*_steps.zip"),
+                         key=lambda p: int(p.stem.split("_")[1]))  # fmt: skip
+    for sampler in samplers:
+        for ckpt in checkpoints:
+            path = out / f"ckpt-{ckpt.stem.split('_')[1]}-{label(*sampler)}.json"
+            if not path.exists():
+                run([*eval_command(config, "cot", ckpt, sampler)[:-1], str(path)])
+        raw = out / f"raw-{label(*sampler)}.json"
+        if not raw.exists():
+            run([*eval_command(config, "cot", out / "model.zip", sampler)[:-1], str(raw),
+                 "--weights", "raw"])  # fmt: skip
 
 
 def cell(records: list[dict[str, Any]], key: str, metric: str) -> dict[str, Any] | None:
@@ -256,6 +289,31 @@ def markdown(
         state = "ahead by more than 2 SE" if v["ahead"] else "not ahead by more than 2 SE"
         lines.append(f"- {what}: {v['diff']:+.3f} (2 SE {v['two_se']:.3f}; seeds "
                      f"{v['seeds'][0]} and {v['seeds'][1]}): {state}.")  # fmt: skip
+    along = {k: r["along"] for k, r in sorted(records.items()) if r.get("along")}
+    if along:
+        lines += ["", "## Along the schedule, and without the EMA", "",
+                  "Each checkpoint of a run (EMA weights) and its final model's raw weights "
+                  "(`cot-gym eval --weights raw`), coverage / success, the same 50 seeds "
+                  f"(`python {me} run --config {name} --along`).", ""]  # fmt: skip
+        for key, cells_of in along.items():
+            wheres = sorted((w for w in cells_of if w != "raw"), key=int)
+            steps = records[key]["steps"]
+            samplers = sorted({s for w in cells_of.values() for s in w})
+            lines += [f"{key}:", "",
+                      "| sampler | " + " | ".join(f"step {w}" for w in wheres)
+                      + f" | step {steps} (final) | raw weights, final |",
+                      "|---|" + "---|" * (len(wheres) + 2)]  # fmt: skip
+            for sampler in samplers:
+                final = records[key]["evals"].get(sampler)
+                final_text = (
+                    f"{np.mean(final['coverage']):.3f} / {100 * np.mean(final['success']):.0f} %"
+                    if final
+                    else "-"
+                )
+                row = [_pair(cells_of.get(w, {}).get(sampler)) for w in wheres]
+                row += [final_text, _pair(cells_of.get("raw", {}).get(sampler))]
+                lines.append(f"| {sampler} | " + " | ".join(row) + " |")
+            lines.append("")
     lines += [
         "",
         "## Runs",
@@ -272,6 +330,10 @@ def markdown(
     return "\n".join([*lines, "", NOTES]) + notes
 
 
+def _pair(pair: list[float] | None) -> str:
+    return "-" if pair is None else f"{pair[0]:.3f} / {100 * pair[1]:.0f} %"
+
+
 def _fmt(c: dict[str, Any] | None, percent: bool = False) -> str:
     if c is None:
         return "-"
@@ -286,6 +348,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--config", choices=list(CONFIGS), required=True)
     parser.add_argument("--methods", nargs="+", default=None, help="default: the config's")
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="default: each's")
+    parser.add_argument(
+        "--along", action="store_true",
+        help="also evaluate each run's checkpoints and raw final weights (flows: Euler 1, "
+        "midpoint 2)",
+    )  # fmt: skip
     parser.add_argument("--runs", type=Path, default=RUNS)
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
@@ -310,6 +377,8 @@ def main(argv: list[str] | None = None) -> None:
                 for sampler in config.samplers[method]:
                     if not (out / f"eval-{label(*sampler)}.json").exists():
                         run(eval_command(config, method, out / "model.zip", sampler))
+                if args.along and method in ALONG:
+                    evaluate_along(config, out, ALONG_SAMPLERS)
                 report(args.config, args.runs, args.results)
     print(json.dumps(report(args.config, args.runs, args.results)["verdicts"], indent=2))
 

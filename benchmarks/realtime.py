@@ -162,7 +162,7 @@ def train_budget(folder: Path, agent: Any) -> dict[str, Any]:
     settings = record["settings"]
     metadata = Path(record["dataset"]) / "data" / "metadata.json"
     demos = json.loads(metadata.read_text())["total_episodes"] if metadata.exists() else "?"
-    network = {"preset": settings["preset"], **(settings["policy_kwargs"] or {})}
+    network = agent.config.policy_kwargs  # what the run built: the task's recipe, if any
     return {
         "steps": settings["steps"],
         "train_cpu_min": f"{record['train_cpu_s'] / 60:.1f}"

@@ -36,6 +36,14 @@ def test_quick_config_runs_each_cell_once_and_reports_seed_means(tmp_path):
     md = (results / "cli_seeds_quick.md").read_text()
     assert "| cot | 2 of 2 | euler-1 |" in md and "*ep*" in md
 
+    # --along: each checkpoint (steps 2 and 4 of 4) and the raw final weights, per sampler.
+    along = run_script(SCRIPT, *args, "--methods", "cot", "--seeds", "0", "--along").stdout
+    assert along.count("$ ") == 2 * 3 and along.count("--weights raw") == 2
+    cells = json.loads((results / "cli_seeds_quick.json").read_text())["runs"]["cot-s0"]["along"]
+    assert set(cells) == {"2", "4", "raw"} and set(cells["raw"]) == {"euler-1", "midpoint-2"}
+    assert "## Along the schedule" in (results / "cli_seeds_quick.md").read_text()
+    report = json.loads((results / "cli_seeds_quick.json").read_text())
+
     # A rerun runs nothing; so does a fresh clone, from the records the JSON keeps.
     assert "$ " not in run_script(SCRIPT, *args).stdout
     shutil.rmtree(runs)
