@@ -76,6 +76,7 @@ nav:
       - Datasets (LeRobot AV1 vs Minari): results/datasets.md
       - Real-time control: results/realtime.md
       - Real-time control, push-T pixels: results/realtime_pusht-pixels.md
+      - Real-time control, push-T pixels at 50k steps: results/realtime_pusht-pixels-50k.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
       - Real-time control, prefix-trained chunks: results/realtime_prefix.md
       - Policy server: results/serving.md
