@@ -141,8 +141,9 @@ def train_run(
     record_path = run_dir / RUN_RECORD
     if record_path.exists():
         record = json.loads(record_path.read_text())
+        # A setting added since the run was recorded had its default then: fill it in.
         if (
-            record["settings"] != asdict(settings)
+            asdict(TrainSettings(**record["settings"])) != asdict(settings)
             or record["dataset"] != str(dataset)
             or record.get("agent_kwargs", {}) != (agent_kwargs or {})
         ):
