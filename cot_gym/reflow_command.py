@@ -11,7 +11,6 @@ by default: what the stage is for) and evaluated like a trained agent.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from cot_gym.cli_options import (
@@ -85,17 +84,9 @@ def _reflow(args: argparse.Namespace) -> int:
         f"({args.teacher_solver} {nfe or ''}), {record['cpu_s'] / 60:.1f} CPU min"
     )
     if args.eval_episodes > 0:
-        settings = _teacher_task(teacher_folder)
         result = evaluate_agent(
-            student, settings["task"], settings["obs_mode"], args.eval_episodes, args.eval_envs,
+            student, record["task"], record["obs_mode"], args.eval_episodes, args.eval_envs,
             args.eval_seed, deterministic=args.deterministic,
         )  # fmt: skip
         _print_eval(result, _label(student), out / "eval.json")
     return 0
-
-
-def _teacher_task(folder: Path) -> dict[str, str]:
-    """The teacher run's recorded settings (its task and observation mode)."""
-    from cot_gym.train import RUN_RECORD
-
-    return json.loads((folder / RUN_RECORD).read_text())["settings"]

@@ -372,6 +372,7 @@ def reflow_run(
                      progress_bar=progress)  # fmt: skip
     record = {
         "teacher": str(model), "teacher_steps": teacher.num_timesteps,
+        "task": teacher_run["settings"]["task"], "obs_mode": teacher_run["settings"]["obs_mode"],
         "teacher_solver": teacher_solver, "teacher_nfe": teacher_nfe, "steps": steps,
         "learning_rate": student.config.learning_rate, "dataset": teacher_run["dataset"],
         "solver": solver, "nfe": nfe, "cpu_s": time.process_time() - cpu,
