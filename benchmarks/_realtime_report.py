@@ -84,6 +84,7 @@ def _per_delay_table(rows: list[dict[str, Any]], text: Any) -> list[str]:
 
 def _header(data: dict[str, Any]) -> list[str]:
     task, hz, executed = data["title"], data["control_hz"], data["executed"]
+    supply = data.get("supply", executed)
     score = data.get("score_name", "coverage")
     seeds = f"{data['eval_seed']}-{data['eval_seed'] + data['episodes'] - 1}"
     measure = (
@@ -106,7 +107,7 @@ def _header(data: dict[str, Any]) -> list[str]:
         "",
         f"Written by `{data['command']}`. Machine: {data['machine']}. Evaluation: "
         f"{data['episodes']} held-out seeds ({seeds}), fresh seeded noise per chunk, the "
-        f"simulated runtime at fixed d (deterministic), each chunk supplying max({executed}, "
+        f"simulated runtime at fixed d (deterministic), each chunk supplying max({supply}, "
         f"d) actions (the task executes {executed} per chunk synchronously), the last action "
         f"held when none remains, the first chunk of an episode awaited. {measure}. Delays d "
         f"are control steps at {data.get('rate_title', task)}'s {hz:g} Hz ({1e3 / hz:g} ms).",

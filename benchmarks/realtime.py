@@ -15,8 +15,9 @@ one task (``--task``):
    ``best_of_n``), evaluated with the simulated runtime at fixed d (deterministic), each
    chunk supplying ``max(n, d)`` actions, n being what the task executes per chunk
    synchronously (push-T 2, PointMaze 8; fewer than d would leave the robot holding still
-   every chunk). Each method is also run at its own measured d. The score is push-T's mean
-   max coverage (Diffusion Policy's push-T score); PointMaze has success only.
+   every chunk; ``--supply`` sets n, into its own ``--cache`` and ``--stem``). Each method
+   is also run at its own measured d. The score is push-T's mean max coverage (Diffusion
+   Policy's push-T score); PointMaze has success only.
 3. **Smoothness**: the mean and the per-episode max of the executed actions' jerk (third
    difference per step^3), as RTC reports it.
 
@@ -376,13 +377,17 @@ def jerk(episodes: list[list[np.ndarray]]) -> dict[str, float]:
     }
 
 
-def evaluate_config(agent, bench, sampler, join, delay, episodes, max_steps) -> dict[str, Any]:
+def evaluate_config(
+    agent, bench, sampler, join, delay, episodes, max_steps, supply: int
+) -> dict[str, Any]:
+    """One cell: ``sampler`` under ``join`` at fixed ``delay``, each chunk supplying
+    ``max(supply, delay)`` actions."""
     _, _, solver, nfe = sampler
     task = bench.task
     set_sampler(agent, solver, nfe)
     eager_only(agent, nfe, quick=False)
     execution = AsyncExecution(
-        join=join, n_action_steps=max(executed(task), delay), n_candidates=N_CANDIDATES
+        join=join, n_action_steps=max(supply, delay), n_candidates=N_CANDIDATES
     )
     # LONG_DELAYS reach past the horizon on purpose: the cliff where every chunk is late.
     runtime = RecordingRuntime(agent, delay, execution, task.control_hz, allow_unusable_delay=True)
@@ -448,6 +453,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stem", help="the report's file name (default: the task's)")
     parser.add_argument("--samplers", nargs="+", help="only these sampler labels (default: all)")
     parser.add_argument("--joins", nargs="+", choices=ALL_JOINS, help="only these joinings")
+    parser.add_argument(
+        "--supply", type=int,
+        help="each chunk supplies max(SUPPLY, d) actions (default: what the task executes "
+        "per chunk synchronously); use its own --cache and --stem",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     bench = Benchmark.named(args.task)
@@ -461,6 +471,7 @@ def main(argv: list[str] | None = None) -> None:
         task=bench.name, title=TITLES[bench.name], rate_title=TITLES[task.name],
         obs_mode=bench.obs_mode,
         control_hz=task.control_hz, executed=executed(task),
+        supply=executed(task) if args.supply is None else args.supply,
         score_name=task.score_key, eval_seed=EVAL_SEED,
         trained_with=TRAINED_WITH.get(bench.name, "cot-gym train"),
     )  # fmt: skip
@@ -512,7 +523,9 @@ def main(argv: list[str] | None = None) -> None:
             continue
         sampler = samplers[label]
         agent = agents[sampler[1]]
-        scores = evaluate_config(agent, bench, sampler, join, delay, episodes, max_steps)
+        scores = evaluate_config(
+            agent, bench, sampler, join, delay, episodes, max_steps, about["supply"]
+        )
         line = {"key": key, "sampler": label, "join": join, "delay": delay, **scores}
         done[key] = line
         with cache.open("a") as log:

@@ -40,3 +40,19 @@ def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, st
     # Resumable: a second call finds every cell cached and evaluates nothing.
     again = run_script("realtime.py", "--quick", "--task", task, "--out", str(tmp_path))
     assert " d=" not in again.stdout.split("size tiny")[-1]
+
+
+def test_supply_sets_the_actions_each_chunk_supplies(tmp_path):
+    """``--supply 16`` on PointMaze (8 executed per chunk): half the chunk calls at d = 0."""
+    cells = {}
+    for supply, stem in ((None, "default"), (16, "supply16")):
+        extra = [] if supply is None else ["--supply", str(supply)]
+        run_script("realtime.py", "--quick", "--task", "pointmaze-medium", "--out",
+                   str(tmp_path), "--samplers", "COT midpoint-2", "--joins", "switch",
+                   "--stem", stem, *extra)  # fmt: skip
+        data = json.loads((tmp_path / f"{stem}.json").read_text())
+        cells[stem] = {r["delay"]: r for r in data["results"]}
+        assert (
+            f"each chunk supplying max({supply or 8}, d)" in (tmp_path / f"{stem}.md").read_text()
+        )
+    assert cells["supply16"][0]["chunk_calls"] < cells["default"][0]["chunk_calls"]
