@@ -89,10 +89,16 @@ class CotAgent(BaseAgent):
     def coupling_name(self) -> str:
         return self.config.coupling
 
+    @property
+    def _pairs_by_condition(self) -> bool:
+        """Whether training couples noise to chunks within condition clusters: COT, except
+        while reflow trains (its teacher pairs every row's noise, `agents.flow.reflow`)."""
+        return self.coupling_name == "cot" and self.reflow_teacher is None
+
     # ------------------------------------------------------------------ training
     def _prepare_training(self, windows: WindowDataset) -> np.ndarray | None:
         """Fit the condition discretiser (COT only); returns the windows' conditions."""
-        if self.coupling_name != "cot":
+        if not self._pairs_by_condition:
             return None
         conditions = self.discretizer.fit_predict(self.condition_features(windows))
         if self.config.verbose >= 1 and self.discretizer.fit_seconds is not None:
@@ -129,13 +135,14 @@ class CotAgent(BaseAgent):
         self, windows: WindowDataset, fitted: np.ndarray | None = None, shard: Shard = (0, 1)
     ) -> FlowBatchBuilder:
         conditions = None
-        if self.coupling_name == "cot":
+        if self._pairs_by_condition:
             # Later learn() calls assign their windows to the clusters fitted on the first.
             conditions = fitted if fitted is not None else self._conditions_for(windows)
         return FlowBatchBuilder(
             windows, self.coupling, conditions, self.config.batch_size, shard,
             self.config.time_beta, self.config.coupling_batch_size, self.config.prefix_rows,
-            rows_per_cluster=self.config.rows_per_cluster,
+            # Reflow's pairs come from its teacher: no cluster to group rows by.
+            rows_per_cluster=None if self.reflow_teacher else self.config.rows_per_cluster,
         )  # fmt: skip
 
     def _conditions_for(self, windows: WindowDataset) -> np.ndarray:

@@ -83,3 +83,20 @@ def test_reflow_refuses_an_untrained_or_prefix_teacher_and_a_bad_sampler():
     trained = make_agent(CotAgent).learn(random_episodes(), 2, progress_bar=False)
     with pytest.raises(ValueError, match="midpoint"):
         reflow(trained, random_episodes(), 2, solver="midpoint", nfe=3)
+
+
+def test_a_cot_teachers_student_keeps_its_clusters_and_fits_no_conditions(monkeypatch):
+    """Reflow pairs every row with its own noise: a COT teacher's conditions (even grouped
+    ``rows_per_cluster``) are not computed (on images, a PCA pass over every frame), and its
+    clusters are saved unchanged."""
+    cot = make_agent(CotAgent, coupling="cot", rows_per_cluster=4)
+    cot.learn(random_episodes(), 2, progress_bar=False)
+    centers = cot.discretizer.centroids_.copy()
+
+    def computed(self, windows):
+        raise AssertionError("reflow computed COT conditions")
+
+    monkeypatch.setattr(CotAgent, "condition_features", computed)
+    student = reflow(cot, random_episodes(), 2, solver="euler", nfe=2)
+    assert student.coupling_name == "cot"
+    np.testing.assert_array_equal(student.discretizer.centroids_, centers)
