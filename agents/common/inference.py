@@ -24,6 +24,9 @@ if TYPE_CHECKING:
 
 #: ``(model, global_cond, noise) -> normalised chunks``: the agent's ``_sample``.
 SampleFn = Callable[[nn.Module, torch.Tensor, torch.Tensor], torch.Tensor]
+#: ``(model, normalised obs, noise, normalised prefix, n_known) -> normalised chunks``: the
+#: agent's ``_sample_prefixed``.
+PrefixedSampleFn = Callable[..., torch.Tensor]
 
 
 class ChunkSampler(nn.Module):
@@ -32,19 +35,29 @@ class ChunkSampler(nn.Module):
     Low-dim keys take raw float windows ``(B, n_obs_steps, *shape)``; image keys raw uint8
     windows ``(B, n_obs_steps, H, W, C)``, as ``predict`` receives them.
 
+    With ``prefixed`` (an agent trained with ``prefix_rows``), ``forward`` also takes
+    ``prefix`` ``(B, horizon, A)`` in env units and ``n_known`` ``(B,)`` int64, and returns
+    chunks that continue the prefix's first ``n_known`` rows (`agents.prefix`), as
+    ``predict_prefixed``.
+
     Args:
         agent: A trained agent; its inference network, normalisers and current sampler
             (solver and NFE) are captured.
         device: Where the module runs (default: the agent's device).
+        prefixed: Sample conditioned on a known prefix.
     """
 
-    def __init__(self, agent: BaseAgent, device: torch.device | None = None) -> None:
+    def __init__(
+        self, agent: BaseAgent, device: torch.device | None = None, prefixed: bool = False
+    ) -> None:
         super().__init__()
         device = agent.device if device is None else device
         model = agent.inference_model
         # A copy only when moved (export to the CPU): the fast path shares the live weights.
         self.model = model if device == agent.device else copy.deepcopy(model).to(device)
         self.sample_fn: SampleFn = agent._sample
+        self.prefixed = prefixed
+        self.prefixed_fn: PrefixedSampleFn | None = agent._sample_prefixed if prefixed else None
         self.obs_keys = list(agent.obs_shapes)
         self.image_keys = [k for k in self.obs_keys if k in agent.image_keys]
         # Buffers by position: state-dict names may not hold the '/' of nested obs keys.
@@ -60,7 +73,13 @@ class ChunkSampler(nn.Module):
         self.register_buffer("action_offset", torch.as_tensor(actions.offset, device=device))
         self.register_buffer("action_scale", torch.as_tensor(actions.scale, device=device))
 
-    def forward(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        obs: dict[str, torch.Tensor],
+        noise: torch.Tensor,
+        prefix: torch.Tensor | None = None,
+        n_known: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         normalized = {}
         for i, key in enumerate(self.obs_keys):
             value = obs[key]
@@ -74,12 +93,19 @@ class ChunkSampler(nn.Module):
                     self, f"obs_scale_{i}"
                 )
             normalized[key] = value
-        chunks = self.sample_fn(self.model, self.model.encode(normalized), noise)
+        if self.prefixed_fn is None:
+            chunks = self.sample_fn(self.model, self.model.encode(normalized), noise)
+        else:
+            known = (prefix.float() - self.action_offset) * self.action_scale
+            chunks = self.prefixed_fn(self.model, normalized, noise, known, n_known)
         return chunks / self.action_scale + self.action_offset
 
 
 def trace_sampler(
-    sampler: ChunkSampler, obs: Mapping[str, torch.Tensor], noise: torch.Tensor
+    sampler: ChunkSampler,
+    obs: Mapping[str, torch.Tensor],
+    noise: torch.Tensor,
+    *prefixed: torch.Tensor,
 ) -> torch.jit.ScriptModule:
     """`sampler` as one TorchScript graph, traced on example inputs.
 
@@ -90,13 +116,14 @@ def trace_sampler(
         sampler: The module to trace.
         obs: An example raw observation window dict, as `ChunkSampler` takes it.
         noise: An example initial noise ``(B, horizon, A)``.
+        prefixed: A prefixed sampler's example ``prefix`` and ``n_known``.
     """
     with warnings.catch_warnings(), torch.no_grad():
         # torch.jit is deprecated in favour of torch.export, whose CPU runtime needs a C++
         # toolchain (AOTInductor); traced graphs run on plain torch, which deployment needs.
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        return torch.jit.trace(sampler.eval(), (dict(obs), noise), check_trace=False)
+        return torch.jit.trace(sampler.eval(), (dict(obs), noise, *prefixed), check_trace=False)
 
 
 def freeze_for_cpu(traced: torch.jit.ScriptModule) -> torch.jit.ScriptModule:

@@ -7,7 +7,8 @@ than torch's on one CPU thread (measured in ``docs/results/speed.md``, "Predict 
 
 - `export_onnx` writes a `ChunkSampler` as an ONNX graph: one input per observation key,
   named ``obs.<key>`` (raw env units, ``(B, n_obs_steps, *shape)``, float32 or uint8 for
-  images), an input ``noise`` ``(B, horizon, A)``, one output ``chunks`` ``(B, horizon, A)``;
+  images), an input ``noise`` ``(B, horizon, A)`` (a prefixed sampler's also ``prefix``
+  ``(B, horizon, A)`` and ``n_known`` ``(B,)`` int64), one output ``chunks`` ``(B, horizon, A)``;
   the batch size is dynamic and the agent's ``policy.json`` metadata is stored in the model's
   metadata. The file runs with ``onnxruntime`` and numpy alone (no torch).
 - `OnnxSampler` runs such a graph in a session on numpy arrays; it is what ``predict`` uses
@@ -35,6 +36,8 @@ from agents.common.inference import ChunkSampler
 #: The ONNX operator set the graphs are written with (every op used is stable there).
 OPSET = 17
 NOISE, CHUNKS, OBS_PREFIX = "noise", "chunks", "obs."
+#: A prefixed sampler's inputs after ``noise`` (`agents.common.inference.ChunkSampler`).
+PREFIXED_INPUTS = ("prefix", "n_known")
 
 
 def require_onnx() -> None:
@@ -52,20 +55,23 @@ def require_onnx() -> None:
 
 
 class _PositionalSampler(nn.Module):
-    """`ChunkSampler` with positional inputs (obs values in key order, then noise)."""
+    """`ChunkSampler` with positional inputs (obs values in key order, then noise and, if
+    prefixed, prefix and n_known)."""
 
     def __init__(self, sampler: ChunkSampler) -> None:
         super().__init__()
         self.sampler = sampler
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        obs = dict(zip(self.sampler.obs_keys, inputs[:-1], strict=True))
-        return self.sampler(obs, inputs[-1])
+        n_obs = len(self.sampler.obs_keys)
+        obs = dict(zip(self.sampler.obs_keys, inputs[:n_obs], strict=True))
+        return self.sampler(obs, *inputs[n_obs:])
 
 
-def input_names(obs_keys: list[str]) -> list[str]:
-    """The graph's input names: ``obs.<key>`` per observation key, then ``noise``."""
-    return [OBS_PREFIX + key for key in obs_keys] + [NOISE]
+def input_names(obs_keys: list[str], prefixed: bool = False) -> list[str]:
+    """The graph's input names: ``obs.<key>`` per observation key, then ``noise`` (and
+    `PREFIXED_INPUTS` for a prefixed sampler)."""
+    return [OBS_PREFIX + key for key in obs_keys] + [NOISE, *(PREFIXED_INPUTS if prefixed else ())]
 
 
 def onnx_bytes(
@@ -74,6 +80,7 @@ def onnx_bytes(
     noise: torch.Tensor,
     metadata: Mapping[str, Any] | None = None,
     optimize: bool = True,
+    prefixed: tuple[torch.Tensor, ...] = (),
 ) -> bytes:
     """`sampler` as a serialised ONNX model, traced on example inputs (dynamic batch).
 
@@ -85,14 +92,15 @@ def onnx_bytes(
         optimize: Rewrite the exported graph for the CPU kernels
             (`agents.common.onnx_graph.optimize_for_cpu`: the same function in standard
             ops); False keeps the exporter's graph as written.
+        prefixed: A prefixed sampler's example ``prefix`` and ``n_known``.
     """
     require_onnx()
     import onnx
 
     from agents.common.onnx_graph import optimize_for_cpu
 
-    names = input_names(sampler.obs_keys)
-    inputs = (*(obs[key] for key in sampler.obs_keys), noise)
+    names = input_names(sampler.obs_keys, sampler.prefixed)
+    inputs = (*(obs[key] for key in sampler.obs_keys), noise, *prefixed)
     buffer = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
         # The TorchScript-based exporter: the dynamo one needs onnxscript and re-traces
@@ -157,16 +165,24 @@ def weights_version(tensors: list[torch.Tensor]) -> int:
 
 
 class OnnxSampler:
-    """``(obs window dict, noise) -> chunks`` on an ONNX Runtime CPU session, numpy only.
+    """``(obs window dict, noise[, prefix, n_known]) -> chunks`` on an ONNX Runtime CPU
+    session, numpy only.
 
     Args:
         model: A serialised ONNX model from `onnx_bytes` (or a path to one).
         obs_keys: The observation keys, in the order the graph's inputs name them.
         threads: ONNX Runtime's intra-op threads (the agent's ``predict_threads``; None:
             one per core).
+        prefixed: The graph is a prefixed sampler's.
     """
 
-    def __init__(self, model: bytes | str | Path, obs_keys: list[str], threads: int | None) -> None:
+    def __init__(
+        self,
+        model: bytes | str | Path,
+        obs_keys: list[str],
+        threads: int | None,
+        prefixed: bool = False,
+    ) -> None:
         require_onnx()
         import onnxruntime as ort
 
@@ -182,7 +198,7 @@ class OnnxSampler:
         source = model if isinstance(model, bytes) else str(model)
         self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
         self.obs_keys = list(obs_keys)
-        self.names = input_names(self.obs_keys)
+        self.names = input_names(self.obs_keys, prefixed)
         declared = {i.name: i.type for i in self.session.get_inputs()}
         unknown = {n: declared[n] for n in self.names if declared[n] not in _NUMPY_TYPES}
         if unknown:
@@ -190,9 +206,12 @@ class OnnxSampler:
         # What each input is fed as: the graph is typed, and the session refuses other dtypes.
         self.dtypes = [_NUMPY_TYPES[declared[name]] for name in self.names]
 
-    def __call__(self, obs: Mapping[str, np.ndarray], noise: np.ndarray) -> np.ndarray:
-        """Chunks ``(B, horizon, A)`` for raw obs windows ``(B, n_obs_steps, ...)`` and noise."""
-        arrays = [*(obs[key] for key in self.obs_keys), noise]
+    def __call__(
+        self, obs: Mapping[str, np.ndarray], noise: np.ndarray, *prefixed: np.ndarray
+    ) -> np.ndarray:
+        """Chunks ``(B, horizon, A)`` for raw obs windows ``(B, n_obs_steps, ...)`` and noise
+        (a prefixed graph's: and ``prefix``, ``n_known``)."""
+        arrays = [*(obs[key] for key in self.obs_keys), noise, *prefixed]
         feed = {
             name: np.ascontiguousarray(array, dtype=dtype)
             for name, array, dtype in zip(self.names, arrays, self.dtypes, strict=True)

@@ -109,6 +109,7 @@ def _agrees(
     sampler: ChunkSampler,
     obs: dict[str, torch.Tensor],
     noise: torch.Tensor,
+    prefixed: tuple[torch.Tensor, ...] = (),
 ) -> bool:
     """Whether the ONNX graph's chunks match the eager sampler's on these inputs.
 
@@ -116,8 +117,12 @@ def _agrees(
     in pixels.
     """
     with torch.no_grad():
-        eager = sampler(obs, noise).cpu().numpy()
-    fast = graph({k: v.cpu().numpy() for k, v in obs.items()}, noise.cpu().numpy())
+        eager = sampler(obs, noise, *prefixed).cpu().numpy()
+    fast = graph(
+        {k: v.cpu().numpy() for k, v in obs.items()},
+        noise.cpu().numpy(),
+        *(t.cpu().numpy() for t in prefixed),
+    )
     normalize = agent.action_normalizer.normalize
     return bool(np.max(np.abs(normalize(fast) - normalize(eager))) <= AUTO_ONNX_TOLERANCE)
 
@@ -286,8 +291,8 @@ class PredictionMixin:
         """Chunks that continue a known prefix, for an agent trained with ``prefix_rows``.
 
         The first ``n_known`` rows are ``prefix``'s, as given; the rest are sampled by the
-        agent's own sampler conditioned on them (`agents.prefix`), eagerly, at the cost of
-        a plain chunk.
+        agent's own sampler conditioned on them (`agents.prefix`), at the cost of a plain
+        chunk and on the same path (the fast path's graph of its own, or eagerly).
 
         Args:
             windows: Observation windows, as `predict_chunks` takes them (batch B or none).
@@ -314,14 +319,31 @@ class PredictionMixin:
             )
         model = self.inference_model
         noise = self._initial_noise(n, deterministic)
+        prefix = np.broadcast_to(np.asarray(prefix, dtype=np.float32), tuple(prefix_n.shape))
         n_known_t = torch.as_tensor(known.astype(np.int64), device=self.device)
-        with torch_threads(predict_threads_for(self.predict_threads, model)), torch.no_grad():
-            normalized = normalize_obs(obs, self.obs_normalizers, self.image_keys, self.device)
-            chunks = self._sample_prefixed(model, normalized, noise, prefix_n, n_known_t)
-            chunks = self.action_normalizer.unnormalize_torch(chunks).cpu().numpy()
+        extra = (torch.as_tensor(prefix.copy(), device=self.device), n_known_t)
+        fast = self._fast_sampler(obs, noise, extra)
+        if fast is not None and isinstance(fast.graph, OnnxSampler):
+            self.last_nfe = fast.nfe
+            chunks = fast.graph(obs, noise.numpy(), *(t.numpy() for t in extra))
+        else:
+            with torch_threads(predict_threads_for(self.predict_threads, model)):
+                with torch.inference_mode():
+                    if fast is not None:
+                        obs_t = {k: torch.as_tensor(v, device=self.device) for k, v in obs.items()}
+                        chunks = fast.graph(obs_t, noise, *extra)
+                        self.last_nfe = fast.nfe
+                    else:
+                        normalized = normalize_obs(
+                            obs, self.obs_normalizers, self.image_keys, self.device
+                        )
+                        chunks = self._sample_prefixed(
+                            model, normalized, noise, prefix_n, n_known_t
+                        )
+                        chunks = self.action_normalizer.unnormalize_torch(chunks)
+            chunks = chunks.cpu().numpy()
         # The known rows exactly as given (not through the normaliser's round trip).
         rows = np.arange(self.horizon)[None, :, None] < known[:, None, None]
-        prefix = np.broadcast_to(np.asarray(prefix, dtype=chunks.dtype), chunks.shape)
         chunks = np.where(rows, prefix, chunks)
         return chunks if batched else chunks[0]
 
@@ -401,12 +423,18 @@ class PredictionMixin:
         return None
 
     def _fast_sampler(
-        self: BaseAgent, windows: dict[str, np.ndarray], noise: torch.Tensor
+        self: BaseAgent,
+        windows: dict[str, np.ndarray],
+        noise: torch.Tensor,
+        prefixed: tuple[torch.Tensor, ...] = (),
     ) -> _FastSampler | None:
-        """The fast path's graph for these inputs' batch size, built now if it must be."""
+        """The fast path's graph for these inputs' batch size, built now if it must be
+        (``prefixed``: a prefix sampler's ``prefix`` and ``n_known``, its own graph)."""
         settings = self._sampler_settings()
         if not self.fast_predict or settings is None:
             return None
+        if prefixed:
+            settings = (*settings, "prefixed")
         backend = self.resolved_predict_backend
         model = self.inference_model
         threads = predict_threads_for(
@@ -430,14 +458,25 @@ class PredictionMixin:
                 return cached
         with torch_threads(predict_threads_for(self.predict_threads, model)):
             obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
-            sampler = ChunkSampler(self)
+            sampler = ChunkSampler(self, prefixed=bool(prefixed))
             if backend == "onnxruntime":
-                # Each session holds a copy of the weights: keep only the newest one, and
+                # Each session holds a copy of the weights: keep only the newest one (of plain
+                # and of prefixed sampling: the prefix join asks for both every episode), and
                 # build a new one after every in-place change (training, EMA, load).
-                for key in [k for k in self._traced_samplers if k[2] == "onnxruntime"]:
+                for key in [
+                    k for k in self._traced_samplers
+                    if k[2] == "onnxruntime" and ("prefixed" in k[0]) == bool(prefixed)
+                ]:  # fmt: skip
                     del self._traced_samplers[key]
-                graph = OnnxSampler(onnx_bytes(sampler, obs, noise), sampler.obs_keys, threads)
-                if self.predict_backend == "auto" and not _agrees(self, graph, sampler, obs, noise):
+                graph = OnnxSampler(
+                    onnx_bytes(sampler, obs, noise, prefixed=prefixed),
+                    sampler.obs_keys,
+                    threads,
+                    prefixed=bool(prefixed),
+                )
+                if self.predict_backend == "auto" and not _agrees(
+                    self, graph, sampler, obs, noise, prefixed
+                ):
                     warnings.warn(
                         "predict_backend='auto': ONNX Runtime's chunks differ from the eager "
                         f"sampler's by more than {AUTO_ONNX_TOLERANCE}; using TorchScript",
@@ -445,17 +484,17 @@ class PredictionMixin:
                         stacklevel=3,
                     )
                     self._onnx_inexact = True
-                    return self._fast_sampler(windows, noise)
+                    return self._fast_sampler(windows, noise, prefixed)
                 cached = _FastSampler.holding_copy(graph, built_from, self, model)
             elif self.image_keys and self.device.type == "cpu":
                 # A frozen copy per batch size: drop those of older weights first.
                 for key, old in list(self._traced_samplers.items()):
                     if old.weights is not None and old.version != weights_version(old.weights):
                         del self._traced_samplers[key]
-                graph = freeze_for_cpu(trace_sampler(sampler, obs, noise))
+                graph = freeze_for_cpu(trace_sampler(sampler, obs, noise, *prefixed))
                 cached = _FastSampler.holding_copy(graph, built_from, self, model)
             else:
-                graph = trace_sampler(sampler, obs, noise)
+                graph = trace_sampler(sampler, obs, noise, *prefixed)
                 cached = _FastSampler(graph, built_from, getattr(self, "last_nfe", None))
         self._traced_samplers[built_from[:3]] = cached
         return cached

@@ -117,3 +117,32 @@ def test_join_prefix_gives_the_frozen_rows_to_the_policy(flow_agent):
         plain = Recording()
         plain.prefix_rows = 0
         SimulatedRuntime(plain, 1, AsyncExecution(join="prefix"))
+
+
+@pytest.mark.parametrize("backend", ["torchscript", "onnxruntime"])
+@pytest.mark.parametrize("cls", [CotAgent, DiffusionAgent])
+def test_prefixed_prediction_on_the_fast_path_equals_the_eager_one(cls, backend, flow_agent):
+    """``predict_prefixed`` runs on the agent's fast path (a graph of its own, built once)
+    with the eager sampler's chunks, and the prefix join's mix of plain and prefixed
+    requests keeps both graphs instead of rebuilding one at every episode."""
+    agent = flow_agent if cls is CotAgent else trained(DiffusionAgent, nfe=4)
+    rng = np.random.default_rng(2)
+    windows = rng.normal(size=(5, TO, 1)).astype(np.float32)
+    prefix = rng.uniform(-1, 1, (5, H, 1)).astype(np.float32)
+    n_known = np.array([0, 1, 2, 3, 4])
+    agent.fast_predict = False
+    eager = agent.predict_prefixed(windows, prefix, n_known, deterministic=True)
+    agent.fast_predict, agent.predict_backend = True, backend
+    try:
+        fast = agent.predict_prefixed(windows, prefix, n_known, deterministic=True)
+        np.testing.assert_allclose(fast, eager, atol=1e-5)
+        np.testing.assert_array_equal(fast[1, :1], prefix[1, :1])
+        graphs = dict(agent._traced_samplers)
+        assert any("prefixed" in key[0] for key in graphs)
+        for _ in range(2):
+            agent.predict_chunks(windows, deterministic=True)
+            agent.predict_prefixed(windows, prefix, n_known, deterministic=True)
+        kept = {k: v for k, v in agent._traced_samplers.items() if k in graphs}
+        assert all(kept[k] is graphs[k] for k in graphs)
+    finally:
+        agent.predict_backend = "auto"
