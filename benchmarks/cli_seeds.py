@@ -42,6 +42,8 @@ NOTES = "## Notes"
 FLOW_SAMPLERS = (("euler", 1), ("midpoint", 2), ("midpoint", 4))
 #: ``--along``: the methods whose checkpoints are evaluated, and at which samplers.
 ALONG, ALONG_SAMPLERS = ("cot", "cfm", "ot"), (("euler", 1), ("midpoint", 2))
+#: ``--straightness``: the flows measured, and the file each run keeps it in.
+FLOWS, STRAIGHTNESS = ("cot", "cfm", "ot", "reflow"), "straightness.json"
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,9 @@ class Config:
     reflow_args: tuple[str, ...] = ()
     title: str = ""
     eval_episodes: int = 50
+    #: ``--straightness``: held-out expert demos (on the evaluation seeds) and windows drawn.
+    straightness_episodes: int = 50
+    straightness_windows: int = 256
 
 
 CONFIGS: dict[str, Config] = {
@@ -93,6 +98,7 @@ CONFIGS: dict[str, Config] = {
         seeds={"cot": 2, "cfm": 1, "reflow": 1},
         samplers={"cot": (("euler", 1),), "cfm": (("euler", 1),), "reflow": (("euler", 1),)},
         reflow_args=("--steps", "2", "--teacher-nfe", "2"), title="quick", eval_episodes=2,
+        straightness_episodes=2, straightness_windows=8,
     ),
 }  # fmt: skip
 
@@ -165,6 +171,7 @@ def record_of(config: Config, method: str, seed: int, out: Path) -> dict[str, An
     return {
         "method": method, "seed": seed, "steps": stage.get("steps", config.steps),
         "along": diagnostics(out),
+        "straightness": _read_json(out / STRAIGHTNESS),
         "cpu_s": cpu, "cpu_source": stage.get("train_cpu_s_source", "process CPU time"),
         "wall_s": stage.get("wall_s", stage.get("train_wall_s")), "evals": evals,
         "train": shown(train_command(config, method, seed, out), out.parent.parent),
@@ -173,6 +180,33 @@ def record_of(config: Config, method: str, seed: int, out: Path) -> dict[str, An
         ),
         "machine": describe_machine(),
     }  # fmt: skip
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def measure_straightness(config: Config, out: Path) -> None:
+    """The run's final model: its Euler NFE 1 and midpoint NFE 2 chunks against dopri5's
+    from the same noise, on held-out windows (``pusht_recipe.py straightness``'s measure),
+    into ``straightness.json``; skipped where measured at the model's step."""
+    import pusht_recipe
+    import torch
+
+    import agents
+
+    torch.set_num_threads(1)
+    agent = agents.load(out / "model.zip", device="cpu")
+    done = _read_json(out / STRAIGHTNESS)
+    if done is not None and done["step"] == agent.num_timesteps:
+        return
+    layout = (agent.horizon, agent.n_obs_steps, agent.n_action_steps)
+    windows = pusht_recipe.held_out_windows(
+        config.obs, config.straightness_episodes, config.straightness_windows,
+        out.parent / "datasets", layout,
+    )  # fmt: skip
+    record = pusht_recipe.straightness_record(agent, windows, config.straightness_episodes, 0)
+    write_atomic(out / STRAIGHTNESS, json.dumps(record, indent=2) + "\n")
 
 
 def diagnostics(out: Path) -> dict[str, dict[str, float]]:
@@ -314,6 +348,7 @@ def markdown(
                 row += [final_text, _pair(cells_of.get("raw", {}).get(sampler))]
                 lines.append(f"| {sampler} | " + " | ".join(row) + " |")
             lines.append("")
+    lines += straightness_lines(records, me, name)
     lines += [
         "",
         "## Runs",
@@ -328,6 +363,31 @@ def markdown(
     lines += [f"- `{r['train']}`, then `{r['eval']}`" for _, r in sorted(records.items())]
     notes = kept_notes(path, NOTES)
     return "\n".join([*lines, "", NOTES]) + notes
+
+
+def straightness_lines(records: dict[str, Any], me: str, name: str) -> list[str]:
+    """Each measured run's few-step chunks against dopri5's, beside its coverage."""
+    measured = {k: r for k, r in sorted(records.items()) if r.get("straightness")}
+    if not measured:
+        return []
+    first = next(iter(measured.values()))["straightness"]
+    lines = ["", "## Straightness", "",
+             f"`python {me} run --config {name} --straightness`: on {first['windows']} "
+             f"observation windows of {first['episodes']} expert demos on the evaluation seeds "
+             "(100000 on; no run trains on them), each run's final EMA model integrates one "
+             "noise draw per window with Euler NFE 1 (midpoint NFE 2) and with dopri5 "
+             "(rtol = atol = 1e-5); *distance*: the mean over windows of the root-mean-square "
+             "difference per chunk entry, in normalised actions. 0 is a straight flow, where "
+             "one Euler step is exact.", "",
+             "| run | step | euler-1 distance | midpoint-2 distance | dopri5 NFE per batch | "
+             "euler-1 coverage |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for key, r in measured.items():
+        m, cov = r["straightness"], r["evals"].get("euler-1", {}).get("coverage")
+        cov_text = f"{np.mean(cov):.3f}" if cov else "-"
+        lines.append(f"| {key} | {m['step']} | {m['euler-1']['distance']:.3f} | "
+                     f"{m['midpoint-2']['distance']:.3f} | {m['euler-1']['reference_nfe']:.0f} | "
+                     f"{cov_text} |")  # fmt: skip
+    return lines
 
 
 def _pair(pair: list[float] | None) -> str:
@@ -352,6 +412,11 @@ def main(argv: list[str] | None = None) -> None:
         "--along", action="store_true",
         help="also evaluate each run's checkpoints and raw final weights (flows: Euler 1, "
         "midpoint 2)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--straightness", action="store_true",
+        help="also measure each flow run's final model: Euler 1 and midpoint 2 chunks against "
+        "dopri5's from the same noise, on held-out windows",
     )  # fmt: skip
     parser.add_argument("--runs", type=Path, default=RUNS)
     parser.add_argument("--results", type=Path, default=RESULTS)
@@ -379,6 +444,8 @@ def main(argv: list[str] | None = None) -> None:
                         run(eval_command(config, method, out / "model.zip", sampler))
                 if args.along and method in ALONG:
                     evaluate_along(config, out, ALONG_SAMPLERS)
+                if args.straightness and method in FLOWS:
+                    measure_straightness(config, out)
                 report(args.config, args.runs, args.results)
     print(json.dumps(report(args.config, args.runs, args.results)["verdicts"], indent=2))
 

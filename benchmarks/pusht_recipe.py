@@ -434,13 +434,38 @@ def held_out_windows(
     return {key: value[rows] for key, value in demos.observations.items()}
 
 
+def straightness_record(
+    agent: Any, windows: dict[str, np.ndarray], episodes: int, seed: int
+) -> dict[str, Any]:
+    """``agent``'s Euler NFE 1 and midpoint NFE 2 chunks against dopri5 chunks from the same
+    noise on held-out ``windows`` (`held_out_windows` of ``episodes`` demos), as
+    ``straightness.json`` keeps them: per sampler the distance, per dimension, dopri5's NFE
+    per batch and the CPU seconds."""
+    from agents.flow.straightness import chunk_straightness
+
+    record: dict[str, Any] = {
+        "step": agent.num_timesteps, "windows": len(next(iter(windows.values()))),
+        "episodes": episodes,
+        "units": "normalised actions (each dimension's training range mapped to [-1, 1])",
+    }  # fmt: skip
+    for solver, nfe in STRAIGHTNESS_SAMPLERS:
+        begin = time.process_time()
+        result = chunk_straightness(agent, windows, solver, nfe, seed=seed)
+        record[f"{solver}-{nfe}"] = {
+            "distance": result.distance,
+            "per_dimension": result.per_dimension.tolist(),
+            "reference_nfe": result.reference_nfe,
+            "cpu_s": time.process_time() - begin,
+        }
+    return record
+
+
 def straightness(args: argparse.Namespace) -> None:
     """Each flow run's latest model: the distance between its Euler NFE 1 (and midpoint NFE
     2) chunks and dopri5 chunks from the same noise, on held-out windows
     (`agents.flow.straightness`). Results go to ``straightness.json`` beside each model; a
     model already measured at its step is skipped."""
     import agents
-    from agents.flow.straightness import chunk_straightness
 
     torch.set_num_threads(1)
     held_out: dict[tuple[str, tuple[int, int, int]], dict[str, np.ndarray]] = {}
@@ -458,19 +483,7 @@ def straightness(args: argparse.Namespace) -> None:
             held_out[key] = held_out_windows(
                 config["obs"], args.episodes, args.windows, Path(args.out) / "datasets", layout
             )
-        record: dict[str, Any] = {
-            "step": agent.num_timesteps, "windows": args.windows, "episodes": args.episodes,
-            "units": "normalised actions (each dimension's training range mapped to [-1, 1])",
-        }  # fmt: skip
-        for solver, nfe in STRAIGHTNESS_SAMPLERS:
-            begin = time.process_time()
-            result = chunk_straightness(agent, held_out[key], solver, nfe, seed=args.seed)
-            record[f"{solver}-{nfe}"] = {
-                "distance": result.distance,
-                "per_dimension": result.per_dimension.tolist(),
-                "reference_nfe": result.reference_nfe,
-                "cpu_s": time.process_time() - begin,
-            }
+        record = straightness_record(agent, held_out[key], args.episodes, args.seed)
         write_atomic(target, json.dumps(record, indent=2) + "\n")
         print(model, json.dumps(record), flush=True)
 

@@ -1,6 +1,7 @@
 """`benchmarks/cli_seeds.py` on its quick configuration: every run is a `cot-gym` command,
 a cell of two seeds takes its standard error over seeds and a cell of one over episodes,
-the reflow run retrains the same seed's COT run, and neither a rerun nor a fresh clone (the
+the reflow run retrains the same seed's COT run, the diagnostics (checkpoints along the
+schedule, straightness) are reported per run, and neither a rerun nor a fresh clone (the
 cache gone, the report's JSON kept) runs a command again."""
 
 import json
@@ -42,7 +43,18 @@ def test_quick_config_runs_each_cell_once_and_reports_seed_means(tmp_path):
     cells = json.loads((results / "cli_seeds_quick.json").read_text())["runs"]["cot-s0"]["along"]
     assert set(cells) == {"2", "4", "raw"} and set(cells["raw"]) == {"euler-1", "midpoint-2"}
     assert "## Along the schedule" in (results / "cli_seeds_quick.md").read_text()
+
+    # --straightness: the final models of flows, measured in process (no command runs).
+    straight = run_script(SCRIPT, *args, "--methods", "cot", "reflow", "--seeds", "0",
+                          "--straightness").stdout  # fmt: skip
+    assert "$ " not in straight
     report = json.loads((results / "cli_seeds_quick.json").read_text())
+    for key in ("cot-s0", "reflow-s0"):
+        measured = report["runs"][key]["straightness"]
+        assert measured["step"] == report["runs"][key]["steps"] and measured["windows"] == 8
+        assert measured["euler-1"]["distance"] > 0 and measured["midpoint-2"]["distance"] > 0
+    assert report["runs"]["cfm-s0"]["straightness"] is None
+    assert "## Straightness" in (results / "cli_seeds_quick.md").read_text()
 
     # A rerun runs nothing; so does a fresh clone, from the records the JSON keeps.
     assert "$ " not in run_script(SCRIPT, *args).stdout
