@@ -42,6 +42,10 @@ NOTES = "## Notes"
 FLOW_SAMPLERS = (("euler", 1), ("midpoint", 2), ("midpoint", 4))
 #: ``--along``: the methods whose checkpoints are evaluated, and at which samplers.
 ALONG, ALONG_SAMPLERS = ("cot", "cfm", "ot"), (("euler", 1), ("midpoint", 2))
+#: Methods that are another method's training with options added: ``cotp``, COT trained to
+#: continue a known prefix of up to 9 rows (``n_obs_steps - 1`` + delays up to 8), what
+#: ``benchmarks/realtime.py`` evaluates as "COT-prefix" (its ``cotp-s0`` model).
+VARIANTS = {"cotp": ("cot", ("--prefix-rows", "9"))}
 #: ``--straightness``: the flows measured, and the file each run keeps it in.
 FLOWS, STRAIGHTNESS = ("cot", "cfm", "ot", "reflow"), "straightness.json"
 
@@ -51,7 +55,8 @@ class Config:
     """One headline row's runs: ``cot-gym train`` options shared by every method, the
     methods' seeds and samplers (``(solver, nfe)``; DDIM steps for ``dp``) and the reflow
     stage's ``cot-gym reflow`` options; ``title`` heads the report. ``{runs}`` in an
-    option is the runs folder."""
+    option is the runs folder. A method of `VARIANTS` is another's ``cot-gym train`` with
+    options added."""
 
     task: str
     obs: str
@@ -75,9 +80,10 @@ CONFIGS: dict[str, Config] = {
         train_args=("--dataset", "cot_gym/pusht-pixels_agent_pos-pool1000-v0",
                     "--datasets-dir", "runs/pusht_pixels/datasets", "--episodes", "1000",
                     "--checkpoint-every", "10000"),
-        seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1},
+        seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1, "cotp": 1},
         samplers={"cot": FLOW_SAMPLERS, "cfm": FLOW_SAMPLERS, "ot": FLOW_SAMPLERS,
-                  "reflow": (("euler", 1), ("midpoint", 2)), "dp": (("ddim", 20), ("ddim", 100))},
+                  "reflow": (("euler", 1), ("midpoint", 2)), "dp": (("ddim", 20), ("ddim", 100)),
+                  "cotp": (("midpoint", 2),)},
         reflow_args=("--steps", "10000", "--teacher-solver", "midpoint", "--teacher-nfe", "2"),
         title="push-T from pixels (CPU image recipe, 1000 demos)",
     ),
@@ -95,8 +101,9 @@ CONFIGS: dict[str, Config] = {
         task="pusht", obs="keypoints", steps=4,
         train_args=("--episodes", "2", "--datasets-dir", "{runs}/datasets", "--preset", "tiny",
                     "--batch-size", "16", "--checkpoint-every", "2"),
-        seeds={"cot": 2, "cfm": 1, "reflow": 1},
-        samplers={"cot": (("euler", 1),), "cfm": (("euler", 1),), "reflow": (("euler", 1),)},
+        seeds={"cot": 2, "cfm": 1, "reflow": 1, "cotp": 1},
+        samplers={"cot": (("euler", 1),), "cfm": (("euler", 1),), "reflow": (("euler", 1),),
+                  "cotp": (("euler", 1),)},
         reflow_args=("--steps", "2", "--teacher-nfe", "2"), title="quick", eval_episodes=2,
         straightness_episodes=2, straightness_windows=8,
     ),
@@ -113,8 +120,9 @@ def train_command(config: Config, method: str, seed: int, out: Path) -> list[str
         return ["cot-gym", "reflow", "--model", str(teacher), *config.reflow_args,
                 "--eval-episodes", "0", "--no-progress", "--out", str(out)]  # fmt: skip
     options = [a.format(runs=out.parent.parent) for a in config.train_args]
+    method, added = VARIANTS.get(method, (method, ()))
     return ["cot-gym", "train", "--task", config.task, "--obs", config.obs, "--method", method,
-            "--steps", str(config.steps), "--seed", str(seed), *options,
+            "--steps", str(config.steps), "--seed", str(seed), *options, *added,
             "--eval-episodes", "0", "--no-progress", "--out", str(out)]  # fmt: skip
 
 

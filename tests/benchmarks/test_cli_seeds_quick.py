@@ -17,8 +17,11 @@ def test_quick_config_runs_each_cell_once_and_reports_seed_means(tmp_path):
     args = ("run", "--config", "quick", "--runs", str(runs), "--results", str(results))
     stdout = run_script(SCRIPT, *args).stdout
     commands = [line for line in stdout.splitlines() if line.startswith("$ ")]
-    assert len(commands) == 8  # 4 runs (cot s0, s1, cfm s0, reflow s0), one cell each
+    assert len(commands) == 10  # 5 runs (cot s0, s1, cfm s0, reflow s0, cotp s0), a cell each
     assert all(" cot-gym " in f" {c} " for c in commands)
+    # cotp is COT's training with a prefix to continue.
+    (prefixed,) = [c for c in commands if "cotp-s0" in c and " train " in c]
+    assert "--method cot " in prefixed and "--prefix-rows 9" in prefixed
 
     report = json.loads((results / "cli_seeds_quick.json").read_text())
     cells = report["summary"]["cells"]
