@@ -28,6 +28,7 @@ tasks) + ``.json`` + ``.png`` (`_realtime_report`).
     python benchmarks/realtime.py                       # push-T, the models of --models
     python benchmarks/realtime.py --task pusht-pixels --no-sizes
     python benchmarks/realtime.py --task pointmaze-medium
+    python benchmarks/realtime.py --task pusht-pixels --delays 0 1 2 4 6 8  # a longer sweep
     python benchmarks/realtime.py --report-only         # tables and figure from the cache
     python benchmarks/realtime.py --quick --out /tmp/rt # tiny agents, minutes (CI)
 
@@ -412,15 +413,20 @@ def evaluate_config(
     }
 
 
-def grid(measured: dict[str, int], task: TaskSpec) -> list[tuple[str, str, int]]:
+def grid(
+    measured: dict[str, int], task: TaskSpec, delays_of_sweeps: tuple[int, ...] | None = None
+) -> list[tuple[str, str, int]]:
     """(sampler label, join, d) in priority order: every method at its own measured d and
-    at d = 0 first, then the sweeps, DDIM 100 at d = 0 (the costliest cell) last."""
+    at d = 0 first, then the sweeps, DDIM 100 at d = 0 (the costliest cell) last.
+    ``delays_of_sweeps`` replaces every non-empty sweep's delays (and `LONG_DELAYS`)."""
     first, sweeps, last = [], [], []
     longer = LONG_DELAYS if task.name != "pusht" else ()
     for label, sweeps_of in SWEEPS.items():
         if label not in measured:
             continue
         for join, delays in sweeps_of:
+            if delays and delays_of_sweeps is not None:
+                delays, longer = tuple(delays_of_sweeps), ()
             for d in sorted({0, measured[label]} if join == "switch" else {measured[label]}):
                 (last if (label, d) == ("DP ddim-100", 0) else first).append((label, join, d))
             sweeps += [(label, join, d) for d in delays + (longer if delays else ())]
@@ -453,6 +459,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stem", help="the report's file name (default: the task's)")
     parser.add_argument("--samplers", nargs="+", help="only these sampler labels (default: all)")
     parser.add_argument("--joins", nargs="+", choices=ALL_JOINS, help="only these joinings")
+    parser.add_argument(
+        "--delays", type=int, nargs="+",
+        help="sweep these d for every sampler and joining that has a sweep (default: each "
+        "sweep's own, e.g. 0 2 4 and 1 on push-T)",
+    )  # fmt: skip
     parser.add_argument(
         "--supply", type=int,
         help="each chunk supplies max(SUPPLY, d) actions (default: what the task executes "
@@ -506,11 +517,11 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     write_atomic(state_path, json.dumps(data, indent=1) + "\n")
     done = load_cache(cache)
-    configs = grid(data["measured_delay"], task)
+    configs = grid(data["measured_delay"], task, args.delays and tuple(args.delays))
     if not args.full:
         configs = [c for c in configs if c not in FULL_ONLY]
     if args.quick:
-        configs = [(label, join, d) for label, join, d in configs if d in (0, 2)]
+        configs = [(label, join, d) for label, join, d in configs if d in (args.delays or (0, 2))]
     configs = [
         (label, join, d) for label, join, d in configs
         if (args.samplers is None or label in args.samplers)

@@ -56,3 +56,13 @@ def test_supply_sets_the_actions_each_chunk_supplies(tmp_path):
             f"each chunk supplying max({supply or 8}, d)" in (tmp_path / f"{stem}.md").read_text()
         )
     assert cells["supply16"][0]["chunk_calls"] < cells["default"][0]["chunk_calls"]
+
+
+def test_delays_replace_every_sweeps_delays(tmp_path):
+    run_script("realtime.py", "--quick", "--task", "pointmaze-medium", "--out", str(tmp_path),
+               "--samplers", "COT midpoint-2", "--joins", "switch", "rtc", "--delays", "0", "6",
+               "--stem", "delays")  # fmt: skip
+    data = json.loads((tmp_path / "delays.json").read_text())
+    swept = {(r["join"], r["delay"]) for r in data["results"]}
+    assert {("switch", 0), ("switch", 6), ("rtc", 0), ("rtc", 6)} <= swept
+    assert {d for _, d in swept} == {0, 6}
