@@ -56,7 +56,6 @@ class ChunkSampler(nn.Module):
         # A copy only when moved (export to the CPU): the fast path shares the live weights.
         self.model = model if device == agent.device else copy.deepcopy(model).to(device)
         self.sample_fn: SampleFn = agent._sample
-        self.prefixed = prefixed
         self.prefixed_fn: PrefixedSampleFn | None = agent._sample_prefixed if prefixed else None
         self.obs_keys = list(agent.obs_shapes)
         self.image_keys = [k for k in self.obs_keys if k in agent.image_keys]
@@ -72,6 +71,11 @@ class ChunkSampler(nn.Module):
         actions = agent.action_normalizer
         self.register_buffer("action_offset", torch.as_tensor(actions.offset, device=device))
         self.register_buffer("action_scale", torch.as_tensor(actions.scale, device=device))
+
+    @property
+    def prefixed(self) -> bool:
+        """Whether ``forward`` continues a known prefix."""
+        return self.prefixed_fn is not None
 
     def forward(
         self,

@@ -322,26 +322,14 @@ class PredictionMixin:
         prefix = np.broadcast_to(np.asarray(prefix, dtype=np.float32), tuple(prefix_n.shape))
         n_known_t = torch.as_tensor(known.astype(np.int64), device=self.device)
         extra = (torch.as_tensor(prefix.copy(), device=self.device), n_known_t)
-        fast = self._fast_sampler(obs, noise, extra)
-        if fast is not None and isinstance(fast.graph, OnnxSampler):
-            self.last_nfe = fast.nfe
-            chunks = fast.graph(obs, noise.numpy(), *(t.numpy() for t in extra))
-        else:
-            with torch_threads(predict_threads_for(self.predict_threads, model)):
-                with torch.inference_mode():
-                    if fast is not None:
-                        obs_t = {k: torch.as_tensor(v, device=self.device) for k, v in obs.items()}
-                        chunks = fast.graph(obs_t, noise, *extra)
-                        self.last_nfe = fast.nfe
-                    else:
-                        normalized = normalize_obs(
-                            obs, self.obs_normalizers, self.image_keys, self.device
-                        )
-                        chunks = self._sample_prefixed(
-                            model, normalized, noise, prefix_n, n_known_t
-                        )
-                        chunks = self.action_normalizer.unnormalize_torch(chunks)
-            chunks = chunks.cpu().numpy()
+
+        @torch.no_grad()
+        def eager() -> np.ndarray:
+            normalized = normalize_obs(obs, self.obs_normalizers, self.image_keys, self.device)
+            chunks = self._sample_prefixed(model, normalized, noise, prefix_n, n_known_t)
+            return self.action_normalizer.unnormalize_torch(chunks).cpu().numpy()
+
+        chunks = self._sampled(obs, noise, eager, extra)
         # The known rows exactly as given (not through the normaliser's round trip).
         rows = np.arange(self.horizon)[None, :, None] < known[:, None, None]
         chunks = np.where(rows, prefix, chunks)
@@ -505,17 +493,28 @@ class PredictionMixin:
         """Obs windows ``(B, n_obs_steps, ...)`` -> chunks ``(B, horizon, A)`` in env units."""
         n = next(iter(windows.values())).shape[0]
         noise = self._initial_noise(n, deterministic)
-        fast = self._fast_sampler(windows, noise)
+        return self._sampled(windows, noise, lambda: self._predict_chunks_eager(windows, noise))
+
+    def _sampled(
+        self: BaseAgent,
+        windows: dict[str, np.ndarray],
+        noise: torch.Tensor,
+        eager: Callable[[], np.ndarray],
+        prefixed: tuple[torch.Tensor, ...] = (),
+    ) -> np.ndarray:
+        """Chunks in env units from the fast path's graph (`_fast_sampler`), or ``eager()``
+        where there is none; ``prefixed``: a prefixed sampler's ``prefix`` and ``n_known``."""
+        fast = self._fast_sampler(windows, noise, prefixed)
         if fast is not None and isinstance(fast.graph, OnnxSampler):
             # Numpy in and out, on the session's own threads: no torch on the way.
             self.last_nfe = fast.nfe
-            return fast.graph(windows, noise.numpy())
+            return fast.graph(windows, noise.numpy(), *(t.numpy() for t in prefixed))
         with torch_threads(predict_threads_for(self.predict_threads, self.inference_model)):
             if fast is None:
-                return self._predict_chunks_eager(windows, noise)
+                return eager()
             obs = {k: torch.as_tensor(v, device=self.device) for k, v in windows.items()}
             with torch.inference_mode():
-                chunks = fast.graph(obs, noise)
+                chunks = fast.graph(obs, noise, *prefixed)
             self.last_nfe = fast.nfe
             return chunks.cpu().numpy()
 
