@@ -184,7 +184,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     check_experts(dict.fromkeys(names, TRIES_PER_DEMO * args.demos), results / EXPERTS_FILE)
     experts = json.loads((results / EXPERTS_FILE).read_text())["tasks"]
-    kept, episodes, left_out = included(groups, args.demos, experts)
+    # --groups, --tasks and --methods choose what runs; the report always covers the whole
+    # protocol, so a filtered run does not rewrite it for its subset only.
+    protocol = [g for g in RUN_ORDER if g in DEMO_OPTIONS[args.demos]]
+    kept, episodes, left_out = included(protocol, args.demos, experts)
     for message in left_out.values():
         print(message, flush=True)
     steps = args.steps or (QUICK_BUDGET["steps"] if args.quick else STEPS)
@@ -194,12 +197,12 @@ def main(argv: list[str] | None = None) -> None:
     config = {
         "demos": args.demos,
         "steps": steps,
-        "groups": {g: list(GROUPS[g]) for g in groups},
+        "groups": {g: list(GROUPS[g]) for g in protocol},
         "included": kept,
         "left_out": left_out,
         "expert_episodes": episodes,
-        "seeds": {g: args.seeds or SEEDS[g] for g in groups},
-        "samplers": {m: [list(s) for s in SAMPLERS[m]] for m in args.methods},
+        "seeds": {g: args.seeds or SEEDS[g] for g in protocol},
+        "samplers": {m: [list(s) for s in ss] for m, ss in SAMPLERS.items()},
         "quick": args.quick,
     }
 
@@ -216,7 +219,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "ddim":
         ddim_grid(args.tasks or names, out, results, eval_episodes)
     if args.command == "run":
-        for seed in range(max(config["seeds"].values())):
+        for seed in range(max(config["seeds"][g] for g in groups)):
             for group in groups:
                 if seed >= config["seeds"][group]:
                     continue

@@ -94,6 +94,14 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
     assert not [line for line in stdout.splitlines() if line.startswith(("trained", "evaluated"))]
     assert {p: p.stat().st_mtime_ns for p in runs.glob("*/*/model.zip")} == models
 
+    # A run filtered to one group and method still writes the whole protocol's report.
+    before = json.loads((results / "metaworld.json").read_text())["summary"]
+    run_script(SCRIPT, "--quick", "--groups", "hard", "--tasks", "mw-push", "--methods", "cot",
+               "--seeds", "2", "--out", str(runs), "--results", str(results))  # fmt: skip
+    after = json.loads((results / "metaworld.json").read_text())["summary"]
+    assert set(after["groups"]) == {"easy", "medium", "hard", "very-hard"}
+    assert after == before
+
     # Diffusion Policy's DDIM grid on the cached seed-0 model: one cell per grid setting.
     run_script(SCRIPT, "ddim", "--quick", "--tasks", "mw-push", "--seeds", "2",
                "--eval-episodes", "2", "--out", str(runs), "--results", str(results))  # fmt: skip
