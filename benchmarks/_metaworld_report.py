@@ -5,6 +5,7 @@ as markdown, its JSON twin and one plot of success per group against NFE."""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -27,10 +28,23 @@ ONE_STEP_ANCHORS = (
     "7.3 points above FlowPolicy (consistency flow matching, 1 NFE) and 10.2 above 3D "
     "Diffusion Policy on the same tasks"
 )
-OBSERVATION_NOTE = (
-    "The published numbers are on point clouds; ours are on Meta-World's 39-D state, "
-    "so they are beside ours for scale, not a like-for-like comparison."
-)
+#: What the agents observe, per ``--obs`` of `metaworld_suite.py`.
+OBSERVATIONS = {
+    "state": "Meta-World's 39-D state",
+    "pixels_agent_pos": "one 84x84 RGB camera and the hand's position and gripper opening",
+}
+#: The state report the camera report compares with (`carry_over`).
+STATE_STEM = "metaworld"
+
+
+def observation_note(obs_mode: str) -> str:
+    """Why the published anchors are beside ours for scale only."""
+    return (
+        f"The published numbers are on point clouds; ours are on {OBSERVATIONS[obs_mode]}, "
+        "so they are beside ours for scale, not a like-for-like comparison."
+    )
+
+
 #: The protocol's targets: (name, method, sampler, reference method, sampler, passing verdicts).
 TARGETS = (
     ("COT Euler 1 within 2 SE of DP DDIM 100", "cot", "euler-1", "dp", "ddim-100",
@@ -158,6 +172,62 @@ def _run(runs: dict[str, Any], task: str, method: str, seed: int) -> dict[str, A
     return next((r for r in runs.get(task, {}).get(method, []) if r["seed"] == seed), None)
 
 
+def carry_over(
+    summary: dict[str, Any],
+    runs: dict[str, dict[str, list[dict[str, Any]]]],
+    state_runs: dict[str, dict[str, list[dict[str, Any]]]],
+    config: dict[str, Any],
+) -> dict[str, Any]:
+    """Per group, camera against state on the same (task, seed) pairs: the tasks complete
+    at a seed in both reports, each cell's mean success over those pairs from either."""
+    grid = cells(config["samplers"])
+    result = {}
+    for group, members in config["groups"].items():
+        pairs = [
+            (task, seed)
+            for task in (f"mw-{n}" for n in members)
+            for seed in summary["tasks"][task]["seeds_done"]
+            if complete_at(state_runs.get(task, {}), seed, grid)
+        ]
+        result[group] = {
+            "pairs": [list(p) for p in pairs],
+            "cells": {
+                cell_name(m, lab): {
+                    source: float(np.mean([success_of(_run(r, t, m, s), lab) for t, s in pairs]))
+                    for source, r in (("pixels", runs), ("state", state_runs))
+                }
+                for m, lab in grid
+            }
+            if pairs
+            else {},
+        }
+    return result
+
+
+def carry_over_lines(groups: dict[str, Any], grid: list[str]) -> list[str]:
+    """`carry_over` as a markdown section."""
+    lines = [
+        "## Camera against state",
+        "",
+        f"Success [%] from the camera / from the state report (`{STATE_STEM}.md`), on the "
+        "same (task, training seed) pairs: those complete in both.",
+        "",
+        "| group | pairs |" + "".join(f" {h} |" for h in grid),
+        "|---|---|" + "---|" * len(grid),
+    ]
+    for group, g in groups.items():
+        lines.append(
+            f"| {group} | {len(g['pairs'])} |"
+            + "".join(
+                f" {100 * g['cells'][h]['pixels']:.0f} / {100 * g['cells'][h]['state']:.0f} |"
+                if g["cells"]
+                else " - |"
+                for h in grid
+            )
+        )
+    return [*lines, ""]
+
+
 def unfinished(summary: dict[str, Any]) -> list[str]:
     """Per group what the protocol still lacks, e.g. ``"hard: tasks done s0 2, s1 0 of 6"``."""
     lines = []
@@ -178,6 +248,7 @@ def _pct(c: dict[str, Any] | None) -> str:
 def markdown(results: dict[str, Any], command: str) -> str:
     """The report as markdown."""
     c, s = results["config"], results["summary"]
+    obs_mode = c.get("obs_mode", "state")
     grid = [cell_name(m, lab) for m, lab in cells(c["samplers"])]
     a = c.get("agent") or {}
     network = (
@@ -189,18 +260,21 @@ def markdown(results: dict[str, Any], command: str) -> str:
         else "the task's recipe"
     )
     lines = [
-        f"# Meta-World, {c['demos']} demos per task: COT, CFM, OT-CFM and Diffusion Policy",
+        f"# Meta-World, {c['demos']} demos per task"
+        + ("" if obs_mode == "state" else ", from a camera")
+        + ": COT, CFM, OT-CFM and Diffusion Policy",
         "",
         f"Written by `python benchmarks/metaworld_suite.py` on {c['date']} from the runs "
         f"cached under `{c['out']}` and the run records kept in the JSON twin (key "
         f"`{RECORDS_KEY}`). Machine: {'; '.join(c['machines']) or describe_machine()}; one "
-        "process, one torch thread. The 50 Meta-World V3 tasks (`mw-<name>`, state "
-        "observations) in 3D Diffusion Policy's difficulty groups; per task "
+        f"process, one torch thread. The Meta-World V3 tasks (`mw-<name>`, observing "
+        f"{OBSERVATIONS[obs_mode]}) in 3D Diffusion Policy's difficulty groups; per task "
         f"{c['demos']} successful demos of Meta-World's scripted expert, {c['steps']:,} "
         f"gradient steps of {network}, the same for every method. Training seeds: "
         + ", ".join(f"{g} {n}" for g, n in c["seeds"].items())
         + f". Evaluation: {', '.join(map(str, c['eval_episodes'])) or '-'} held-out reset "
-        f"seeds from {EVAL_SEED} per cell, EMA weights, fresh noise per chunk. " + OBSERVATION_NOTE,
+        f"seeds from {EVAL_SEED} per cell, EMA weights, fresh noise per chunk. "
+        + observation_note(obs_mode),
         "",
         f"Reproduce (resumable: a stopped run continues from its cache): `{command}`.",
         "",
@@ -237,7 +311,9 @@ def markdown(results: dict[str, Any], command: str) -> str:
             f"{g['cpu_min']:.0f} |" + "".join(f" {_pct(g['cells'][h])} |" for h in grid)
             + f" {'-' if anchor is None else f'{anchor:g}'} |"
         )  # fmt: skip
-    lines += ["", f"One-step anchors: {ONE_STEP_ANCHORS}. {OBSERVATION_NOTE}", ""]
+    lines += ["", f"One-step anchors: {ONE_STEP_ANCHORS}. {observation_note(obs_mode)}", ""]
+    if "carry_over" in results:
+        lines += carry_over_lines(results["carry_over"], grid)
     lines += [f"![success per group against NFE]({c['stem']}.png)", "", "## Targets", ""]
     lines += [
         "Episodes of the group's complete (task, seed) pairs pooled; *matches* = the means "
@@ -326,7 +402,11 @@ def plot(results: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success [%]")
     axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"Meta-World, {results['config']['demos']} demos per task (state observations)")
+    c = results["config"]
+    fig.suptitle(
+        f"Meta-World, {c['demos']} demos per task ({OBSERVATIONS[c.get('obs_mode', 'state')]})",
+        fontsize=10,
+    )
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -355,7 +435,12 @@ def write_report(
         "eval_episodes": sorted({e["n_episodes"] for r in every for e in r["evals"].values()}),
         "agent": shared_settings(every[0]["agent"]) if every else None,
     }
-    results = {"config": config, "summary": summarise(runs, experts, config), RECORDS_KEY: runs}
+    results = {"config": config, "summary": summarise(runs, experts, config)}
+    state = results_dir / f"{STATE_STEM}.json"
+    if config.get("obs_mode", "state") != "state" and state.exists():
+        state_runs = json.loads(state.read_text()).get(RECORDS_KEY, {})
+        results["carry_over"] = carry_over(results["summary"], runs, state_runs, config)
+    results[RECORDS_KEY] = runs
     results_dir.mkdir(parents=True, exist_ok=True)
     write_json(results_dir / f"{stem}.json", results)
     ddim = ddim_lines(results_dir / DDIM_FILE) if stem == "metaworld" else []

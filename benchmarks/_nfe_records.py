@@ -40,6 +40,8 @@ def kept_record_covers(
         quick,
     ):
         return False
+    if budget.obs_mode is not None and record["obs_mode"] != budget.obs_mode:
+        return False
     if budget.batch_size is not None and record["agent"]["batch_size"] != budget.batch_size:
         return False
     if record["agent"].get("lr_schedule_steps") != budget.schedule_steps:

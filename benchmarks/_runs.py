@@ -44,12 +44,14 @@ class Budget:
     own would not fit the CPU, the batch size (None: the task's) of one run; with
     ``schedule_steps``, the run is the first ``steps`` of a learning-rate schedule that
     many steps long (a learning curve's run stopped early), else the schedule ends at
-    ``steps``."""
+    ``steps``; ``obs_mode``: what the demos and the agent observe (None: the benchmark
+    task's mode, `_common.task_and_mode`)."""
 
     demos: int
     steps: int
     batch_size: int | None = None
     schedule_steps: int | None = None
+    obs_mode: str | None = None
 
 
 #: ``--methods`` keys (those of `cot_gym.train.METHODS`) -> the names the tables use.

@@ -18,6 +18,10 @@ a training that continues from its last checkpoint, one evaluation record per sa
 - the samplers (:data:`SAMPLERS`): COT and CFM at Euler NFE 1 and midpoint NFE 2 and 4,
   Diffusion Policy at DDIM 10 and 100, OT-CFM at midpoint NFE 2;
 - training seeds (:data:`SEEDS`): 3 on the medium, hard and very hard groups, 1 on easy;
+- ``--obs pixels_agent_pos``: the hard and very hard groups from the suite's camera (84x84
+  frames and the hand's position, `cot_gym.tasks.METAWORLD_PIXEL_CPU_RECIPE`) at one seed
+  (:data:`PIXEL_SEEDS`), into its own runs folder and report, to show whether the state
+  results carry over;
 - ``--eval-episodes`` (default 50) held-out reset seeds from 100000 per cell.
 
 Runs are cached under ``--out`` (default ``runs/metaworld/d<demos>``) as
@@ -32,6 +36,7 @@ budget, samplers and evaluation episodes) instead of training it again.
     python benchmarks/metaworld_suite.py --groups hard --eval-episodes 20
     python benchmarks/metaworld_suite.py report         # expert check and tables only
     python benchmarks/metaworld_suite.py --demos 50     # the hard groups on 50 demos
+    python benchmarks/metaworld_suite.py --obs pixels_agent_pos --eval-episodes 20
     python benchmarks/metaworld_suite.py ddim --tasks mw-push --eval-episodes 20
     python benchmarks/metaworld_suite.py --quick --tasks mw-push --out /tmp/q   # a minute
 """
@@ -83,6 +88,10 @@ SAMPLERS: dict[str, tuple[tuple[str, int], ...]] = {
 #: Successful demos per task; 50 is offered on the groups where data may buy success.
 DEMOS = 10
 DEMO_OPTIONS = {10: tuple(GROUPS), 50: ("hard", "very-hard")}
+#: Observations: Meta-World's 39-D state, or its camera on the groups where it is measured.
+OBS_GROUPS = {"state": tuple(GROUPS), "pixels_agent_pos": ("hard", "very-hard")}
+#: Training seeds per group from the camera.
+PIXEL_SEEDS = 1
 #: Gradient steps per run, every method and task (batch and lr: the task's recipe).
 STEPS = 5000
 EVAL_EPISODES = 50
@@ -95,9 +104,10 @@ def task_name(name: str) -> str:
     return f"mw-{name}"
 
 
-def stem(demos: int) -> str:
-    """The report's file stem: ``metaworld`` for the protocol's 10 demos."""
-    return "metaworld" if demos == DEMOS else f"metaworld_d{demos}"
+def stem(demos: int, obs_mode: str = "state") -> str:
+    """The report's file stem: ``metaworld`` for the protocol's 10 demos of state."""
+    name = "metaworld" if demos == DEMOS else f"metaworld_d{demos}"
+    return name if obs_mode == "state" else f"{name}_pixels"
 
 
 def included(
@@ -140,8 +150,9 @@ def reproduce_command(args: argparse.Namespace) -> str:
     """The command that runs (or continues) the whole table at ``args``' budget."""
     flags = [
         f"--{name.replace('_', '-')} {value}"
-        for name in ("demos", "steps", "seeds", "eval_episodes")
-        if (value := getattr(args, name)) is not None and not (name == "demos" and value == DEMOS)
+        for name in ("demos", "obs", "steps", "seeds", "eval_episodes")
+        if (value := getattr(args, name)) is not None
+        and (name, value) not in (("demos", DEMOS), ("obs", "state"))
     ]
     return " ".join(["python benchmarks/metaworld_suite.py", *flags, *(["--quick"] * args.quick)])
 
@@ -162,6 +173,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", nargs="+", default=None, help="only these (e.g. mw-push)")
     parser.add_argument("--methods", nargs="+", choices=list(SAMPLERS), default=list(SAMPLERS))
     parser.add_argument("--demos", type=int, choices=sorted(DEMO_OPTIONS), default=DEMOS)
+    parser.add_argument("--obs", choices=list(OBS_GROUPS), default="state")
     parser.add_argument("--steps", type=int, default=None, help=f"default {STEPS}")
     parser.add_argument("--seeds", type=int, default=None, help="override SEEDS (all groups)")
     parser.add_argument("--eval-episodes", type=int, default=None, help=f"default {EVAL_EPISODES}")
@@ -169,14 +181,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default=None, help="runs folder")
     parser.add_argument("--results", default=None, help="where the md, JSON and PNG go")
     args = parser.parse_args(argv)
-    groups = [g for g in (args.groups or RUN_ORDER) if g in DEMO_OPTIONS[args.demos]]
+    offered = [g for g in DEMO_OPTIONS[args.demos] if g in OBS_GROUPS[args.obs]]
+    groups = [g for g in (args.groups or RUN_ORDER) if g in offered]
     if not groups:
-        parser.error(f"--demos {args.demos} runs on the groups {DEMO_OPTIONS[args.demos]}")
+        parser.error(f"--demos {args.demos} --obs {args.obs} runs on the groups {offered}")
+    if args.command == "ddim" and args.obs != "state":
+        parser.error("ddim evaluates the state runs' Diffusion Policy only; drop --obs")
     names = [task_name(n) for g in groups for n in GROUPS[g]]
     if args.tasks and not set(args.tasks) <= set(names):
         parser.error(f"--tasks must be of the groups {groups}: {names}")
     names = args.tasks or names
-    default_out = f"runs/metaworld{'_quick' if args.quick else ''}/d{args.demos}"
+    pixels = "" if args.obs == "state" else "-pixels"
+    default_out = f"runs/metaworld{'_quick' if args.quick else ''}/d{args.demos}{pixels}"
     out = Path(args.out or default_out).resolve()  # train.json records the dataset path
     results = Path(args.results) if args.results else (
         out / "results" if args.quick else Path("docs/results")
@@ -186,7 +202,7 @@ def main(argv: list[str] | None = None) -> None:
     experts = json.loads((results / EXPERTS_FILE).read_text())["tasks"]
     # --groups, --tasks and --methods choose what runs; the report always covers the whole
     # protocol, so a filtered run does not rewrite it for its subset only.
-    protocol = [g for g in RUN_ORDER if g in DEMO_OPTIONS[args.demos]]
+    protocol = [g for g in RUN_ORDER if g in offered]
     kept, episodes, left_out = included(protocol, args.demos, experts)
     for message in left_out.values():
         print(message, flush=True)
@@ -194,19 +210,21 @@ def main(argv: list[str] | None = None) -> None:
     eval_episodes = args.eval_episodes or (
         QUICK_BUDGET["eval_episodes"] if args.quick else EVAL_EPISODES
     )
+    seeds_of = SEEDS if args.obs == "state" else dict.fromkeys(GROUPS, PIXEL_SEEDS)
     config = {
         "demos": args.demos,
+        "obs_mode": args.obs,
         "steps": steps,
         "groups": {g: list(GROUPS[g]) for g in protocol},
         "included": kept,
         "left_out": left_out,
         "expert_episodes": episodes,
-        "seeds": {g: args.seeds or SEEDS[g] for g in protocol},
+        "seeds": {g: args.seeds or seeds_of[g] for g in protocol},
         "samplers": {m: [list(s) for s in ss] for m, ss in SAMPLERS.items()},
         "quick": args.quick,
     }
 
-    json_path = results / f"{stem(args.demos)}.json"
+    json_path = results / f"{stem(args.demos, args.obs)}.json"
 
     def recorded() -> dict[str, Any]:
         """The run records the committed report keeps (they outlive a deleted cache)."""
@@ -214,7 +232,10 @@ def main(argv: list[str] | None = None) -> None:
 
     def report() -> None:
         runs = merged_runs(load_runs(out), recorded())
-        write_report(runs, experts, config, out, results, stem(args.demos), reproduce_command(args))
+        write_report(
+            runs, experts, config, out, results, stem(args.demos, args.obs),
+            reproduce_command(args),
+        )  # fmt: skip
 
     if args.command == "ddim":
         ddim_grid(args.tasks or names, out, results, eval_episodes)
@@ -224,7 +245,7 @@ def main(argv: list[str] | None = None) -> None:
                 if seed >= config["seeds"][group]:
                     continue
                 for task in [t for t in kept[group] if t in names]:
-                    budget = Budget(demos=episodes[task], steps=steps)
+                    budget = Budget(demos=episodes[task], steps=steps, obs_mode=args.obs)
                     units = [
                         (task, method, seed, budget, eval_episodes, out, args.quick,
                          SAMPLERS[method])
@@ -235,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
                     if not todo:
                         print(f"kept {task} s{seed}: recorded in {json_path}", flush=True)
                         continue
-                    demo_dataset(task, "state", budget.demos, out / "datasets")
+                    demo_dataset(task, args.obs, budget.demos, out / "datasets")
                     for unit in todo:
                         run_one(*unit)
                     report()

@@ -143,6 +143,7 @@ def run_one(
     are not kept for it.
     """
     name, obs_mode = task_and_mode(task)
+    obs_mode = budget.obs_mode or obs_mode
     run_dir = out / task / f"{method}-s{seed}"
     # Demos are collected for training only: an imported run is evaluated without them.
     dataset = (

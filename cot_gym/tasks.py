@@ -48,6 +48,13 @@ PUSHT_PIXEL_CPU_RECIPE: Mapping[str, Any] = MappingProxyType(
     {"policy_kwargs": {"preset": "small", "obs_encoder_kwargs": {"backbone": "small-cnn"}},
      "batch_size": 64, "learning_rate": 5e-4}
 )  # fmt: skip
+#: Meta-World's image recipe on a CPU: push-T's, cropped to 76x76 of the suite's 84x84
+#: frames, so training keeps a random-crop augmentation of about push-T's 84 of 96.
+METAWORLD_PIXEL_CPU_RECIPE: Mapping[str, Any] = MappingProxyType(
+    {"policy_kwargs": {"preset": "small", "obs_encoder_kwargs": {"backbone": "small-cnn",
+                                                                 "crop_shape": [76, 76]}},
+     "batch_size": 64, "learning_rate": 5e-4}
+)  # fmt: skip
 #: The entries of a task's recipe that belong to its network: an agent built with another
 #: network keeps the agents' own defaults for them (see `cot_gym.train.make_agent`).
 RECIPE_KEYS = ("learning_rate", "batch_size", "policy_kwargs")
@@ -260,6 +267,7 @@ def _metaworld(env_name: str) -> TaskSpec:
         expert="cot_gym.experts.metaworld:MetaWorldExpert",
         success_key="success",
         agent_kwargs=_DP_AGENT,
+        pixel_cpu_recipe=METAWORLD_PIXEL_CPU_RECIPE,
         description=f"Meta-World {env_name}, goal observable, ends on success",
         control_hz=80.0,  # 0.0025 s x frame_skip 5
     )

@@ -1,8 +1,9 @@
 """The Meta-World protocol end to end on tiny budgets: the expert check decides which tasks
 enter their group (a group whose expert fails is left out, with a message), each included
 task trains every method on exactly its demo count and fills its sampler grid, the group
-and task tables carry standard errors over seeds, and a rerun retrains nothing, even where
-the run cache is gone (a fresh clone resumes from the records the committed JSON keeps)."""
+and task tables carry standard errors over seeds, a rerun retrains nothing, even where
+the run cache is gone (a fresh clone resumes from the records the committed JSON keeps), and
+the camera's configuration trains from pixels and sets its tables beside the state ones."""
 
 import json
 import shutil
@@ -122,3 +123,24 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
         json.loads((results / "metaworld.json").read_text())["summary"]["tasks"]["mw-push"]
         == json.loads(tables)["summary"]["tasks"]["mw-push"]
     )
+
+    # The camera: the same protocol from pixels, its own runs and report, compared with the
+    # state report on the (task, seed) pairs both have.
+    pixel_runs = tmp_path / "pixel-runs"
+    state_report = (results / "metaworld.json").read_text()
+    run_script(SCRIPT, "--quick", "--obs", "pixels_agent_pos", "--tasks", "mw-push",
+               "--out", str(pixel_runs), "--results", str(results))  # fmt: skip
+    for method, grid in GRID.items():
+        record = json.loads((pixel_runs / "mw-push" / f"{method}-s0" / "evals.json").read_text())
+        assert record["obs_mode"] == "pixels_agent_pos" and record["demos"] == 10
+        assert {(e["solver"], e["nfe"]) for e in record["evals"].values()} == grid
+        assert record["agent"]["policy"] == "CnnUnetPolicy"
+    assert not (pixel_runs / "mw-push" / "cot-s1").exists()  # one seed from the camera
+    pixels = json.loads((results / "metaworld_pixels.json").read_text())
+    assert set(pixels["summary"]["groups"]) == {"hard", "very-hard"}
+    assert pixels["carry_over"]["hard"]["pairs"] == [["mw-push", 0]]
+    cell = pixels["carry_over"]["hard"]["cells"]["COT euler-1"]
+    state_success = json.loads(tables)["runs"]["mw-push"]["cot"][0]["evals"]["euler-1"]["success"]
+    assert cell["state"] == state_success
+    assert "## Camera against state" in (results / "metaworld_pixels.md").read_text()
+    assert (results / "metaworld.json").read_text() == state_report  # untouched

@@ -27,4 +27,17 @@ def test_the_cpu_recipe_is_not_used_off_the_cpu() -> None:
     cpu["policy_kwargs"]["edited"] = True  # a copy: the recipe itself is untouched
     assert "edited" not in PUSHT_PIXEL_CPU_RECIPE["policy_kwargs"]
     # Tasks without a CPU image recipe keep the defaults on a CPU too.
-    assert "policy_kwargs" not in get_task("mw-push").agent_settings("pixels", cpu=True)
+    assert "policy_kwargs" not in get_task("fetch-push").agent_settings("pixels", cpu=True)
+
+
+def test_meta_world_pixels_on_a_cpu_crop_inside_the_suites_frames() -> None:
+    # The small CNN with a random crop strictly inside Meta-World's 84x84 frames: a crop of
+    # the whole frame would train without augmentation.
+    settings = make_agent(TrainSettings(task="mw-push", obs_mode="pixels_agent_pos",
+                                        device="cpu")).config  # fmt: skip
+    encoder = settings.policy_kwargs["obs_encoder_kwargs"]
+    assert encoder["backbone"] == "small-cnn"
+    frame = get_task("mw-push").make_env(obs_mode="pixels_agent_pos")
+    height, width = frame.observation_space["pixels"].shape[:2]
+    frame.close()
+    assert encoder["crop_shape"][0] < height and encoder["crop_shape"][1] < width
