@@ -536,6 +536,12 @@ def _add_export(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--model", required=True, help="path of the saved agent (.zip)")
     parser.add_argument("--out", required=True, help="file to write: policy.onnx or policy.pt")
+    parser.add_argument(
+        "--prefixed",
+        action="store_true",
+        help="the policy that continues a known prefix (a model trained with --prefix-rows): "
+        "it also takes prefix (B, horizon, A) and n_known (B,) int64",
+    )
     _add_sampler_options(parser, saved=True)
     parser.set_defaults(func=_export)
 
@@ -545,8 +551,9 @@ def _export(args: argparse.Namespace) -> int:
 
     overrides = _sampler_overrides(args)
     agent = load_agent(args.model, device="cpu", **overrides)
-    path = agent.export(args.out)
-    print(f"wrote {path} ({_label(agent)}, horizon {agent.horizon}, obs {agent.obs_shapes})")
+    path = agent.export(args.out, prefixed=args.prefixed)
+    kind = f", continues up to {agent.prefix_rows} known rows" if args.prefixed else ""
+    print(f"wrote {path} ({_label(agent)}{kind}, horizon {agent.horizon}, obs {agent.obs_shapes})")
     return 0
 
 

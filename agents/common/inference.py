@@ -99,10 +99,13 @@ class ChunkSampler(nn.Module):
             normalized[key] = value
         if self.prefixed_fn is None:
             chunks = self.sample_fn(self.model, self.model.encode(normalized), noise)
-        else:
-            known = (prefix.float() - self.action_offset) * self.action_scale
-            chunks = self.prefixed_fn(self.model, normalized, noise, known, n_known)
-        return chunks / self.action_scale + self.action_offset
+            return chunks / self.action_scale + self.action_offset
+        known = (prefix.float() - self.action_offset) * self.action_scale
+        chunks = self.prefixed_fn(self.model, normalized, noise, known, n_known)
+        chunks = chunks / self.action_scale + self.action_offset
+        # The known rows exactly as given, not through the normaliser's round trip.
+        rows = torch.arange(chunks.shape[1], device=chunks.device)[None, :, None]
+        return torch.where(rows < n_known[:, None, None], prefix.float(), chunks)
 
 
 def trace_sampler(
@@ -145,6 +148,14 @@ def freeze_for_cpu(traced: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
         return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
 
+def seeded_noise(batch: int, horizon: int, action_dim: int, seed: int) -> torch.Tensor:
+    """``(batch, horizon, action_dim)`` standard normal noise from a generator seeded with
+    ``seed``: the exported policies' draw when no noise is given."""
+    generator = torch.Generator()
+    generator.manual_seed(seed)
+    return torch.randn([batch, horizon, action_dim], generator=generator)
+
+
 class ExportedPolicy(nn.Module):
     """What `export_policy` scripts: a traced `ChunkSampler` plus the noise draw.
 
@@ -165,16 +176,47 @@ class ExportedPolicy(nn.Module):
             batch = 1
             for value in obs.values():
                 batch = value.shape[0]
-            generator = torch.Generator()
-            generator.manual_seed(seed)
-            noise = torch.randn([batch, self.horizon, self.action_dim], generator=generator)
+            noise = seeded_noise(batch, self.horizon, self.action_dim, seed)
         return self.sampler(obs, noise)
 
 
-def check_exportable(agent: BaseAgent) -> None:
-    """Raise unless ``agent`` has a network and a fixed-grid sampler to export."""
+class ExportedPrefixedPolicy(nn.Module):
+    """What `export_policy` scripts for a prefixed sampler: chunks that continue a known
+    prefix (an agent trained with ``prefix_rows``), as ``predict_prefixed``.
+
+    ``forward(obs, prefix, n_known, noise=None, seed=0)``: ``prefix`` ``(B, horizon, A)`` in
+    env units (only its first ``n_known`` rows are read), ``n_known`` ``(B,)`` int64 in
+    ``0 .. prefix_rows``; noise as `ExportedPolicy`'s.
+    """
+
+    def __init__(self, traced: torch.jit.ScriptModule, horizon: int, action_dim: int) -> None:
+        super().__init__()
+        self.sampler = traced
+        self.horizon = horizon
+        self.action_dim = action_dim
+
+    def forward(
+        self,
+        obs: dict[str, torch.Tensor],
+        prefix: torch.Tensor,
+        n_known: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        seed: int = 0,
+    ) -> torch.Tensor:
+        if noise is None:
+            noise = seeded_noise(prefix.shape[0], self.horizon, self.action_dim, seed)
+        return self.sampler(obs, noise, prefix, n_known)
+
+
+def check_exportable(agent: BaseAgent, prefixed: bool = False) -> None:
+    """Raise unless ``agent`` has a network and a fixed-grid sampler to export (and, with
+    ``prefixed``, was trained with ``prefix_rows``)."""
     if agent.policy is None:
         raise RuntimeError("nothing to export: the agent has not been trained or loaded")
+    if prefixed and agent.config.prefix_rows == 0:
+        raise ValueError(
+            "a prefixed export needs an agent trained with prefix_rows > 0 (this one has 0)"
+        )
     if agent._sampler_settings() is None:
         raise ValueError(
             f"solver {getattr(agent, 'solver', None)!r} adapts its steps to each call: "
@@ -194,8 +236,14 @@ def example_inputs(agent: BaseAgent) -> tuple[dict[str, torch.Tensor], torch.Ten
     return obs, torch.zeros((1, agent.horizon, agent.action_dim))
 
 
-def policy_metadata(agent: BaseAgent) -> dict[str, Any]:
-    """What an exported artifact records about the policy (its ``policy.json``)."""
+def example_prefix(agent: BaseAgent) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batch-1 CPU example ``prefix`` and ``n_known`` of ``agent``'s prefixed sampler."""
+    return torch.zeros((1, agent.horizon, agent.action_dim)), torch.zeros(1, dtype=torch.int64)
+
+
+def policy_metadata(agent: BaseAgent, prefixed: bool = False) -> dict[str, Any]:
+    """What an exported artifact records about the policy (its ``policy.json``):
+    ``prefixed`` whether it takes a known prefix, ``prefix_rows`` how many rows it may."""
     return {
         "agent": type(agent).__name__,
         "obs_shapes": {k: list(v) for k, v in agent.obs_shapes.items()},
@@ -206,29 +254,34 @@ def policy_metadata(agent: BaseAgent) -> dict[str, Any]:
         "action_dim": agent.action_dim,
         "solver": getattr(agent, "solver", "ddim"),
         "nfe": agent.nfe,
+        "prefixed": prefixed,
+        "prefix_rows": agent.config.prefix_rows,
     }
 
 
-def export_policy(agent: BaseAgent, path: str | Path) -> Path:
+def export_policy(agent: BaseAgent, path: str | Path, prefixed: bool = False) -> Path:
     """Write ``agent``'s fixed-NFE policy as a TorchScript file; see `BaseAgent.export`.
 
     Args:
         agent: A trained agent, with the solver and NFE to export set.
         path: The file to write (conventionally ``.pt``).
+        prefixed: Export the prefixed sampler (`ExportedPrefixedPolicy`).
 
     Returns:
         The path written.
     """
-    check_exportable(agent)
+    check_exportable(agent, prefixed)
     obs, noise = example_inputs(agent)
-    traced = trace_sampler(ChunkSampler(agent, torch.device("cpu")), obs, noise)
+    sampler = ChunkSampler(agent, torch.device("cpu"), prefixed)
+    traced = trace_sampler(sampler, obs, noise, *(example_prefix(agent) if prefixed else ()))
+    wrapper = ExportedPrefixedPolicy if prefixed else ExportedPolicy
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        scripted = torch.jit.script(ExportedPolicy(traced, agent.horizon, agent.action_dim))
+        scripted = torch.jit.script(wrapper(traced, agent.horizon, agent.action_dim))
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        extra = {"policy.json": json.dumps(policy_metadata(agent))}
+        extra = {"policy.json": json.dumps(policy_metadata(agent, prefixed))}
         torch.jit.save(scripted, str(tmp), _extra_files=extra)
         tmp.replace(path)
     return path
@@ -237,8 +290,10 @@ def export_policy(agent: BaseAgent, path: str | Path) -> Path:
 __all__ = [
     "ChunkSampler",
     "ExportedPolicy",
+    "ExportedPrefixedPolicy",
     "check_exportable",
     "example_inputs",
+    "example_prefix",
     "export_policy",
     "policy_metadata",
     "trace_sampler",

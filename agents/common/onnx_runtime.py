@@ -136,12 +136,13 @@ def export_onnx(
     noise: torch.Tensor,
     path: str | Path,
     metadata: Mapping[str, Any] | None = None,
+    prefixed: tuple[torch.Tensor, ...] = (),
 ) -> Path:
     """Write `onnx_bytes` to ``path`` (atomically: a temp file, then a rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(onnx_bytes(sampler, obs, noise, metadata))
+    tmp.write_bytes(onnx_bytes(sampler, obs, noise, metadata, prefixed=prefixed))
     tmp.replace(path)
     return path
 

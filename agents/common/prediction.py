@@ -36,6 +36,7 @@ from agents.common.inference import (
     ChunkSampler,
     check_exportable,
     example_inputs,
+    example_prefix,
     export_policy,
     freeze_for_cpu,
     policy_metadata,
@@ -366,7 +367,7 @@ class PredictionMixin:
             observation = resize_observation(flat, self.obs_shapes, self.resized_from)
         return check_obs(observation, self.obs_shapes, window)
 
-    def export(self: BaseAgent, path: str | Path) -> Path:
+    def export(self: BaseAgent, path: str | Path, prefixed: bool = False) -> Path:
         """Write the policy at the current solver and NFE as a standalone file.
 
         ``.onnx``: an ONNX model (needs the ``onnx`` extra to write) that runs with
@@ -385,14 +386,22 @@ class PredictionMixin:
         from a seeded generator. Its ``policy.json`` extra file records the shapes, solver
         and NFE.
 
+        With ``prefixed`` (an agent trained with ``prefix_rows``), the file is
+        `predict_prefixed`'s policy: the ONNX model also takes ``prefix`` ``(B, horizon, A)``
+        in env units and ``n_known`` ``(B,)`` int64; the TorchScript one is
+        ``policy(obs, prefix, n_known, noise=None, seed=0)``. The first ``n_known`` rows of
+        each chunk are the prefix's.
+
         Args:
             path: The file to write (atomically).
+            prefixed: Export the policy that continues a known prefix.
 
         Returns:
             The path written.
 
         Raises:
-            ValueError: ``path`` has another suffix (the format would be a guess).
+            ValueError: ``path`` has another suffix (the format would be a guess), or
+                ``prefixed`` on an agent trained without ``prefix_rows``.
         """
         suffix = Path(path).suffix.lower()
         if suffix not in EXPORT_SUFFIXES:
@@ -401,10 +410,13 @@ class PredictionMixin:
                 f"{', '.join(TORCHSCRIPT_SUFFIXES[1:])}) file, got {str(path)!r}"
             )
         if suffix == ".onnx":
-            check_exportable(self)
-            sampler = ChunkSampler(self, torch.device("cpu"))
-            return export_onnx(sampler, *example_inputs(self), path, policy_metadata(self))
-        return export_policy(self, path)
+            check_exportable(self, prefixed)
+            sampler = ChunkSampler(self, torch.device("cpu"), prefixed)
+            return export_onnx(
+                sampler, *example_inputs(self), path, policy_metadata(self, prefixed),
+                prefixed=example_prefix(self) if prefixed else (),
+            )  # fmt: skip
+        return export_policy(self, path, prefixed)
 
     def _sampler_settings(self: BaseAgent) -> tuple[Any, ...] | None:
         """What fixes the sampler's graph (e.g. solver and NFE); None when there is none."""

@@ -1,8 +1,11 @@
 """Training-time prefix conditioning: an agent trained with ``prefix_rows`` continues the
 rows it is given, keeps them exactly, saves and loads them, and runs as ``join="prefix"``."""
 
+import json
+
 import numpy as np
 import pytest
+import torch
 
 from agents import CotAgent, DiffusionAgent
 from cot_gym.wrappers import AsyncExecution, SimulatedRuntime
@@ -146,3 +149,49 @@ def test_prefixed_prediction_on_the_fast_path_equals_the_eager_one(cls, backend,
         assert all(kept[k] is graphs[k] for k in graphs)
     finally:
         agent.predict_backend = "auto"
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("suffix", [".onnx", ".pt"])
+def test_an_exported_prefixed_policy_continues_the_prefix_as_predict_does(
+    flow_agent, suffix, tmp_path
+):
+    path = flow_agent.export(tmp_path / f"policy{suffix}", prefixed=True)
+    rng = np.random.default_rng(3)
+    windows = rng.normal(size=(4, TO, 1)).astype(np.float32)
+    prefix = rng.uniform(-1, 1, (4, H, 1)).astype(np.float32)
+    n_known = np.array([0, 1, 3, 4])
+    expected = flow_agent.predict_prefixed(windows, prefix, n_known, deterministic=True)
+    noise = flow_agent._initial_noise(4, deterministic=True).numpy()
+    if suffix == ".onnx":
+        ort = pytest.importorskip("onnxruntime")
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        meta = json.loads(session.get_modelmeta().custom_metadata_map["policy.json"])
+        assert [i.name for i in session.get_inputs()] == ["obs.obs", "noise", "prefix", "n_known"]
+        feed = {"obs.obs": windows, "noise": noise, "prefix": prefix, "n_known": n_known}
+        (chunks,) = session.run(["chunks"], feed)
+    else:
+        extra = {"policy.json": ""}
+        policy = torch.jit.load(str(path), _extra_files=extra)
+        meta = json.loads(extra["policy.json"])
+        args = ({"obs": torch.as_tensor(windows)}, torch.as_tensor(prefix),
+                torch.as_tensor(n_known))  # fmt: skip
+        chunks = policy(*args, torch.as_tensor(noise)).numpy()
+        # Without noise: one seeded draw, the same whichever way it is asked for.
+        seeded = policy(*args, seed=5).numpy()
+        drawn = torch.randn((4, H, 1), generator=torch.Generator().manual_seed(5))
+        np.testing.assert_allclose(seeded, policy(*args, drawn).numpy(), atol=1e-6)
+    assert (meta["prefixed"], meta["prefix_rows"]) == (True, PREFIX)
+    np.testing.assert_allclose(chunks, expected, atol=1e-5)
+    for row, k in enumerate(n_known):  # the known rows exactly as given
+        np.testing.assert_array_equal(chunks[row, :k], prefix[row, :k])
+
+
+def test_a_prefixed_export_needs_a_prefix_trained_agent(tmp_path):
+    plain = CotAgent("MlpPolicy", horizon=H, n_obs_steps=TO, n_action_steps=2, device="cpu",
+                     verbose=0, policy_kwargs={"hidden_dim": 16, "n_blocks": 1})  # fmt: skip
+    plain.learn(ramp_episodes(4), n_steps=1, progress_bar=False)
+    for suffix in (".onnx", ".pt"):
+        with pytest.raises(ValueError, match=r"prefixed export needs .* prefix_rows > 0"):
+            plain.export(tmp_path / f"policy{suffix}", prefixed=True)
+    assert not any(tmp_path.iterdir())

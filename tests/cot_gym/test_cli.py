@@ -373,3 +373,12 @@ def test_train_with_prefix_rows_evaluates_with_join_prefix(trained, tmp_path, ca
         main(["eval", "--model", str(trained / "run" / "model.zip"), "--delay", "2",
               "--join", "prefix"])  # fmt: skip
     assert "prefix_rows > 0" in capsys.readouterr().err
+    # Its prefixed policy exports; a model trained without a prefix has none to export.
+    exported = tmp_path / "prefixed.onnx"
+    assert main(["export", "--model", str(out / "model.zip"), "--out", str(exported),
+                 "--prefixed"]) == 0  # fmt: skip
+    assert "continues up to 5 known rows" in capsys.readouterr().out and exported.is_file()
+    with pytest.raises(SystemExit):
+        main(["export", "--model", str(trained / "run" / "model.zip"), "--out",
+              str(tmp_path / "plain.onnx"), "--prefixed"])  # fmt: skip
+    assert "prefixed export needs an agent trained with prefix_rows > 0" in capsys.readouterr().err
