@@ -110,6 +110,11 @@ def check_ddim_nfe(nfe: Any, num_train_timesteps: int) -> None:
 
 #: `TrainConfig.precision` choices: what the training step's forward pass computes in.
 PRECISIONS = ("float32", "bfloat16")
+#: How the prefix loss weighs a chunk's free rows (`agents.prefix.row_weights`):
+#: ``"uniform"`` every free row alike; ``"balanced"`` row j by ``1 / P(row j is free)``, so
+#: that over the draws of ``k`` every row weighs the same, as in training without a prefix
+#: (row 0 is free only when ``k = 0``).
+PREFIX_WEIGHTINGS = ("uniform", "balanced")
 
 
 @dataclass
@@ -144,6 +149,9 @@ class TrainConfig:
             ``join="prefix"`` condition on the rows a robot executes while a chunk is
             computed, with the network calls of a plain chunk. Set it to
             ``n_obs_steps - 1`` plus the largest delay expected (0: off).
+        prefix_weighting: How that loss weighs the free rows (`agents.prefix.row_weights`):
+            ``"uniform"``, or ``"balanced"`` (every row weighs the same over the draws of
+            ``k``, as without a prefix; the first rows are free least often).
         image_size: Resize camera frames as they are read: one int (square), ``(H, W)``, or
             a dict of camera key -> either (`agents.common.resize`; Pillow's antialiased
             bilinear). The network is built for that size, and `predict` resizes frames of
@@ -179,6 +187,7 @@ class TrainConfig:
     num_workers: int = 0
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     prefix_rows: int = 0
+    prefix_weighting: str = "uniform"
     image_size: ImageSize | None = None
     frame_store: bool | str = False
     precision: str = "float32"
@@ -201,6 +210,11 @@ class TrainConfig:
             raise ValueError(
                 f"prefix_rows must be < horizon = {self.horizon} (some rows must be left to "
                 f"predict), got {self.prefix_rows}"
+            )
+        if self.prefix_weighting not in PREFIX_WEIGHTINGS:
+            raise ValueError(
+                f"prefix_weighting must be one of {PREFIX_WEIGHTINGS}, got "
+                f"{self.prefix_weighting!r}"
             )
         if self.lr_schedule_steps is not None:
             _check_int("lr_schedule_steps", self.lr_schedule_steps, 1)

@@ -164,7 +164,7 @@ class CotAgent(BaseAgent):
         known = known_rows(n_known, x1.shape[1])
         cond = model.encode(batch["obs"], n_known)
         velocity = model(with_prefix(xt, x1, known), t * self.time_scale, cond)
-        return masked_mse(velocity, x1 - x0, known)
+        return masked_mse(velocity, x1 - x0, known, self._prefix_row_weights(x1.shape[1]))
 
     # ------------------------------------------------------------------ sampling
     def _sample(

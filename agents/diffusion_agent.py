@@ -116,7 +116,7 @@ class DiffusionAgent(BaseAgent):
             return F.mse_loss(model(x_t, timesteps, model.encode(batch["obs"])), target)
         known = known_rows(n_known, x0.shape[1])
         eps = model(with_prefix(x_t, x0, known), timesteps, model.encode(batch["obs"], n_known))
-        return masked_mse(eps, target, known)
+        return masked_mse(eps, target, known, self._prefix_row_weights(x0.shape[1]))
 
     # ------------------------------------------------------------------ sampling
     def _sample(

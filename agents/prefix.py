@@ -23,7 +23,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["draw_known", "known_rows", "masked_mse", "prefixed_field", "with_prefix"]
+from agents.config import PREFIX_WEIGHTINGS
+
+__all__ = [
+    "PREFIX_WEIGHTINGS", "draw_known", "known_rows", "masked_mse", "prefixed_field",
+    "row_weights", "with_prefix",
+]  # fmt: skip
 
 
 def draw_known(rng: np.random.Generator, n: int, prefix_rows: int) -> np.ndarray:
@@ -42,10 +47,27 @@ def with_prefix(sample: Tensor, prefix: Tensor, known: Tensor) -> Tensor:
     return torch.where(known, prefix, sample)
 
 
-def masked_mse(prediction: Tensor, target: Tensor, known: Tensor) -> Tensor:
+def row_weights(weighting: str, horizon: int, prefix_rows: int) -> Tensor | None:
+    """``(horizon,)`` loss weights of the rows under `PREFIX_WEIGHTINGS` ``weighting``
+    (None for ``"uniform"``): ``"balanced"`` gives row j ``(P + 1) / (min(j, P) + 1)``, the
+    inverse of ``P(k <= j)`` for ``k`` uniform in ``0 .. P``."""
+    if weighting not in PREFIX_WEIGHTINGS:
+        raise ValueError(f"prefix weighting must be one of {PREFIX_WEIGHTINGS}, got {weighting!r}")
+    if weighting == "uniform":
+        return None
+    rows = torch.arange(horizon).clamp(max=prefix_rows)
+    return (prefix_rows + 1) / (rows + 1.0)
+
+
+def masked_mse(
+    prediction: Tensor, target: Tensor, known: Tensor, weights: Tensor | None = None
+) -> Tensor:
     """Mean squared error over the rows that are not known (every chunk keeps at least one
-    free row, as ``prefix_rows < horizon``)."""
+    free row, as ``prefix_rows < horizon``), each row weighted by ``weights`` ``(horizon,)``
+    where given (`row_weights`)."""
     free = (~known).to(prediction.dtype)
+    if weights is not None:
+        free = free * weights.to(free)[None, :, None]
     error = (prediction - target) ** 2 * free
     return error.sum() / (free.sum() * prediction.shape[-1])
 

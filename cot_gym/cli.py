@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from agents.config import POLICY_NAMES, PRECISIONS, UNET_PRESETS
+from agents.config import POLICY_NAMES, PRECISIONS, PREFIX_WEIGHTINGS, UNET_PRESETS
 from cot_gym.cli_options import (
     HelpFormatter,
     _add_eval_options,
@@ -223,6 +223,11 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
         "--prefix-rows", type=_non_negative, default=d.prefix_rows,
         help="train chunks to continue a known prefix of up to this many rows, for "
         "`eval --join prefix` (n_obs_steps - 1 + the largest delay expected; 0: off)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--prefix-weighting", choices=PREFIX_WEIGHTINGS, default=d.prefix_weighting,
+        help="how the prefix loss weighs the free rows: uniform, or balanced (every row "
+        "weighs the same over the draws of the known rows, as without a prefix)",
     )  # fmt: skip
     parser.add_argument(
         "--precision",

@@ -82,6 +82,8 @@ class TrainSettings:
         num_workers: DataLoader workers building batches beside training.
         prefix_rows: Train to continue a known prefix of up to this many rows
             (`agents.prefix`), for ``join="prefix"`` at run time; 0: off.
+        prefix_weighting: How the prefix loss weighs the free rows (`TrainConfig`'s
+            ``prefix_weighting``).
         image_size: Resize camera frames to ``(H, W)`` as they are read (`TrainConfig`'s
             ``image_size``); None: as stored.
         frame_store: Camera frames from a frame store on disk (`TrainConfig`'s
@@ -106,6 +108,7 @@ class TrainSettings:
     device: str = "auto"
     num_workers: int = TrainConfig.num_workers
     prefix_rows: int = TrainConfig.prefix_rows
+    prefix_weighting: str = TrainConfig.prefix_weighting
     image_size: tuple[int, int] | None = None
     frame_store: bool | str = False
     precision: str = TrainConfig.precision
@@ -221,6 +224,7 @@ def make_agent(settings: TrainSettings, verbose: int = 0) -> BaseAgent:
         verbose=verbose,
         num_workers=settings.num_workers,
         prefix_rows=settings.prefix_rows,
+        prefix_weighting=settings.prefix_weighting,
         image_size=settings.image_size,
         frame_store=settings.frame_store,
         precision=settings.precision,

@@ -32,6 +32,7 @@ from agents.common.training import TrainingMixin
 from agents.config import TrainConfig
 from agents.data import WindowDataset
 from agents.policies import ChunkPolicy, build_policy, check_policy_kwargs
+from agents.prefix import row_weights
 
 
 def _fused_adamw(device: torch.device) -> bool | None:
@@ -240,6 +241,10 @@ class BaseAgent(TrainingMixin, PredictionMixin, PersistenceMixin, ABC):
         ).to(self.device)
         self.optimizer = self._make_optimizer()
         self.ema = EMA(self.policy) if config.ema else None
+
+    def _prefix_row_weights(self, horizon: int) -> torch.Tensor | None:
+        """The prefix loss's row weights (`agents.prefix.row_weights`; None: uniform)."""
+        return row_weights(self.config.prefix_weighting, horizon, self.config.prefix_rows)
 
     def _make_optimizer(self) -> torch.optim.AdamW:
         """A fresh AdamW over the network's parameters at the config's settings."""

@@ -195,3 +195,60 @@ def test_a_prefixed_export_needs_a_prefix_trained_agent(tmp_path):
         with pytest.raises(ValueError, match=r"prefixed export needs .* prefix_rows > 0"):
             plain.export(tmp_path / f"policy{suffix}", prefixed=True)
     assert not any(tmp_path.iterdir())
+
+
+def test_balanced_weighting_gives_every_row_the_weight_of_training_without_a_prefix():
+    from agents.prefix import draw_known, known_rows, masked_mse, row_weights
+
+    horizon, rows = 16, 9
+    weights = row_weights("balanced", horizon, rows)
+    # Over k uniform in 0..P, each row's expected weight (free * weight) is 1, as when every
+    # row is free; uniform weighting leaves row j free only with P(k <= j).
+    p_free = np.array([(min(j, rows) + 1) / (rows + 1) for j in range(horizon)])
+    np.testing.assert_allclose(p_free * weights.numpy(), 1.0, rtol=1e-6)
+    assert row_weights("uniform", horizon, rows) is None
+    with pytest.raises(ValueError, match="prefix weighting must be one of"):
+        row_weights("inverse", horizon, rows)
+    # An error on row 0 alone: balanced weighting counts it (P + 1) times as much.
+    known = known_rows(torch.as_tensor(draw_known(np.random.default_rng(0), 1, 0)), horizon)
+    target, prediction = torch.zeros(1, horizon, 1), torch.zeros(1, horizon, 1)
+    prediction[0, 0] = 1.0
+    plain, balanced = (
+        masked_mse(prediction, target, known),
+        masked_mse(prediction, target, known, weights),
+    )
+    assert balanced / plain == pytest.approx(horizon * (rows + 1) / weights.sum().item())
+
+
+def test_a_balanced_prefix_agent_continues_its_prefix_and_keeps_the_setting(tmp_path):
+    agent = trained(CotAgent, coupling="independent", solver="midpoint", nfe=4,
+                    prefix_weighting="balanced")  # fmt: skip
+    given, free = continuation_errors(agent)
+    assert given < 0.3 * free, (given, free)
+    loaded = CotAgent.load(agent.save(tmp_path / "balanced.zip"), device="cpu")
+    assert loaded.config.prefix_weighting == "balanced"
+    with pytest.raises(ValueError, match="prefix_weighting must be one of"):
+        CotAgent("MlpPolicy", horizon=H, n_action_steps=2, prefix_weighting="rows")
+
+
+@pytest.mark.parametrize("cls", [CotAgent, DiffusionAgent])
+def test_the_training_loss_uses_the_agents_prefix_weighting(cls, monkeypatch):
+    import agents.cot_agent
+    import agents.diffusion_agent
+    from agents.prefix import masked_mse
+
+    seen = []
+
+    def recording(prediction, target, known, weights=None):
+        seen.append(weights)
+        return masked_mse(prediction, target, known, weights)
+
+    module = agents.cot_agent if cls is CotAgent else agents.diffusion_agent
+    monkeypatch.setattr(module, "masked_mse", recording)
+    for weighting in ("uniform", "balanced"):
+        agent = cls("MlpPolicy", horizon=H, n_obs_steps=TO, n_action_steps=2, batch_size=8,
+                    device="cpu", verbose=0, prefix_rows=PREFIX, prefix_weighting=weighting,
+                    policy_kwargs={"hidden_dim": 16, "n_blocks": 1})  # fmt: skip
+        agent.learn(ramp_episodes(4), n_steps=1, progress_bar=False)
+    assert seen[0] is None
+    np.testing.assert_allclose(seen[-1].numpy(), [5, 2.5, 5 / 3, 1.25, 1, 1, 1, 1])
