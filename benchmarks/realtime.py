@@ -165,15 +165,21 @@ def train_budget(folder: Path, agent: Any) -> dict[str, Any]:
     metadata = Path(record["dataset"]) / "data" / "metadata.json"
     demos = json.loads(metadata.read_text())["total_episodes"] if metadata.exists() else "?"
     network = agent.config.policy_kwargs  # what the run built: the task's recipe, if any
+    config = agent.config
+    prefix = (
+        f"; prefix rows {config.prefix_rows}, {config.prefix_weighting} weighting"
+        if config.prefix_rows
+        else ""
+    )
     return {
         "steps": settings["steps"],
         "train_cpu_min": f"{record['train_cpu_s'] / 60:.1f}"
         if "train_cpu_s" in record
         else f"{record['train_wall_s'] / 60:.1f} (wall)",
         "demos": demos,
-        "network": f"{settings['policy'] or agent.config.policy} {json.dumps(network)}",
-        "batch": agent.config.batch_size,
-        "lr": agent.config.learning_rate,
+        "network": f"{settings['policy'] or config.policy} {json.dumps(network)}{prefix}",
+        "batch": config.batch_size,
+        "lr": config.learning_rate,
     }
 
 

@@ -8,23 +8,40 @@
 # the work wherever it was:
 #
 #   nohup benchmarks/run_realtime_prefix.sh >> runs/realtime/prefix/chain.log 2>&1 &
+#
+# With the argument `balanced`, the prefix model alone, trained with --prefix-weighting
+# balanced (the same demos, network, steps and seed), into its own folder and report
+# (docs/results/realtime_prefix_balanced.md), beside the uniform weighting's rows above:
+#
+#   nohup benchmarks/run_realtime_prefix.sh balanced >> runs/realtime/prefix-balanced.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 . .venv/bin/activate
-OUT=runs/realtime/prefix
+weighting=${1:-uniform}
+case "$weighting" in
+  uniform) OUT=runs/realtime/prefix; models=(cot cotp); stem=realtime_prefix
+           samplers=("COT midpoint-2" "COT-prefix midpoint-2"); joins=(switch rtc best_of_n prefix) ;;
+  balanced) OUT=runs/realtime/prefix-balanced; models=(cotp); stem=realtime_prefix_balanced
+            samplers=("COT-prefix midpoint-2"); joins=(switch prefix) ;;
+  *) echo "usage: $0 [uniform|balanced]" >&2; exit 2 ;;
+esac
 mkdir -p "$OUT"
 common=(--task pusht --obs keypoints --method cot --preset small --steps 12000
         --eval-episodes 0 --no-progress --checkpoint-every 2000)
 # The demos first, once: runs started side by side must not both collect.
 python -c "from cot_gym.train import ensure_dataset; ensure_dataset('pusht', 'keypoints', episodes=200)"
-for name in cot cotp; do
+for name in "${models[@]}"; do
   [ -f "$OUT/$name-s0/model.zip" ] && continue
   extra=()
-  [ "$name" = cotp ] && extra=(--prefix-rows 9)
-  cot-gym train "${common[@]}" "${extra[@]}" --out "$OUT/$name-s0" > "$OUT/$name.log" 2>&1 &
+  [ "$name" = cotp ] && extra=(--prefix-rows 9 --prefix-weighting "$weighting")
+  latest=$(ls -v "$OUT/$name-s0"/checkpoints/model_*_steps.zip 2>/dev/null | tail -1)
+  if [ -n "$latest" ]; then  # a stopped run continues from its last checkpoint
+    cot-gym train --resume "$latest" --eval-episodes 0 --no-progress >> "$OUT/$name.log" 2>&1 &
+  else
+    cot-gym train "${common[@]}" "${extra[@]}" --out "$OUT/$name-s0" > "$OUT/$name.log" 2>&1 &
+  fi
 done
 wait
 python benchmarks/realtime.py --task pusht --models "$OUT" --episodes 50 --no-sizes \
-  --cache "$OUT/cache.jsonl" --stem realtime_prefix \
-  --samplers "COT midpoint-2" "COT-prefix midpoint-2" --joins switch rtc best_of_n prefix
+  --cache "$OUT/cache.jsonl" --stem "$stem" --samplers "${samplers[@]}" --joins "${joins[@]}"
