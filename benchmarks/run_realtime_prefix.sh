@@ -35,7 +35,7 @@ for name in "${models[@]}"; do
   [ -f "$OUT/$name-s0/model.zip" ] && continue
   extra=()
   [ "$name" = cotp ] && extra=(--prefix-rows 9 --prefix-weighting "$weighting")
-  latest=$(ls -v "$OUT/$name-s0"/checkpoints/model_*_steps.zip 2>/dev/null | tail -1)
+  latest=$(ls -v "$OUT/$name-s0"/checkpoints/model_*_steps.zip 2>/dev/null | tail -1 || true)
   if [ -n "$latest" ]; then  # a stopped run continues from its last checkpoint
     cot-gym train --resume "$latest" --eval-episodes 0 --no-progress >> "$OUT/$name.log" 2>&1 &
   else
