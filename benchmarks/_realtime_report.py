@@ -25,6 +25,8 @@ SAMPLERS = [
     # COT trained with prefix_rows (agents.prefix): the executing rows are a condition.
     ("COT-prefix euler-1", "cotp", "euler", 1),
     ("COT-prefix midpoint-2", "cotp", "midpoint", 2),
+    # The same with prefix_weighting="balanced" (benchmarks/run_realtime_prefix.sh balanced).
+    ("COT-prefix-balanced midpoint-2", "cotpb", "midpoint", 2),
 ]
 ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
 KEEP_UP_TO = 4  # the delay up to which a joining should keep the d = 0 success

@@ -94,6 +94,7 @@ SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
     "DP ddim-100": [("switch", ())],
     "COT-prefix midpoint-2": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4)), ("rtc", (2, 4))],
     "COT-prefix euler-1": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4))],
+    "COT-prefix-balanced midpoint-2": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4))],
 }
 #: Longer delays swept on tasks with a faster control rate than push-T's (PointMaze's 100
 #: Hz puts the many-step samplers tens of steps late), added to every non-empty sweep.
@@ -194,7 +195,7 @@ def load_agents(models: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     from agents import CotAgent, DiffusionAgent
 
     agents, budgets = {}, {}
-    for name in ("cot", "cfm", "dp", "cotp"):
+    for name in ("cot", "cfm", "dp", "cotp", "cotpb"):
         folder = models / f"{name}-s0"
         budget = recipe_budget(folder)
         if budget is None and not trained_by_cli(folder):

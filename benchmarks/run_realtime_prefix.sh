@@ -9,21 +9,22 @@
 #
 #   nohup benchmarks/run_realtime_prefix.sh >> runs/realtime/prefix/chain.log 2>&1 &
 #
-# With the argument `balanced`, the prefix model alone, trained with --prefix-weighting
-# balanced (the same demos, network, steps and seed), into its own folder and report
-# (docs/results/realtime_prefix_balanced.md), beside the uniform weighting's rows above:
+# With the argument `balanced`: the prefix model with each weighting of its loss
+# (--prefix-weighting uniform and balanced; the same demos, network, steps and seed), side
+# by side, evaluated with switch and prefix, into its own folder and report
+# (docs/results/realtime_prefix_balanced.md):
 #
 #   nohup benchmarks/run_realtime_prefix.sh balanced >> runs/realtime/prefix-balanced.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 . .venv/bin/activate
-weighting=${1:-uniform}
-case "$weighting" in
+mode=${1:-uniform}
+case "$mode" in
   uniform) OUT=runs/realtime/prefix; models=(cot cotp); stem=realtime_prefix
            samplers=("COT midpoint-2" "COT-prefix midpoint-2"); joins=(switch rtc best_of_n prefix) ;;
-  balanced) OUT=runs/realtime/prefix-balanced; models=(cotp); stem=realtime_prefix_balanced
-            samplers=("COT-prefix midpoint-2"); joins=(switch prefix) ;;
+  balanced) OUT=runs/realtime/prefix-balanced; models=(cotp cotpb); stem=realtime_prefix_balanced
+            samplers=("COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2"); joins=(switch prefix) ;;
   *) echo "usage: $0 [uniform|balanced]" >&2; exit 2 ;;
 esac
 mkdir -p "$OUT"
@@ -34,7 +35,8 @@ python -c "from cot_gym.train import ensure_dataset; ensure_dataset('pusht', 'ke
 for name in "${models[@]}"; do
   [ -f "$OUT/$name-s0/model.zip" ] && continue
   extra=()
-  [ "$name" = cotp ] && extra=(--prefix-rows 9 --prefix-weighting "$weighting")
+  [ "$name" = cotp ] && extra=(--prefix-rows 9)
+  [ "$name" = cotpb ] && extra=(--prefix-rows 9 --prefix-weighting balanced)
   latest=$(ls -v "$OUT/$name-s0"/checkpoints/model_*_steps.zip 2>/dev/null | tail -1 || true)
   if [ -n "$latest" ]; then  # a stopped run continues from its last checkpoint
     cot-gym train --resume "$latest" --eval-episodes 0 --no-progress >> "$OUT/$name.log" 2>&1 &
