@@ -394,6 +394,8 @@ def evaluate_config(
     task = bench.task
     set_sampler(agent, solver, nfe)
     eager_only(agent, nfe, quick=False)
+    # Every cell from the same noise stream: a cell does not depend on those run before it.
+    agent.seed_noise()
     execution = AsyncExecution(
         join=join, n_action_steps=max(supply, delay), n_candidates=N_CANDIDATES
     )

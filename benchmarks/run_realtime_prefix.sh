@@ -9,9 +9,9 @@
 #
 #   nohup benchmarks/run_realtime_prefix.sh >> runs/realtime/prefix/chain.log 2>&1 &
 #
-# With the argument `balanced`: the prefix model with each weighting of its loss
-# (--prefix-weighting uniform and balanced; the same demos, network, steps and seed), side
-# by side, evaluated with switch and prefix, into its own folder and report
+# With the argument `balanced`: the plain model and the prefix model with each weighting of
+# its loss (--prefix-weighting uniform and balanced; the same demos, network, steps and
+# seed), evaluated with switch and prefix on 200 held-out seeds, into its own folder and report
 # (docs/results/realtime_prefix_balanced.md):
 #
 #   nohup benchmarks/run_realtime_prefix.sh balanced >> runs/realtime/prefix-balanced.log 2>&1 &
@@ -21,10 +21,12 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 . .venv/bin/activate
 mode=${1:-uniform}
 case "$mode" in
-  uniform) OUT=runs/realtime/prefix; models=(cot cotp); stem=realtime_prefix
+  uniform) OUT=runs/realtime/prefix; models=(cot cotp); stem=realtime_prefix; episodes=50
            samplers=("COT midpoint-2" "COT-prefix midpoint-2"); joins=(switch rtc best_of_n prefix) ;;
-  balanced) OUT=runs/realtime/prefix-balanced; models=(cotp cotpb); stem=realtime_prefix_balanced
-            samplers=("COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2"); joins=(switch prefix) ;;
+  balanced) OUT=runs/realtime/prefix-balanced; models=(cot cotp cotpb); stem=realtime_prefix_balanced
+            episodes=200  # two joinings only: room for 4x the episodes, half the SE
+            samplers=("COT midpoint-2" "COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2")
+            joins=(switch prefix) ;;
   *) echo "usage: $0 [uniform|balanced]" >&2; exit 2 ;;
 esac
 mkdir -p "$OUT"
@@ -45,5 +47,5 @@ for name in "${models[@]}"; do
   fi
 done
 wait
-python benchmarks/realtime.py --task pusht --models "$OUT" --episodes 50 --no-sizes \
+python benchmarks/realtime.py --task pusht --models "$OUT" --episodes "$episodes" --no-sizes \
   --cache "$OUT/cache.jsonl" --stem "$stem" --samplers "${samplers[@]}" --joins "${joins[@]}"

@@ -216,6 +216,12 @@ class PredictionMixin:
         actions = np.stack([state.action_queue[i].popleft() for i in range(n_envs)])
         return (actions if batched else actions[0]), state
 
+    def seed_noise(self: BaseAgent, seed: int | None = None) -> None:
+        """Restart the noise stream of `predict` (``deterministic=False``), `predict_chunks`,
+        `predict_prefixed` and `predict_inpainted` from ``seed`` (None: the agent's own
+        ``seed``): what follows no longer depends on what was predicted before."""
+        self._predict_rng.manual_seed(self.seed if seed is None else int(seed))
+
     def predict_chunks(
         self: BaseAgent, windows: np.ndarray | dict[str, np.ndarray], deterministic: bool = False
     ) -> np.ndarray:

@@ -75,3 +75,19 @@ def _flatten(batch: dict, prefix: str = "") -> dict[str, torch.Tensor]:
         else:
             out[prefix + key] = torch.as_tensor(np.asarray(value))
     return out
+
+
+def test_seed_noise_makes_predictions_independent_of_earlier_ones() -> None:
+    agent = run(CotAgent, "MlpPolicy", seed=3)
+    windows = np.zeros((4, agent.n_obs_steps, *agent.obs_shapes["obs"]), np.float32)
+    agent.seed_noise(7)
+    first = agent.predict_chunks(windows)
+    assert not np.array_equal(agent.predict_chunks(windows), first)  # the stream moved on
+    agent.seed_noise(7)
+    np.testing.assert_array_equal(agent.predict_chunks(windows), first)
+    agent.seed_noise(8)
+    assert not np.array_equal(agent.predict_chunks(windows), first)
+    agent.seed_noise()  # the agent's own seed
+    own = agent.predict_chunks(windows)
+    agent.seed_noise(agent.seed)
+    np.testing.assert_array_equal(agent.predict_chunks(windows), own)

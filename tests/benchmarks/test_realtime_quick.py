@@ -66,3 +66,23 @@ def test_delays_replace_every_sweeps_delays(tmp_path):
     swept = {(r["join"], r["delay"]) for r in data["results"]}
     assert {("switch", 0), ("switch", 6), ("rtc", 0), ("rtc", 6)} <= swept
     assert {d for _, d in swept} == {0, 6}
+
+
+def test_a_cell_does_not_depend_on_the_cells_evaluated_before_it(monkeypatch):
+    from benchmark_test_utils import ROOT
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from _realtime_report import SAMPLERS
+    from realtime import Benchmark, evaluate_config, quick_agents
+
+    bench = Benchmark.named("pointmaze-medium")
+    agent = quick_agents(bench)[0]["cot"]
+    sampler = next(s for s in SAMPLERS if s[0] == "COT midpoint-2")
+
+    def cell(join, delay):
+        result = evaluate_config(agent, bench, sampler, join, delay, 2, 30, 8)
+        return {k: v for k, v in result.items() if k != "wall_s"}  # jerk: the actions taken
+
+    first = cell("switch", 2)
+    cell("rtc", 1)  # draws noise of its own
+    assert cell("switch", 2) == first
