@@ -110,7 +110,8 @@ class PushTEnv(gym.Env):
       - ``"state"``: ``(5,)`` float64, ``[agent_x, agent_y, block_x, block_y, block_angle]``;
         block xy is the body origin (middle of the bar's top edge), angle in [0, 2 pi).
       - ``"keypoints"``: ``(20,)`` float64, the 9 :data:`T_KEYPOINTS` in world px
-        (``x0, y0, x1, y1, ...``) followed by the agent's xy.
+        (``x0, y0, x1, y1, ...``; a block spawned against a wall reaches up to the T's
+        size past the workspace, and the space's bounds say so) followed by the agent's xy.
       - ``"pixels"``: ``(observation_height, observation_width, 3)`` uint8 image.
       - ``"pixels_agent_pos"``: ``Dict(pixels=..., agent_pos=(2,) float64)``.
 
@@ -180,8 +181,13 @@ class PushTEnv(gym.Env):
             high = np.array([_WORKSPACE] * 4 + [2 * math.pi])
             self.observation_space = spaces.Box(np.zeros(5), high, dtype=np.float64)
         elif obs_type == "keypoints":
-            n = 2 * len(T_KEYPOINTS) + 2
-            self.observation_space = spaces.Box(0.0, _WORKSPACE, shape=(n,), dtype=np.float64)
+            # A block spawned against a wall reaches past the workspace (as in gym-pusht):
+            # its keypoints lie within the T's reach of a body origin inside [0, 512].
+            reach = float(np.linalg.norm(T_KEYPOINTS, axis=1).max())
+            n = len(T_KEYPOINTS)
+            low = np.concatenate([np.full(2 * n, -reach), np.zeros(2)])
+            high = np.concatenate([np.full(2 * n, _WORKSPACE + reach), np.full(2, _WORKSPACE)])
+            self.observation_space = spaces.Box(low, high, dtype=np.float64)
         elif obs_type == "pixels":
             self.observation_space = pixels_box
         else:

@@ -38,6 +38,15 @@ def test_check_env_passes_in_every_obs_mode(obs_type: str) -> None:
     assert unexpected == []
 
 
+@pytest.mark.parametrize("obs_type", ["state", "keypoints"])
+def test_every_start_lies_in_the_observation_space(obs_type: str) -> None:
+    # Seed 100060 (an evaluation seed) spawns the block against a wall: a keypoint at 516 px.
+    env = PushTEnv(obs_type=obs_type)
+    outside = [s for s in range(100_000, 100_200) if not env.observation_space.contains(
+        env.reset(seed=s)[0])]  # fmt: skip
+    assert outside == []
+
+
 @pytest.mark.parametrize("obs_type", OBS_TYPES)
 def test_same_seed_same_start_and_observation(obs_type: str) -> None:
     env_a, env_b = PushTEnv(obs_type=obs_type), PushTEnv(obs_type=obs_type)
