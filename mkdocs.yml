@@ -81,6 +81,7 @@ nav:
       - "Real-time control, push-T pixels at 50k steps: 8 actions a chunk": results/realtime_pusht-pixels-50k-supply8.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
       - Real-time control, prefix-trained chunks: results/realtime_prefix.md
+      - "Real-time control, prefix loss weighting": results/realtime_prefix_balanced.md
       - Policy server: results/serving.md
   - Reference:
       - Command line: cli.md
