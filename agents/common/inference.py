@@ -180,7 +180,7 @@ class ExportedPolicy(nn.Module):
         return self.sampler(obs, noise)
 
 
-class ExportedPrefixedPolicy(nn.Module):
+class ExportedPrefixedPolicy(ExportedPolicy):
     """What `export_policy` scripts for a prefixed sampler: chunks that continue a known
     prefix (an agent trained with ``prefix_rows``), as ``predict_prefixed``.
 
@@ -189,13 +189,7 @@ class ExportedPrefixedPolicy(nn.Module):
     ``0 .. prefix_rows``; noise as `ExportedPolicy`'s.
     """
 
-    def __init__(self, traced: torch.jit.ScriptModule, horizon: int, action_dim: int) -> None:
-        super().__init__()
-        self.sampler = traced
-        self.horizon = horizon
-        self.action_dim = action_dim
-
-    def forward(
+    def forward(  # type: ignore[override]
         self,
         obs: dict[str, torch.Tensor],
         prefix: torch.Tensor,
