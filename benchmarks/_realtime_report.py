@@ -2,7 +2,9 @@
 rate), score / success against d per sampler and joining, each joining at its own delay, the
 "does COT keep its d = 0 success" verdicts, the jerk table and the figure.
 
-A result row holds ``success`` and, on a task with a score (push-T's coverage), ``coverage``.
+A result row holds ``success`` and, on a task with a score (push-T's coverage), ``coverage``,
+for one training seed (``seed``, 0 where a row has none); the tables and the figure show each
+cell's mean over the seeds evaluated, with its standard error over seeds (`over_seeds`).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from _common import save_figure, write_atomic
 
 from cot_gym.wrappers.runtimes import steps_for
@@ -38,10 +41,43 @@ def metric(data: dict[str, Any]) -> str:
     return "coverage" if data.get("score_name", "coverage") else "success"
 
 
+#: The numbers of a cell that are averaged over training seeds.
+POOLED = ("coverage", "success", "jerk_mean", "jerk_max")
+
+
+def over_seeds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (sampler, join, d): the mean of its training seeds' rows, with ``seeds``
+    (how many) and, where there are two or more, ``<key>_se``: the standard error of the
+    mean over seeds (sample standard deviation / sqrt(seeds))."""
+    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["sampler"], row["join"], row["delay"]), []).append(row)
+    pooled = []
+    for group in groups.values():
+        row = {**group[0], "seeds": len(group)}
+        row.pop("seed", None)
+        for key in POOLED:
+            values = [r[key] for r in group if r.get(key) is not None]
+            if len(values) < len(group):
+                continue  # a task without this number (PointMaze has no coverage)
+            row[key] = float(np.mean(values))
+            if len(values) > 1:
+                row[f"{key}_se"] = float(np.std(values, ddof=1) / np.sqrt(len(values)))
+        pooled.append(row)
+    return pooled
+
+
 def cell(row: dict[str, Any]) -> str:
+    """A cell's text; a mean over training seeds carries its SE and ``(seeds)``."""
+
+    def value(key: str, digits: int) -> str:
+        se = row.get(f"{key}_se")
+        return f"{row[key]:.{digits}f}" + ("" if se is None else f" ± {se:.{digits}f}")
+
+    seeds = f" ({row['seeds']})" if row.get("seeds", 1) > 1 else ""
     if row.get("coverage") is None:
-        return f"{row['success']:.2f}"
-    return f"{row['coverage']:.3f} / {row['success']:.2f}"
+        return value("success", 2) + seeds
+    return f"{value('coverage', 3)} / {value('success', 2)}{seeds}"
 
 
 def number(x: float) -> str:
@@ -104,6 +140,13 @@ def _header(data: dict[str, Any]) -> list[str]:
         + ("; where success is low at every d, the score is the informative number):"
            if score else "):")
     )  # fmt: skip
+    seeds = sorted({r.get("seed", 0) for r in data["results"]})
+    pooled = (
+        f" Training seeds {', '.join(map(str, seeds))}: a cell with ± is the mean over the "
+        "seeds in brackets (model folders `<model>-s<seed>`) ± its standard error over seeds; "
+        "one without is seed 0 alone."
+        if len(seeds) > 1 else ""
+    )  # fmt: skip
     return [
         f"# Real-time control on {task}: success against inference delay",
         "",
@@ -112,7 +155,8 @@ def _header(data: dict[str, Any]) -> list[str]:
         f"simulated runtime at fixed d (deterministic), each chunk supplying max({supply}, "
         f"d) actions (the task executes {executed} per chunk synchronously), the last action "
         f"held when none remains, the first chunk of an episode awaited. {measure}. Delays d "
-        f"are control steps at {data.get('rate_title', task)}'s {hz:g} Hz ({1e3 / hz:g} ms).",
+        f"are control steps at {data.get('rate_title', task)}'s {hz:g} Hz ({1e3 / hz:g} ms)."
+        + pooled,
         "",
         models,
         "",
@@ -248,20 +292,22 @@ def _jerk_table(data: dict[str, Any]) -> list[str]:
 
 
 def report(data: dict[str, Any], out: Path, stem: str) -> None:
-    """Write ``out/<stem>.md``, ``.json`` and ``.png`` from ``data`` (``results`` filled)."""
+    """Write ``out/<stem>.md``, ``.json`` and ``.png`` from ``data`` (``results`` filled, one
+    row per cell and training seed; the JSON keeps them so)."""
+    cells = {**data, "results": over_seeds(data["results"])}
     lines = [
         *_header(data),
-        *_latency_tables(data),
-        *_delay_tables(data),
-        *_keep_verdicts(data),
-        *_jerk_table(data),
+        *_latency_tables(cells),
+        *_delay_tables(cells),
+        *_keep_verdicts(cells),
+        *_jerk_table(cells),
         "",
         f"![{metric(data)} against delay]({stem}.png)",
         "",
     ]
     write_atomic(out / f"{stem}.md", "\n".join(lines))
     write_atomic(out / f"{stem}.json", json.dumps(data, indent=1) + "\n")
-    plot(data, out / f"{stem}.png")
+    plot(cells, out / f"{stem}.png")
 
 
 def plot(data: dict[str, Any], path: Path) -> None:

@@ -29,6 +29,7 @@ tasks) + ``.json`` + ``.png`` (`_realtime_report`).
     python benchmarks/realtime.py --task pusht-pixels --no-sizes
     python benchmarks/realtime.py --task pointmaze-medium
     python benchmarks/realtime.py --task pusht-pixels --delays 0 1 2 4 6 8  # a longer sweep
+    python benchmarks/realtime.py --task pusht-pixels --seeds 0 1 2  # mean over training seeds
     python benchmarks/realtime.py --report-only         # tables and figure from the cache
     python benchmarks/realtime.py --quick --out /tmp/rt # tiny agents, minutes (CI)
 
@@ -190,13 +191,14 @@ def trained_by_cli(folder: Path) -> bool:
     return record.exists() and "model" in json.loads(record.read_text())
 
 
-def load_agents(models: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The trained agents by folder name and what they were trained with."""
+def load_agents(models: Path, seed: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The agents of training seed ``seed`` (folders ``<name>-s<seed>``) by name, and what
+    they were trained with."""
     from agents import CotAgent, DiffusionAgent
 
     agents, budgets = {}, {}
     for name in ("cot", "cfm", "dp", "cotp", "cotpb"):
-        folder = models / f"{name}-s0"
+        folder = models / f"{name}-s{seed}"
         budget = recipe_budget(folder)
         if budget is None and not trained_by_cli(folder):
             # Still training, or never trained: its cells wait for a later (resumed) call.
@@ -206,12 +208,14 @@ def load_agents(models: Path) -> tuple[dict[str, Any], dict[str, Any]]:
         agents[name] = cls.load(folder / "model.zip", device="cpu")
         budgets[name] = budget or train_budget(folder, agents[name])
     if not agents:
-        sys.exit(f"no model under {models}: train them as this script's docstring says")
+        sys.exit(f"no model of seed {seed} under {models}: train them as this script's "
+                 "docstring says")  # fmt: skip
     return agents, budgets
 
 
-def quick_agents(bench: Benchmark) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Tiny agents trained for a few steps on random actions in ``bench`` (pipeline check)."""
+def quick_agents(bench: Benchmark, seed: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Tiny agents trained for a few steps on random actions in ``bench`` (pipeline check),
+    from training seed ``seed``."""
     from agents import CotAgent, DiffusionAgent
 
     episodes = random_episodes(bench, 3, 30)
@@ -222,7 +226,7 @@ def quick_agents(bench: Benchmark) -> tuple[dict[str, Any], dict[str, Any]]:
         }  # fmt: skip
     common = dict(
         horizon=16, n_obs_steps=2, n_action_steps=executed(bench.task), batch_size=16,
-        device="cpu", policy_kwargs=kwargs, seed=0, verbose=0,
+        device="cpu", policy_kwargs=kwargs, seed=seed, verbose=0,
     )  # fmt: skip
     agents = {
         "cot": CotAgent(policy, coupling="cot", n_clusters=4, **common),
@@ -449,8 +453,17 @@ def load_cache(path: Path) -> dict[str, Any]:
     return {line["key"]: line for line in lines}
 
 
-def cache_key(label: str, join: str, delay: int, episodes: int) -> str:
-    return f"{label}|{join}|d{delay}|n{episodes}"
+def cache_key(label: str, join: str, delay: int, episodes: int, seed: int = 0) -> str:
+    """A cell's key; training seed 0 keeps the key of the caches written before seeds."""
+    return f"{label}|{join}|d{delay}|n{episodes}" + (f"|s{seed}" if seed else "")
+
+
+def reported(done: dict[str, Any], episodes: int, seeds: list[int]) -> list[dict[str, Any]]:
+    """The cached cells of this call: ``episodes`` episodes, one of the training ``seeds``."""
+    return [
+        row for key, row in done.items()
+        if key.split("|")[3] == f"n{episodes}" and row.get("seed", 0) in seeds
+    ]  # fmt: skip
 
 
 # ---------------------------------------------------------------------- main
@@ -472,6 +485,11 @@ def main(argv: list[str] | None = None) -> None:
         "--delays", type=int, nargs="+",
         help="sweep these d for every sampler and joining that has a sweep (default: each "
         "sweep's own, e.g. 0 2 4 and 1 on push-T)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[0],
+        help="training seeds: every cell for each model folder <name>-s<seed> there is "
+        "(default: 0); the report gives the mean over seeds and its standard error",
     )  # fmt: skip
     parser.add_argument(
         "--supply", type=int,
@@ -507,7 +525,14 @@ def main(argv: list[str] | None = None) -> None:
         report(data, out, stem)
         return
     models = Path(args.models or MODELS[bench.name])
-    agents, budgets = quick_agents(bench) if args.quick else load_agents(models)
+    by_seed, budgets = {}, {}
+    for seed in args.seeds:
+        by_seed[seed], trained = (
+            quick_agents(bench, seed) if args.quick else load_agents(models, seed)
+        )  # fmt: skip
+        first = seed == args.seeds[0]
+        budgets.update({name if first else f"{name}-s{seed}": b for name, b in trained.items()})
+    agents = by_seed[args.seeds[0]]  # latency does not depend on the weights
     if not args.quick and not any(recipe_budget(models / f"{n}-s0") for n in agents):
         about["trained_with"] = "cot-gym train"  # --models of cot-gym train runs
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
@@ -537,23 +562,27 @@ def main(argv: list[str] | None = None) -> None:
         and (args.joins is None or join in args.joins)
     ]  # fmt: skip
     samplers = {s[0]: s for s in SAMPLERS}
-    for label, join, delay in configs:
-        key = cache_key(label, join, delay, episodes)
-        if key in done:
-            continue
+    # Every seed of a cell before the next cell: a stopped call leaves whole cells.
+    cells = [(config, seed) for config in configs for seed in args.seeds]
+    for (label, join, delay), seed in cells:
+        key = cache_key(label, join, delay, episodes, seed)
         sampler = samplers[label]
-        agent = agents[sampler[1]]
+        agent = by_seed[seed].get(sampler[1])
+        if key in done or agent is None:
+            continue
         scores = evaluate_config(
             agent, bench, sampler, join, delay, episodes, max_steps, about["supply"]
         )
-        line = {"key": key, "sampler": label, "join": join, "delay": delay, **scores}
+        line = {"key": key, "sampler": label, "join": join, "delay": delay, "seed": seed,
+                **scores}  # fmt: skip
         done[key] = line
         with cache.open("a") as log:
             log.write(json.dumps(line) + "\n")
-        print(f"{label} {join} d={delay}: {cell(scores)} ({scores['wall_s']} s)", flush=True)
-        data["results"] = [r for r in done.values() if r["key"].endswith(f"|n{episodes}")]
+        print(f"{label} {join} d={delay} seed {seed}: {cell(scores)} ({scores['wall_s']} s)",
+              flush=True)  # fmt: skip
+        data["results"] = reported(done, episodes, args.seeds)
         report(data, out, stem)
-    data["results"] = [r for r in done.values() if r["key"].endswith(f"|n{episodes}")]
+    data["results"] = reported(done, episodes, args.seeds)
     report(data, out, stem)
 
 

@@ -15,11 +15,22 @@
 # (docs/results/realtime_prefix_balanced.md):
 #
 #   nohup benchmarks/run_realtime_prefix.sh balanced >> runs/realtime/prefix-balanced.log 2>&1 &
+#
+# With the argument `pointmaze`: the same pair (plain and uniform-prefix COT) on PointMaze
+# Medium (100 Hz, 8 of 16 actions executed; the small U-Net at batch 64, 4,000 steps, as
+# docs/results/realtime_pointmaze-medium.md trained them), swept at d = 0, 1, 2, 4, 6, 8 on
+# 20 held-out seeds (docs/results/realtime_pointmaze-medium-prefix.md):
+#
+#   nohup benchmarks/run_realtime_prefix.sh pointmaze >> runs/realtime/pointmaze-prefix.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 . .venv/bin/activate
 mode=${1:-uniform}
+task=pusht
+common=(--task pusht --obs keypoints --method cot --preset small --steps 12000
+        --eval-episodes 0 --no-progress --checkpoint-every 2000)
+delays=()
 case "$mode" in
   uniform) OUT=runs/realtime/prefix; models=(cot cotp); stem=realtime_prefix; episodes=50
            samplers=("COT midpoint-2" "COT-prefix midpoint-2"); joins=(switch rtc best_of_n prefix) ;;
@@ -27,13 +38,21 @@ case "$mode" in
             episodes=200  # two joinings only: room for 4x the episodes, half the SE
             samplers=("COT midpoint-2" "COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2")
             joins=(switch prefix) ;;
-  *) echo "usage: $0 [uniform|balanced]" >&2; exit 2 ;;
+  pointmaze) OUT=runs/realtime/pointmaze-medium-prefix; models=(cot cotp); task=pointmaze-medium
+             stem=realtime_pointmaze-medium-prefix; episodes=20; delays=(--delays 0 1 2 4 6 8)
+             samplers=("COT midpoint-2" "COT-prefix midpoint-2"); joins=(switch rtc best_of_n prefix)
+             common=(--task pointmaze-medium --method cot --policy UnetPolicy --preset small
+                     --batch-size 64 --steps 4000 --eval-episodes 0 --no-progress
+                     --checkpoint-every 1000) ;;
+  *) echo "usage: $0 [uniform|balanced|pointmaze]" >&2; exit 2 ;;
 esac
 mkdir -p "$OUT"
-common=(--task pusht --obs keypoints --method cot --preset small --steps 12000
-        --eval-episodes 0 --no-progress --checkpoint-every 2000)
 # The demos first, once: runs started side by side must not both collect.
-python -c "from cot_gym.train import ensure_dataset; ensure_dataset('pusht', 'keypoints', episodes=200)"
+if [ "$task" = pusht ]; then
+  python -c "from cot_gym.train import ensure_dataset; ensure_dataset('pusht', 'keypoints', episodes=200)"
+else
+  python -c "from cot_gym.train import ensure_dataset; ensure_dataset('$task', 'state')"
+fi
 for name in "${models[@]}"; do
   [ -f "$OUT/$name-s0/model.zip" ] && continue
   extra=()
@@ -47,5 +66,6 @@ for name in "${models[@]}"; do
   fi
 done
 wait
-python benchmarks/realtime.py --task pusht --models "$OUT" --episodes "$episodes" --no-sizes \
-  --cache "$OUT/cache.jsonl" --stem "$stem" --samplers "${samplers[@]}" --joins "${joins[@]}"
+python benchmarks/realtime.py --task "$task" --models "$OUT" --episodes "$episodes" --no-sizes \
+  --cache "$OUT/cache.jsonl" --stem "$stem" --samplers "${samplers[@]}" --joins "${joins[@]}" \
+  "${delays[@]}"

@@ -86,3 +86,36 @@ def test_a_cell_does_not_depend_on_the_cells_evaluated_before_it(monkeypatch):
     first = cell("switch", 2)
     cell("rtc", 1)  # draws noise of its own
     assert cell("switch", 2) == first
+
+
+def test_seeds_evaluate_each_training_seed_and_report_their_mean(tmp_path, monkeypatch):
+    """``--seeds 0 1``: every cell once per training seed's models, the report their mean with
+    its standard error; a later call for seed 0 alone reports seed 0's cells only."""
+    from benchmark_test_utils import ROOT
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from _realtime_report import over_seeds
+
+    common = ["realtime.py", "--quick", "--task", "pointmaze-medium", "--out", str(tmp_path),
+              "--samplers", "COT midpoint-2", "--joins", "switch", "--delays", "0", "2",
+              "--stem", "seeds"]  # fmt: skip
+    run_script(*common, "--seeds", "0", "1")
+    data = json.loads((tmp_path / "seeds.json").read_text())
+    rows = {(r["delay"], r["seed"]): r for r in data["results"]}
+    assert set(rows) == {(0, 0), (0, 1), (2, 0), (2, 1)}
+    # Two trainings: the tiny agents of seed 1 act otherwise than seed 0's.
+    assert rows[0, 0]["jerk_mean"] != rows[0, 1]["jerk_mean"]
+    pooled = {r["delay"]: r for r in over_seeds(data["results"])}
+    assert pooled[0]["seeds"] == 2
+    assert pooled[0]["jerk_mean"] == pytest.approx(
+        (rows[0, 0]["jerk_mean"] + rows[0, 1]["jerk_mean"]) / 2
+    )
+    assert pooled[0]["jerk_mean_se"] == pytest.approx(
+        abs(rows[0, 0]["jerk_mean"] - rows[0, 1]["jerk_mean"]) / 2
+    )
+    text = (tmp_path / "seeds.md").read_text()
+    assert "Training seeds 0, 1" in text and " ± " in text and "(2)" in text
+    run_script(*common, "--seeds", "0")  # cached: evaluates nothing, reports seed 0
+    alone = json.loads((tmp_path / "seeds.json").read_text())
+    assert {(r["delay"], r["seed"]) for r in alone["results"]} == {(0, 0), (2, 0)}
+    assert " ± " not in (tmp_path / "seeds.md").read_text()
