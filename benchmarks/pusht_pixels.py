@@ -8,8 +8,9 @@ U-Net, batch 64). Subcommands:
 
 - ``profile``: a training step of each candidate backbone on one thread (CPU and wall ms,
   median), and the chosen one's step split into batch, forward, backward and optimiser.
-- ``speedups``: the recipe's training step against channels-last, unfused-AdamW and
-  ``torch.compile`` variants, A/B in one process (alternating rounds, medians).
+- ``speedups``: the recipe's training step against crop-by-gather, channels-last,
+  unfused-AdamW, ``torch.compile`` and bf16 variants, A/B in one process (alternating
+  rounds, medians).
 - ``run``: ``pusht_recipe.py run`` with this recipe's defaults (any of its options may be
   given, e.g. ``--method cfm``, ``--resume``, ``--stop-at``); runs go to ``runs/pusht_pixels``.
 - ``conditions``: the image PCA and K-means conditions on the demos, with the memory and
@@ -28,6 +29,7 @@ import argparse
 import json
 import os
 import resource
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -196,13 +198,14 @@ def profile(args: argparse.Namespace) -> None:
 
 #: Training-step variants ``speedups`` times against the recipe's own step.
 STEP_VARIANTS = (
-    "recipe", "channels-last encoder", "unfused AdamW", "torch.compile", "bf16 autocast",
-    "bf16 autocast, channels-last",
+    "recipe", "crop by gather", "channels-last encoder", "unfused AdamW", "torch.compile",
+    "bf16 autocast", "bf16 autocast, channels-last",
 )  # fmt: skip
 
 
 class StepVariants:
-    """Switches one agent's training step between `STEP_VARIANTS` in place: the
+    """Switches one agent's training step between `STEP_VARIANTS` in place: the random crop
+    by one gather (`agents.nets.vision.ImageCrop` before it sliced per image on the CPU), the
     convolutional backbone in channels-last memory format (weights and input), AdamW
     without its fused kernel (the recipe's is fused), the encoder and U-Net compiled by
     ``torch.compile`` (compiled on first use; `compile_s` is that first step's wall time),
@@ -214,6 +217,7 @@ class StepVariants:
 
         self.agent = agent
         self.backbone = next(m for m in agent.policy.modules() if isinstance(m, SmallConvNet))
+        self.crop = agent.policy.obs_encoder.crop
         self.eager = (agent.policy.obs_encoder, agent.policy.net)
         self.fused = agent.optimizer
         settings = {k: self.fused.defaults[k] for k in ("lr", "betas", "eps", "weight_decay")}
@@ -239,6 +243,7 @@ class StepVariants:
             self._hook = self.backbone.register_forward_pre_hook(
                 lambda _, inputs: (inputs[0].contiguous(memory_format=torch.channels_last),)
             )
+        self.crop.cpu_slices = variant != "crop by gather"
         self.agent.optimizer = self.unfused if variant == "unfused AdamW" else self.fused
         self.bf16 = variant.startswith("bf16 autocast")
         if variant == "torch.compile" and self.compiled is None:
@@ -303,7 +308,11 @@ def speedups(args: argparse.Namespace) -> None:
             "probe_loss": losses[variant],
         })  # fmt: skip
         print(json.dumps(rows[-1]), flush=True)
+    flags = [f"--rounds {args.rounds}", f"--steps {args.steps}"]
+    if args.only:
+        flags.append("--only " + " ".join(shlex.quote(v) for v in args.only))
     record = {
+        "command": " ".join(["python benchmarks/pusht_pixels.py speedups", *flags]),
         "machine": describe_machine(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "load_average": [load_before, os.getloadavg()[0]],
@@ -320,7 +329,8 @@ def speedup_lines(record: dict[str, Any]) -> list[str]:
     lines = [
         "### Step variants, A/B",
         "",
-        f"`python benchmarks/pusht_pixels.py speedups`, {record['machine']}, {record['date']}"
+        f"`{record.get('command', 'python benchmarks/pusht_pixels.py speedups')}`, "
+        f"{record['machine']}, {record['date']}"
         f"{_load(record)}: one agent, one process, one thread; {record['rounds']} rounds of "
         f"{record['steps_per_round']} timed steps per variant, the variants alternating within "
         "each round (so a change in the machine's load reaches all of them); a step is a whole "

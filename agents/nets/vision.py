@@ -33,12 +33,16 @@ class ImageCrop(nn.Module):
     """Crop ``(N, C, H, W)`` images to ``(N, C, h, w)``: random in training, centred in eval.
 
     Each image gets its own offset (frames of one window too), drawn from torch's global
-    generator, so ``torch.manual_seed`` makes training crops reproducible.
+    generator, so ``torch.manual_seed`` makes training crops reproducible. On the CPU the
+    random crops are copied image by image (``cpu_slices``), elsewhere with one gather: the
+    same pixels either way, and on one CPU thread the slices cost a fraction of the gather
+    (``benchmarks/pusht_pixels.py speedups``, docs/results/pusht_pixels.md).
     """
 
-    def __init__(self, crop_shape: Sequence[int]) -> None:
+    def __init__(self, crop_shape: Sequence[int], cpu_slices: bool = True) -> None:
         super().__init__()
         self.crop_shape = (int(crop_shape[0]), int(crop_shape[1]))
+        self.cpu_slices = cpu_slices
 
     def forward(self, images: Tensor) -> Tensor:
         n, c, height, width = images.shape
@@ -50,6 +54,11 @@ class ImageCrop(nn.Module):
             return images[:, :, top : top + h, left : left + w]
         top = torch.randint(0, height - h + 1, (n, 1), device=images.device)
         left = torch.randint(0, width - w + 1, (n, 1), device=images.device)
+        if self.cpu_slices and images.device.type == "cpu":
+            offsets = zip(top[:, 0].tolist(), left[:, 0].tolist(), strict=True)
+            return torch.stack(
+                [x[:, t : t + h, o : o + w] for x, (t, o) in zip(images, offsets, strict=True)]
+            )
         rows = top + torch.arange(h, device=images.device)
         cols = left + torch.arange(w, device=images.device)
         images = images.gather(2, rows[:, None, :, None].expand(n, c, h, width))

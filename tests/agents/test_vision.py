@@ -94,6 +94,22 @@ def test_crop_is_centred_in_eval_and_random_in_training() -> None:
     torch.testing.assert_close(crop(images), out)
 
 
+def test_crop_by_slices_and_by_gather_take_the_same_pixels() -> None:
+    """The CPU's per-image slices and the gather used on other devices crop alike, from the
+    same draws of torch's generator, and pass gradients back to the image alike."""
+    images = torch.randn(32, 3, 16, 20, requires_grad=True)
+    crops = {}
+    for cpu_slices in (True, False):
+        crop = ImageCrop((12, 14), cpu_slices=cpu_slices).train()
+        torch.manual_seed(1)
+        out = crop(images)
+        (grad,) = torch.autograd.grad((out * torch.arange(out.numel()).view_as(out)).sum(),
+                                      images)  # fmt: skip
+        crops[cpu_slices] = out.detach(), grad
+    assert torch.equal(crops[True][0], crops[False][0])
+    assert torch.equal(crops[True][1], crops[False][1])
+
+
 def test_encoder_output_dim_and_layout() -> None:
     enc = encoder().eval()
     assert enc.rgb_keys == ("front", "wrist") and enc.low_dim_keys == ("agent_pos", "joints")

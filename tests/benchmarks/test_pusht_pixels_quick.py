@@ -61,13 +61,16 @@ def test_run_conditions_and_report(tmp_path):
     assert encoder["step"] == 20 and encoder["feature_dim"] == 2 * (2 * 4 + 2)
     assert {(r["n_clusters"], r["rows_per_cluster"]) for r in encoder["rows"]} >= {(64, 16)}
 
-    run_script(SCRIPT, "speedups", "--only", "recipe", "channels-last encoder", "--rounds", "1",
-               "--steps", "1", "--episodes", "1", "--episode-length", "20", "--out", str(runs),
-               timeout=300)  # fmt: skip
-    speed = json.loads((runs / "speedups.json").read_text())["rows"]
-    # Channels-last computes the same loss from the same weights and batch.
-    assert [r["variant"] for r in speed] == ["recipe", "channels-last encoder"]
-    assert abs(speed[0]["probe_loss"] - speed[1]["probe_loss"]) < 1e-4
+    run_script(SCRIPT, "speedups", "--only", "recipe", "crop by gather", "channels-last encoder",
+               "--rounds", "1", "--steps", "1", "--episodes", "1", "--episode-length", "20",
+               "--out", str(runs), timeout=300)  # fmt: skip
+    record = json.loads((runs / "speedups.json").read_text())
+    speed = record["rows"]
+    # The gather crop and channels-last compute the same loss from the same weights and batch.
+    assert [r["variant"] for r in speed] == ["recipe", "crop by gather", "channels-last encoder"]
+    assert speed[0]["probe_loss"] == speed[1]["probe_loss"]
+    assert abs(speed[0]["probe_loss"] - speed[2]["probe_loss"]) < 1e-4
+    assert record["command"].endswith("--only recipe 'crop by gather' 'channels-last encoder'")
 
     run_script(SCRIPT, "report", "--out", str(runs), "--results", str(results), timeout=300)
     report = (results / "pusht_pixels.md").read_text()
