@@ -82,6 +82,7 @@ nav:
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
       - Real-time control, prefix-trained chunks: results/realtime_prefix.md
       - "Real-time control, prefix loss weighting": results/realtime_prefix_balanced.md
+      - "Real-time control, prefix-trained chunks on PointMaze": results/realtime_pointmaze-medium-prefix.md
       - Policy server: results/serving.md
   - Reference:
       - Command line: cli.md
