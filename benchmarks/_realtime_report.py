@@ -140,12 +140,12 @@ def _header(data: dict[str, Any]) -> list[str]:
         + ("; where success is low at every d, the score is the informative number):"
            if score else "):")
     )  # fmt: skip
-    seeds = sorted({r.get("seed", 0) for r in data["results"]})
+    trained = sorted({r.get("seed", 0) for r in data["results"]})
     pooled = (
-        f" Training seeds {', '.join(map(str, seeds))}: a cell with ± is the mean over the "
+        f" Training seeds {', '.join(map(str, trained))}: a cell with ± is the mean over the "
         "seeds in brackets (model folders `<model>-s<seed>`) ± its standard error over seeds; "
         "one without is seed 0 alone."
-        if len(seeds) > 1 else ""
+        if len(trained) > 1 else ""
     )  # fmt: skip
     return [
         f"# Real-time control on {task}: success against inference delay",
@@ -263,6 +263,8 @@ def _keep_verdicts(data: dict[str, Any]) -> list[str]:
         switch = _rows_of(rows, label, "switch")
         for join in ("rtc", "best_of_n"):
             points = _rows_of(rows, label, join)
+            if not points:
+                continue  # not in this sweep
             if 0 in switch:
                 points.setdefault(0, switch[0])  # at d = 0 nothing is in flight to join
             verdict = f"- {label} with `{join}`: success {keeps(points, 'success', KEEP_UP_TO)}"

@@ -115,6 +115,7 @@ def test_seeds_evaluate_each_training_seed_and_report_their_mean(tmp_path, monke
     )
     text = (tmp_path / "seeds.md").read_text()
     assert "Training seeds 0, 1" in text and " ± " in text and "(2)" in text
+    assert "2 held-out seeds (100000-100001)" in text  # the evaluation's seeds, not training's
     run_script(*common, "--seeds", "0")  # cached: evaluates nothing, reports seed 0
     alone = json.loads((tmp_path / "seeds.json").read_text())
     assert {(r["delay"], r["seed"]) for r in alone["results"]} == {(0, 0), (2, 0)}
