@@ -196,13 +196,12 @@ def load_agents(models: Path, seed: int = 0) -> tuple[dict[str, Any], dict[str, 
     they were trained with."""
     from agents import CotAgent, DiffusionAgent
 
-    agents, budgets = {}, {}
+    agents, budgets, missing = {}, {}, []
     for name in ("cot", "cfm", "dp", "cotp", "cotpb"):
         folder = models / f"{name}-s{seed}"
         budget = recipe_budget(folder)
         if budget is None and not trained_by_cli(folder):
-            # Still training, or never trained: its cells wait for a later (resumed) call.
-            print(f"no finished model at {folder}: its samplers are skipped", flush=True)
+            missing.append(name)  # still training or never trained: a later call runs it
             continue
         cls = DiffusionAgent if name == "dp" else CotAgent
         agents[name] = cls.load(folder / "model.zip", device="cpu")
@@ -210,6 +209,9 @@ def load_agents(models: Path, seed: int = 0) -> tuple[dict[str, Any], dict[str, 
     if not agents:
         sys.exit(f"no model of seed {seed} under {models}: train them as this script's "
                  "docstring says")  # fmt: skip
+    if missing:
+        print(f"no finished {', '.join(f'{n}-s{seed}' for n in missing)} under {models}: "
+              "their samplers are skipped", flush=True)  # fmt: skip
     return agents, budgets
 
 
