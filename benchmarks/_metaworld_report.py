@@ -104,8 +104,10 @@ def summarise(
 
     A group's cell at a training seed is the mean over the group's tasks complete at that
     seed (every cell evaluated), so all columns average the same tasks; the cell is the mean
-    of those over seeds with its standard error. The verdicts pool the episodes of the
-    complete (task, seed) pairs (`_stats.compare`).
+    of those over the counted seeds with its standard error. Once a seed has every included
+    task of the group complete, only such seeds are counted: a seed still running would add
+    the mean of an easier or harder subset of the tasks. The verdicts pool the episodes of
+    the counted seeds' complete (task, seed) pairs (`_stats.compare`).
     """
     grid = cells(config["samplers"])
     tasks: dict[str, Any] = {}
@@ -141,26 +143,30 @@ def summarise(
                 if task in included:
                     done[s].append(task)
             tasks[task] = row
+        whole = {s for s, ts in done.items() if ts and len(ts) == len(included)}
+        counted = {s: ts for s, ts in done.items() if ts and (s in whole or not whole)}
         per_seed = {
             cell_name(m, lab): [
                 float(np.mean([success_of(_run(runs, t, m, s), lab) for t in ts]))
-                for s, ts in done.items()
-                if ts
+                for s, ts in counted.items()
             ]
             for m, lab in grid
         }
         verdicts = {}
         for name, m1, l1, m2, l2, passing in TARGETS:
-            pairs = [(t, s) for s, ts in done.items() for t in ts]
+            if (m1, l1) not in grid or (m2, l2) not in grid:
+                continue
+            pairs = [(t, s) for s, ts in counted.items() for t in ts]
             a = [v for t, s in pairs for v in _run(runs, t, m1, s)["evals"][l1]["episode_success"]]
             b = [v for t, s in pairs for v in _run(runs, t, m2, s)["evals"][l2]["episode_success"]]
-            if len(a) > 1 and len(b) > 1 and (m1, l1) in grid and (m2, l2) in grid:
+            if len(a) > 1 and len(b) > 1:
                 result = compare([float(v) for v in a], [float(v) for v in b])
                 verdicts[name] = {**result, "met": result["verdict"] in passing}
         groups[group] = {
             "tasks": len(members),
             "included": len(included),
             "done_per_seed": {str(s): len(ts) for s, ts in done.items()},
+            "seeds_counted": sorted(counted),
             "cells": {k: mean_se(v) for k, v in per_seed.items()},
             "verdicts": verdicts,
             "cpu_min": sum(tasks[f"mw-{n}"].get("cpu_min", 0.0) for n in members),
@@ -296,18 +302,21 @@ def markdown(results: dict[str, Any], command: str) -> str:
         "## Per group",
         "",
         "Success [%]: per training seed the mean over the group's tasks with every cell done "
-        "at that seed, then the mean over seeds ± its standard error (none for one seed). "
-        "DP3: 3D Diffusion Policy's published group mean (10 demos, point clouds).",
+        "at that seed, then the mean over the seeds counted ± its standard error (none for "
+        "one seed). Once a seed has every task of the group done, only such seeds are "
+        "counted (a seed still running would add an easier or harder subset); *seeds* names "
+        "them. DP3: 3D Diffusion Policy's published group mean (10 demos, point clouds).",
         "",
-        "| group | tasks done / in group | CPU min |" + "".join(f" {h} |" for h in grid)
+        "| group | tasks done / in group | seeds | CPU min |" + "".join(f" {h} |" for h in grid)
         + " DP3, 10 demos (point clouds) |",
-        "|---|---|---|" + "---|" * (len(grid) + 1),
+        "|---|---|---|---|" + "---|" * (len(grid) + 1),
     ]  # fmt: skip
     for group, g in s["groups"].items():
         done = ", ".join(f"s{k}: {n}" for k, n in g["done_per_seed"].items())
+        counted = ", ".join(map(str, g.get("seeds_counted", []))) or "-"
         anchor = DP3_ANCHORS.get(group)
         lines.append(
-            f"| {group} | {done} of {g['included']} ({g['tasks']} in group) | "
+            f"| {group} | {done} of {g['included']} ({g['tasks']} in group) | {counted} | "
             f"{g['cpu_min']:.0f} |" + "".join(f" {_pct(g['cells'][h])} |" for h in grid)
             + f" {'-' if anchor is None else f'{anchor:g}'} |"
         )  # fmt: skip
@@ -316,7 +325,8 @@ def markdown(results: dict[str, Any], command: str) -> str:
         lines += carry_over_lines(results["carry_over"], grid)
     lines += [f"![success per group against NFE]({c['stem']}.png)", "", "## Targets", ""]
     lines += [
-        "Episodes of the group's complete (task, seed) pairs pooled; *matches* = the means "
+        "Episodes of the complete (task, seed) pairs of the counted seeds pooled; *matches* = "
+        "the means "
         "differ by at most two standard errors of the difference (`benchmarks/_stats.py`).",
         "",
     ]

@@ -85,7 +85,7 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
     }
     assert summary["tasks"]["mw-push"]["seeds_done"] == [0, 1]
     assert summary["tasks"]["mw-push"]["cpu_min"] > 0
-    assert "| hard | s0: 1, s1: 1 of 1 (6 in group) |" in md
+    assert "| hard | s0: 1, s1: 1 of 1 (6 in group) | 0, 1 |" in md
     assert (results / "metaworld.png").stat().st_size > 1000
 
     # The same command again: every model and evaluation is cached, nothing is redone.
@@ -144,3 +144,35 @@ def test_quick_protocol_runs_included_tasks_and_leaves_out_a_failing_experts_gro
     assert cell["state"] == state_success
     assert "## Camera against state" in (results / "metaworld_pixels.md").read_text()
     assert (results / "metaworld.json").read_text() == state_report  # untouched
+
+
+def test_a_group_counts_only_seeds_with_every_task_done_once_one_has(monkeypatch):
+    """Seed 0 has both tasks of a group, seed 1 only the easy one: the group's cell is seed
+    0's two-task mean, not the mean of seed 0's two tasks and seed 1's easy one."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from _metaworld_report import summarise
+
+    def run(seed, success):
+        evals = {"euler-1": {"success": success, "episode_success": [success >= 0.5] * 4}}
+        return {"seed": seed, "evals": evals, "train_cpu_s": 1.0}
+
+    runs = {
+        "mw-easy": {m: [run(0, 1.0), run(1, 1.0)] for m in ("cot", "dp")},
+        "mw-hard": {m: [run(0, 0.0)] for m in ("cot", "dp")},
+    }
+    config = {
+        "samplers": {"cot": [["euler", 1]], "dp": [["euler", 1]]},
+        "groups": {"g": ["easy", "hard"]}, "included": {"g": ["mw-easy", "mw-hard"]},
+        "left_out": {}, "seeds": {"g": 2}, "demos": 10, "expert_episodes": {},
+    }  # fmt: skip
+    group = summarise(runs, {}, config)["groups"]["g"]
+    assert group["done_per_seed"] == {"0": 2, "1": 1}
+    assert group["seeds_counted"] == [0]
+    assert group["cells"]["COT euler-1"]["mean"] == 0.5  # not (0.5 + 1.0) / 2
+    runs["mw-hard"] = {m: [run(0, 0.0), run(1, 0.0)] for m in ("cot", "dp")}
+    group = summarise(runs, {}, config)["groups"]["g"]
+    assert group["seeds_counted"] == [0, 1] and group["cells"]["COT euler-1"]["n"] == 2
+    # Before any seed has the whole group, the seeds done so far are shown as they are.
+    runs["mw-hard"] = {}
+    group = summarise(runs, {}, config)["groups"]["g"]
+    assert group["seeds_counted"] == [0, 1] and group["cells"]["COT euler-1"]["mean"] == 1.0
