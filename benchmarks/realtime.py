@@ -532,8 +532,8 @@ def main(argv: list[str] | None = None) -> None:
         by_seed[seed], trained = (
             quick_agents(bench, seed) if args.quick else load_agents(models, seed)
         )  # fmt: skip
-        first = seed == args.seeds[0]
-        budgets.update({name if first else f"{name}-s{seed}": b for name, b in trained.items()})
+        several = len(args.seeds) > 1
+        budgets.update({f"{name}-s{seed}" if several else name: b for name, b in trained.items()})
     agents = by_seed[args.seeds[0]]  # latency does not depend on the weights
     if not args.quick and not any(recipe_budget(models / f"{n}-s0") for n in agents):
         about["trained_with"] = "cot-gym train"  # --models of cot-gym train runs
