@@ -81,6 +81,8 @@ nav:
       - "Real-time control, push-T pixels at 50k steps: 8 actions a chunk": results/realtime_pusht-pixels-50k-supply8.md
       - "Real-time control, push-T pixels, three training seeds": results/realtime_pusht-pixels-seeds.md
       - "Real-time control, push-T pixels, three training seeds, 4 actions a chunk": results/realtime_pusht-pixels-seeds-supply4.md
+      - "Real-time control, push-T pixels, prefix-trained chunks": results/realtime_pusht-pixels-prefix.md
+      - "Real-time control, push-T pixels, prefix-trained chunks, 4 actions a chunk": results/realtime_pusht-pixels-prefix-supply4.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
       - Real-time control, prefix-trained chunks: results/realtime_prefix.md
       - "Real-time control, prefix loss weighting": results/realtime_prefix_balanced.md
