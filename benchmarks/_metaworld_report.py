@@ -16,7 +16,7 @@ from _metaworld_ddim import DDIM_FILE, ddim_lines
 from _metaworld_experts import TRIES_PER_DEMO, success_within
 from _nfe_report import RECORDS_KEY
 from _runs import METHODS, label_of, shared_settings
-from _stats import compare
+from _stats import compare, mean_se
 
 from cot_gym.train import EVAL_SEED
 
@@ -67,14 +67,6 @@ def success_of(run: dict[str, Any] | None, label: str) -> float | None:
     """A run's success rate at ``label``; None where it has no such evaluation."""
     entry = (run or {}).get("evals", {}).get(label)
     return None if entry is None else entry["success"]
-
-
-def mean_se(values: list[float]) -> dict[str, Any] | None:
-    """Mean, standard error of the mean (None for one value) and count."""
-    if not values:
-        return None
-    se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
-    return {"mean": float(np.mean(values)), "se": se, "n": len(values)}
 
 
 def task_cpu_s(methods: dict[str, list[dict[str, Any]]], expert: dict[str, Any]) -> float:

@@ -13,8 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from _common import save_figure, write_atomic
+from _stats import mean_se
 
 from cot_gym.wrappers.runtimes import steps_for
 
@@ -60,9 +60,10 @@ def over_seeds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             values = [r[key] for r in group if r.get(key) is not None]
             if len(values) < len(group):
                 continue  # a task without this number (PointMaze has no coverage)
-            row[key] = float(np.mean(values))
-            if len(values) > 1:
-                row[f"{key}_se"] = float(np.std(values, ddof=1) / np.sqrt(len(values)))
+            pooled_value = mean_se(values)
+            row[key] = pooled_value["mean"]
+            if pooled_value["se"] is not None:
+                row[f"{key}_se"] = pooled_value["se"]
         pooled.append(row)
     return pooled
 

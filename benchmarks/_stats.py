@@ -16,6 +16,14 @@ def spread(values: list[float | None]) -> dict[str, Any] | None:
     return {"mean": float(np.mean(present)), "std": float(np.std(present)), "n": len(present)}
 
 
+def mean_se(values: list[float]) -> dict[str, Any] | None:
+    """Mean, standard error of the mean (None for one value) and count."""
+    if not values:
+        return None
+    se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
+    return {"mean": float(np.mean(values)), "se": se, "n": len(values)}
+
+
 def compare(a: list[float], b: list[float]) -> dict[str, Any]:
     """Whether per-episode values ``a`` average above, below or level with ``b``.
 
