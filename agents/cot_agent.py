@@ -162,8 +162,8 @@ class CotAgent(BaseAgent):
             velocity = model(xt, t * self.time_scale, model.encode(batch["obs"]))
             return F.mse_loss(velocity, x1 - x0)
         known = known_rows(n_known, x1.shape[1])
-        cond = model.encode(batch["obs"], n_known)
-        velocity = model(with_prefix(xt, x1, known), t * self.time_scale, cond)
+        cond = model.encode(batch["obs"])
+        velocity = model(with_prefix(xt, x1, known), t * self.time_scale, cond, known)
         return masked_mse(velocity, x1 - x0, known, self._prefix_row_weights(x1.shape[1]))
 
     # ------------------------------------------------------------------ sampling
@@ -206,10 +206,10 @@ class CotAgent(BaseAgent):
         """`_sample` continuing ``prefix``'s first ``n_known`` rows (`agents.prefix`)."""
         check_solver(self.solver, self.nfe)
         known = known_rows(n_known, noise.shape[1])
-        global_cond = model.encode(obs, n_known)
+        global_cond = model.encode(obs)
 
         def field(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return model(x, t * self.time_scale, global_cond)
+            return model(x, t * self.time_scale, global_cond, known)
 
         chunks, self.last_nfe = integrate(
             prefixed_field(field, prefix, known), noise, self.solver, self.nfe

@@ -115,7 +115,7 @@ class DiffusionAgent(BaseAgent):
         if n_known is None:
             return F.mse_loss(model(x_t, timesteps, model.encode(batch["obs"])), target)
         known = known_rows(n_known, x0.shape[1])
-        eps = model(with_prefix(x_t, x0, known), timesteps, model.encode(batch["obs"], n_known))
+        eps = model(with_prefix(x_t, x0, known), timesteps, model.encode(batch["obs"]), known)
         return masked_mse(eps, target, known, self._prefix_row_weights(x0.shape[1]))
 
     # ------------------------------------------------------------------ sampling
@@ -164,10 +164,10 @@ class DiffusionAgent(BaseAgent):
         """`_sample` continuing ``prefix``'s first ``n_known`` rows (`agents.prefix`)."""
         check_ddim_nfe(self.nfe, self.config.num_train_timesteps)
         known = known_rows(n_known, noise.shape[1])
-        global_cond = model.encode(obs, n_known)
+        global_cond = model.encode(obs)
 
         def eps_model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return model(with_prefix(x, prefix, known), t, global_cond)
+            return model(with_prefix(x, prefix, known), t, global_cond, known)
 
         chunks = self.noise_scheduler.ddim_sample(eps_model, noise, int(self.nfe))
         self.last_nfe = int(self.nfe)

@@ -13,8 +13,9 @@ from agents.config import POLICY_NAMES
 from agents.nets.lowdim import LowDimObsEncoder
 from agents.nets.mlp import MlpNet
 
-#: Width of the embedding that tells a prefix-trained network how many rows are known.
-PREFIX_EMBED_DIM = 16
+#: Chunk-network keywords the agent sets from the data: not `policy_kwargs`.
+_MLP_FIXED = ("action_dim", "horizon", "global_cond_dim", "in_channels")
+_UNET_FIXED = ("action_dim", "global_cond_dim", "horizon", "in_channels")
 
 
 class ChunkPolicy(nn.Module):
@@ -23,36 +24,39 @@ class ChunkPolicy(nn.Module):
     ``sample`` and the output are ``(B, horizon, A)`` normalised chunks; ``timestep`` is
     ``(B,)``, already in the network's units (flow time x 100, or the diffusion step).
 
-    With ``prefix_rows > 0`` the global condition ends with a learned embedding of how many
-    leading rows of ``sample`` are known (clean): ``encode(obs, n_known)``, 0 by default,
-    so every sampler and export path that knows nothing of prefixes works unchanged.
+    With ``prefix_rows > 0`` the network takes one more input channel per row, ``known``
+    ``(B, horizon, 1)`` bool: 1 on the leading rows of ``sample`` that are known (clean),
+    0 elsewhere, and 0 everywhere when not given, so every sampler and export path that
+    knows nothing of prefixes works unchanged. A per-row channel rather than a global
+    embedding of the count: a temporal convolution's FiLM conditioning is the same at every
+    row, so a count alone does not tell the network *which* rows are clean.
     """
 
     def __init__(self, obs_encoder: nn.Module, net: nn.Module, prefix_rows: int = 0) -> None:
         super().__init__()
         self.obs_encoder, self.net = obs_encoder, net
         self.prefix_rows = prefix_rows
-        self.prefix_embedding = (
-            nn.Embedding(prefix_rows + 1, PREFIX_EMBED_DIM) if prefix_rows else None
-        )
 
-    def encode(
-        self, obs: Mapping[str, torch.Tensor], n_known: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """The global condition ``(B, G)``; ``n_known`` ``(B,)`` long (prefix-trained only)."""
-        cond = self.obs_encoder(obs)
-        if self.prefix_embedding is None:
-            if n_known is not None:
-                raise ValueError("n_known given to a network trained without prefix_rows")
-            return cond
-        if n_known is None:
-            n_known = torch.zeros(cond.shape[0], dtype=torch.long, device=cond.device)
-        return torch.cat([cond, self.prefix_embedding(n_known)], dim=1)
+    def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The global condition ``(B, G)``."""
+        return self.obs_encoder(obs)
 
     def forward(
-        self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor
+        self,
+        sample: torch.Tensor,
+        timestep: torch.Tensor,
+        global_cond: torch.Tensor,
+        known: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        return self.net(sample, timestep, global_cond)
+        if not self.prefix_rows:
+            if known is not None:
+                raise ValueError("known rows given to a network trained without prefix_rows")
+            return self.net(sample, timestep, global_cond)
+        if known is None:
+            mask = sample.new_zeros((*sample.shape[:2], 1))
+        else:
+            mask = known.to(sample.dtype).expand(*sample.shape[:2], 1)
+        return self.net(torch.cat([sample, mask], dim=-1), timestep, global_cond)
 
 
 def build_policy(
@@ -82,9 +86,10 @@ def build_policy(
         )
     if name == "MlpPolicy":
         encoder = LowDimObsEncoder(lowdim, n_obs_steps)
-        _check_kwargs(name, kwargs, MlpNet, fixed=("action_dim", "horizon", "global_cond_dim"))
-        cond_dim = encoder.output_dim + (PREFIX_EMBED_DIM if prefix_rows else 0)
-        return ChunkPolicy(encoder, MlpNet(action_dim, horizon, cond_dim, **kwargs), prefix_rows)
+        _check_kwargs(name, kwargs, MlpNet, fixed=_MLP_FIXED)
+        kwargs.update(_known_channel(action_dim, prefix_rows))
+        net = MlpNet(action_dim, horizon, encoder.output_dim, **kwargs)
+        return ChunkPolicy(encoder, net, prefix_rows)
     from agents.nets.unet1d import ConditionalUnet1D
 
     if name == "UnetPolicy":
@@ -106,11 +111,9 @@ def build_policy(
     else:
         raise ValueError(f"unknown policy {name!r}; expected one of {list(POLICY_NAMES)}")
     preset = kwargs.pop("preset", "dp-image" if name == "CnnUnetPolicy" else "dp")
-    _check_kwargs(
-        name, kwargs, ConditionalUnet1D, fixed=("action_dim", "global_cond_dim", "horizon")
-    )
-    cond_dim = encoder.output_dim + (PREFIX_EMBED_DIM if prefix_rows else 0)
-    net = ConditionalUnet1D.from_preset(preset, action_dim, cond_dim, **kwargs)
+    _check_kwargs(name, kwargs, ConditionalUnet1D, fixed=_UNET_FIXED)
+    kwargs.update(_known_channel(action_dim, prefix_rows))
+    net = ConditionalUnet1D.from_preset(preset, action_dim, encoder.output_dim, **kwargs)
     net.check_horizon(horizon)
     return ChunkPolicy(encoder, net, prefix_rows)
 
@@ -121,7 +124,7 @@ def check_policy_kwargs(name: str, policy_kwargs: Mapping[str, Any] | None) -> N
     `learn` (the shapes the network also needs come with the data)."""
     kwargs = dict(policy_kwargs or {})
     if name == "MlpPolicy":
-        _check_kwargs(name, kwargs, MlpNet, fixed=("action_dim", "horizon", "global_cond_dim"))
+        _check_kwargs(name, kwargs, MlpNet, fixed=_MLP_FIXED)
         return
     from agents.nets.unet1d import UNET_PRESETS, ConditionalUnet1D
 
@@ -136,9 +139,13 @@ def check_policy_kwargs(name: str, policy_kwargs: Mapping[str, Any] | None) -> N
             f"obs_encoder_kwargs must be a dict, for CnnUnetPolicy only; got "
             f"{encoder_kwargs!r} for {name}"
         )
-    _check_kwargs(
-        name, kwargs, ConditionalUnet1D, fixed=("action_dim", "global_cond_dim", "horizon")
-    )
+    _check_kwargs(name, kwargs, ConditionalUnet1D, fixed=_UNET_FIXED)
+
+
+def _known_channel(action_dim: int, prefix_rows: int) -> dict[str, int]:
+    """The chunk network's ``in_channels`` where a prefix-trained policy appends its
+    known-row mask (`ChunkPolicy`); nothing otherwise."""
+    return {"in_channels": action_dim + 1} if prefix_rows else {}
 
 
 def _check_kwargs(name: str, kwargs: Mapping[str, Any], net: type, fixed: tuple[str, ...]) -> None:

@@ -7,7 +7,8 @@ backward pass per network call and, at one or two calls, little agreement. Train
 conditioning (as in "training-time action conditioning" for real-time chunking) instead
 trains the policy on the case directly: each training chunk's first ``k`` rows (``k``
 uniform in ``0 .. prefix_rows``) are given clean in the sample the network sees, the
-network is told ``k`` (`agents.policies.ChunkPolicy`), and the loss is on the other rows.
+network is told which rows are known by a per-row mask channel
+(`agents.policies.ChunkPolicy`), and the loss is on the other rows.
 At run time the executed prefix is put in place of those rows at every network call, so it
 is a condition, not a target to steer towards, and a chunk takes the network calls of a
 plain one (no backward pass).

@@ -29,6 +29,9 @@ class MlpNet(nn.Module):
         hidden_dim: width of the residual trunk.
         n_blocks: number of residual blocks.
         time_embed_dim: size of the sinusoidal embedding of the (already scaled) timestep.
+        in_channels: per-step channels of ``sample`` (default ``A``): more where the caller
+            appends per-row inputs (a prefix-trained policy's known-row mask); the output
+            keeps ``A``.
     """
 
     def __init__(
@@ -39,16 +42,18 @@ class MlpNet(nn.Module):
         hidden_dim: int = 256,
         n_blocks: int = 3,
         time_embed_dim: int = 64,
+        in_channels: int | None = None,
     ) -> None:
         super().__init__()
         self.action_dim, self.horizon, self.global_cond_dim = action_dim, horizon, global_cond_dim
+        self.in_channels = action_dim if in_channels is None else int(in_channels)
         self.time_embed = nn.Sequential(
             SinusoidalPosEmb(time_embed_dim),
             nn.Linear(time_embed_dim, time_embed_dim * 2),
             nn.Mish(),
             nn.Linear(time_embed_dim * 2, time_embed_dim),
         )
-        in_dim = horizon * action_dim + time_embed_dim + global_cond_dim
+        in_dim = horizon * self.in_channels + time_embed_dim + global_cond_dim
         self.inp = nn.Linear(in_dim, hidden_dim)
         self.blocks = nn.Sequential(*[_ResidualBlock(hidden_dim) for _ in range(n_blocks)])
         self.out = nn.Sequential(
@@ -58,8 +63,9 @@ class MlpNet(nn.Module):
     def forward(
         self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor
     ) -> torch.Tensor:
-        """``sample (B, H, A)``, ``timestep (B,)``, ``global_cond (B, G)`` -> ``(B, H, A)``."""
-        expected = (self.horizon, self.action_dim)
+        """``sample (B, H, in_channels)``, ``timestep (B,)``, ``global_cond (B, G)``
+        -> ``(B, H, A)``."""
+        expected = (self.horizon, self.in_channels)
         if sample.shape[1:] != expected:
             raise ValueError(
                 f"sample must be (B, {expected[0]}, {expected[1]}), got {tuple(sample.shape)}"
@@ -70,4 +76,5 @@ class MlpNet(nn.Module):
                 f"{global_cond.shape[-1]}"
             )
         features = torch.cat([sample.flatten(1), self.time_embed(timestep), global_cond], dim=-1)
-        return self.out(self.blocks(self.inp(features))).reshape(sample.shape)
+        out = self.out(self.blocks(self.inp(features)))
+        return out.reshape(sample.shape[0], self.horizon, self.action_dim)

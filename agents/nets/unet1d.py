@@ -87,6 +87,9 @@ class ConditionalUnet1D(nn.Module):
         diffusion_step_embed_dim: ``d`` of the time embedding (sinusoidal, then an MLP).
         cond_predict_scale: FiLM with scale and bias (True) or bias only.
         horizon: if given, checked for divisibility now rather than at the first forward.
+        in_channels: channels of ``sample`` (default ``A``): more where the caller appends
+            per-row inputs to the chunk (a prefix-trained policy's known-row mask); the
+            output keeps ``A``.
     """
 
     def __init__(
@@ -99,13 +102,15 @@ class ConditionalUnet1D(nn.Module):
         diffusion_step_embed_dim: int = 256,
         cond_predict_scale: bool = True,
         horizon: int | None = None,
+        in_channels: int | None = None,
     ) -> None:
         super().__init__()
+        in_channels = action_dim if in_channels is None else int(in_channels)
         down_dims = tuple(int(c) for c in down_dims)
-        if action_dim < 1 or global_cond_dim < 0:
+        if action_dim < 1 or global_cond_dim < 0 or in_channels < action_dim:
             raise ValueError(
-                f"need action_dim >= 1 and global_cond_dim >= 0, "
-                f"got {action_dim} and {global_cond_dim}"
+                f"need action_dim >= 1, global_cond_dim >= 0 and in_channels >= action_dim, "
+                f"got {action_dim}, {global_cond_dim} and {in_channels}"
             )
         if not down_dims:
             raise ValueError("down_dims must name at least one level")
@@ -114,7 +119,7 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"kernel_size must be odd, got {kernel_size}")
         if any(c % n_groups for c in down_dims):
             raise ValueError(f"n_groups={n_groups} must divide every down_dims entry {down_dims}")
-        self.action_dim = action_dim
+        self.action_dim, self.in_channels = action_dim, in_channels
         self.global_cond_dim = global_cond_dim
         self.down_dims = down_dims
         self.horizon_divisor = 2 ** (len(down_dims) - 1)
@@ -132,7 +137,7 @@ class ConditionalUnet1D(nn.Module):
                 c_in, c_out, cond_dim, kernel_size, n_groups, cond_predict_scale
             )
 
-        levels = list(zip((action_dim, *down_dims[:-1]), down_dims, strict=True))
+        levels = list(zip((in_channels, *down_dims[:-1]), down_dims, strict=True))
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(levels):
             is_last = i == len(levels) - 1
@@ -187,7 +192,8 @@ class ConditionalUnet1D(nn.Module):
         """Predict a chunk-shaped field.
 
         Args:
-            sample: ``(B, H, A)`` noisy / interpolated action chunk.
+            sample: ``(B, H, in_channels)`` noisy / interpolated action chunk (and any
+                per-row inputs after its ``A`` channels).
             timestep: ``(B,)`` (or a scalar, broadcast) time in the units the embedding
                 expects: the caller scales it (diffusion step index, or flow time * 100).
             global_cond: ``(B, G)`` observation feature.
@@ -195,8 +201,10 @@ class ConditionalUnet1D(nn.Module):
         Returns:
             ``(B, H, A)``.
         """
-        if sample.ndim != 3 or sample.shape[-1] != self.action_dim:
-            raise ValueError(f"sample must be (B, H, {self.action_dim}), got {tuple(sample.shape)}")
+        if sample.ndim != 3 or sample.shape[-1] != self.in_channels:
+            raise ValueError(
+                f"sample must be (B, H, {self.in_channels}), got {tuple(sample.shape)}"
+            )
         batch, horizon = sample.shape[:2]
         self.check_horizon(horizon)
         if global_cond.shape != (batch, self.global_cond_dim):

@@ -28,13 +28,16 @@ def ramp_episodes(n: int = 400, seed: int = 0) -> list[dict[str, np.ndarray]]:
     return episodes
 
 
-def trained(cls, **settings):
+MLP_KWARGS = {"hidden_dim": 128, "n_blocks": 2, "time_embed_dim": 16}
+
+
+def trained(cls, policy="MlpPolicy", policy_kwargs=MLP_KWARGS, n_steps=1000, **settings):
     agent = cls(
-        "MlpPolicy", horizon=H, n_obs_steps=TO, n_action_steps=2, batch_size=128,
+        policy, horizon=H, n_obs_steps=TO, n_action_steps=2, batch_size=128,
         learning_rate=2e-3, device="cpu", seed=0, verbose=0, prefix_rows=PREFIX,
-        policy_kwargs={"hidden_dim": 128, "n_blocks": 2, "time_embed_dim": 16}, **settings,
+        policy_kwargs=policy_kwargs, **settings,
     )  # fmt: skip
-    return agent.learn(ramp_episodes(), n_steps=1000, progress_bar=False)
+    return agent.learn(ramp_episodes(), n_steps=n_steps, progress_bar=False)
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +65,15 @@ def test_a_prefix_trained_flow_continues_the_rows_it_is_given(flow_agent):
     given, free = continuation_errors(flow_agent)
     # Without the prefix any line is as likely; with it, the line is known.
     assert given < 0.3 * free, (given, free)
+
+
+def test_a_prefix_trained_unet_continues_the_rows_it_is_given():
+    # The U-Net takes the known-row mask as an input channel (agents/policies.py).
+    unet = {"preset": "tiny", "down_dims": (16, 32)}
+    agent = trained(CotAgent, "UnetPolicy", unet, n_steps=700, coupling="independent",
+                    solver="midpoint", nfe=4)  # fmt: skip
+    given, free = continuation_errors(agent)
+    assert given < 0.5 * free, (given, free)
 
 
 def test_prefixed_prediction_checks_its_inputs(flow_agent):
