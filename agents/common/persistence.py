@@ -177,6 +177,12 @@ def _restore(
                 action_space=spaces[1], **overrides)  # fmt: skip
     if env is not None:
         agent.set_env(env)
+    if "prefix_embedding.weight" in states.get("policy", {}):
+        raise ValueError(
+            f"{str(path)!r} is a prefix-trained agent of an earlier cot-gym, whose network was "
+            "told the count of known rows; this one shows it which rows are known (a mask "
+            "channel) and cannot run those weights: train it again"
+        )
     with _archive_fields(path):
         agent.obs_shapes = {k: tuple(v) for k, v in metadata["obs_shapes"].items()}
         agent.image_keys = list(metadata["image_keys"])

@@ -264,3 +264,15 @@ def test_the_training_loss_uses_the_agents_prefix_weighting(cls, monkeypatch):
         agent.learn(ramp_episodes(4), n_steps=1, progress_bar=False)
     assert seen[0] is None
     np.testing.assert_allclose(seen[-1].numpy(), [5, 2.5, 5 / 3, 1.25, 1, 1, 1, 1])
+
+
+def test_a_prefix_agent_of_the_count_embedding_design_is_refused_by_name(flow_agent, tmp_path):
+    # Its weights cannot run on the mask-channel network: say so, not "damaged".
+    from agents.common.save_util import load_archive, save_archive
+
+    metadata, states = load_archive(flow_agent.save(tmp_path / "new.zip"), device="cpu")
+    metadata.pop("format_version")
+    states["policy"]["prefix_embedding.weight"] = torch.zeros(PREFIX + 1, 16)
+    old = save_archive(tmp_path / "old.zip", metadata, states)
+    with pytest.raises(ValueError, match=r"earlier cot-gym.*train it again"):
+        CotAgent.load(old, device="cpu")
