@@ -9,6 +9,8 @@ or always takes the same one, a small TV.
 
 from __future__ import annotations
 
+import functools
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -37,10 +39,7 @@ def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 50) 
     two trajectories of at least one step, all with the same ``d``; 1-D inputs are one
     dimension. Units: squared (normalised) action units.
     """
-    from tslearn.barycenters import dtw_barycenter_averaging
-    from tslearn.metrics import dtw
-    from tslearn.utils import to_time_series_dataset
-
+    dtw_barycenter_averaging, dtw, to_time_series_dataset = _tslearn()
     series = [np.asarray(t, dtype=np.float64) for t in trajectories]
     series = [s[:, None] if s.ndim == 1 else s for s in series]
     if len(series) < 2:
@@ -53,3 +52,31 @@ def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 50) 
         )
     barycenter = dtw_barycenter_averaging(to_time_series_dataset(series), max_iter=max_iter)
     return float(np.mean([dtw(s, barycenter) ** 2 for s in series]))
+
+
+@functools.cache
+def _tslearn() -> tuple:
+    """tslearn's DBA, DTW and dataset helper, with their numba kernels cached on disk.
+
+    tslearn compiles its kernels without numba's cache, so every process that measures a
+    trajectory variance (each ``cot-gym eval``) paid seconds of compilation; with the
+    cache on, the first process on a machine compiles and later ones load the result
+    (numba keys it on the source files, so a tslearn upgrade recompiles).
+    """
+    from numba.core.dispatcher import Dispatcher
+    from tslearn.barycenters import dtw_barycenter_averaging
+    from tslearn.metrics import dtw
+    from tslearn.utils import to_time_series_dataset
+
+    # The kernels sit in private modules (tslearn.metrics._dtw, _masks, ...): take every
+    # one tslearn has loaded rather than a list that its next release would break.
+    kernels = {
+        id(value): value
+        for name, module in list(sys.modules.items())
+        if name.startswith("tslearn.")
+        for value in vars(module).values()
+        if isinstance(value, Dispatcher)
+    }
+    for kernel in kernels.values():
+        kernel.enable_caching()
+    return dtw_barycenter_averaging, dtw, to_time_series_dataset
