@@ -94,9 +94,11 @@ def summarise(
 ) -> dict[str, Any]:
     """Per task and per group the cells' numbers, the verdicts and what is not done yet.
 
-    A group's cell at a training seed is the mean over the group's tasks complete at that
-    seed (every cell evaluated), so all columns average the same tasks; the cell is the mean
-    of those over the counted seeds with its standard error. Once a seed has every included
+    A task's cell is the mean over the seeds at which the task is complete, once one is
+    (before, over the seeds evaluated so far). A group's cell at a training seed is the mean
+    over the group's tasks complete at that seed (every cell evaluated), so all columns
+    average the same tasks; the cell is the mean of those over the counted seeds with its
+    standard error. Once a seed has every included
     task of the group complete, only such seeds are counted: a seed still running would add
     the mean of an easier or harder subset of the tasks. The verdicts pool the episodes of
     the counted seeds' complete (task, seed) pairs (`_stats.compare`).
@@ -120,17 +122,20 @@ def summarise(
                 row["expert_episodes"] = config["expert_episodes"].get(task)
                 row["cpu_min"] = task_cpu_s(methods, experts[task]) / 60
             by_seed = {m: {r["seed"]: r for r in rs} for m, rs in methods.items()}
+            row["seeds_done"] = [s for s in seeds if complete_at(methods, s, grid)]
+            # As for groups: once a seed is complete, a seed still running would give some
+            # columns of the row one more seed than others.
+            task_seeds = row["seeds_done"] or seeds
             row["cells"] = {
                 cell_name(m, lab): mean_se(
                     [
                         v
-                        for s in seeds
+                        for s in task_seeds
                         if (v := success_of(by_seed.get(m, {}).get(s), lab)) is not None
                     ]
                 )
                 for m, lab in grid
             }
-            row["seeds_done"] = [s for s in seeds if complete_at(methods, s, grid)]
             for s in row["seeds_done"]:
                 if task in included:
                     done[s].append(task)

@@ -165,10 +165,17 @@ def test_a_group_counts_only_seeds_with_every_task_done_once_one_has(monkeypatch
         "groups": {"g": ["easy", "hard"]}, "included": {"g": ["mw-easy", "mw-hard"]},
         "left_out": {}, "seeds": {"g": 2}, "demos": 10, "expert_episodes": {},
     }  # fmt: skip
-    group = summarise(runs, {}, config)["groups"]["g"]
+    summary = summarise(runs, {}, config)
+    group = summary["groups"]["g"]
     assert group["done_per_seed"] == {"0": 2, "1": 1}
     assert group["seeds_counted"] == [0]
     assert group["cells"]["COT euler-1"]["mean"] == 0.5  # not (0.5 + 1.0) / 2
+    # A task's row too: seed 1 with only COT done must not enter COT's cell alone.
+    runs["mw-hard"]["cot"].append(run(1, 1.0))
+    row = summarise(runs, {}, config)["tasks"]["mw-hard"]
+    assert row["seeds_done"] == [0] and row["cells"]["COT euler-1"]["mean"] == 0.0
+    runs["mw-hard"]["cot"].pop()
+    assert summary["tasks"]["mw-easy"]["cells"]["COT euler-1"]["n"] == 2
     runs["mw-hard"] = {m: [run(0, 0.0), run(1, 0.0)] for m in ("cot", "dp")}
     group = summarise(runs, {}, config)["groups"]["g"]
     assert group["seeds_counted"] == [0, 1] and group["cells"]["COT euler-1"]["n"] == 2
