@@ -171,6 +171,13 @@ def _header(data: dict[str, Any]) -> list[str]:
     ]
 
 
+def _evaluated_latencies(data: dict[str, Any]) -> dict[str, Any]:
+    """The measured latencies of the samplers this report evaluates: the script measures
+    (and keeps) every sampler whose model it loads, whatever ``--samplers`` asks for."""
+    evaluated = {row["sampler"] for row in data["results"]}
+    return {k: v for k, v in data["latency_ms"].items() if k in evaluated}
+
+
 def _latency_tables(data: dict[str, Any]) -> list[str]:
     hz = data["control_hz"]
     if "latency_load" in data:
@@ -196,7 +203,7 @@ def _latency_tables(data: dict[str, Any]) -> list[str]:
         "d (rtc) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for label, lat in data["latency_ms"].items():
+    for label, lat in _evaluated_latencies(data).items():
         lines.append(
             f"| {label} | {lat['path']} | {lat['switch']:.1f} | {lat['rtc']:.1f} | "
             f"{lat['best_of_n']:.1f} | {steps_for(lat['switch'] / 1e3, hz)} | "
@@ -247,7 +254,7 @@ def _delay_tables(data: dict[str, Any]) -> list[str]:
         f"| sampler | join | own d | {name} there |",
         "|---|---|---|---|",
     ]
-    for label, lat in data["latency_ms"].items():
+    for label, lat in _evaluated_latencies(data).items():
         for join in ALL_JOINS:
             points = _rows_of(rows, label, join)
             if points:

@@ -63,6 +63,12 @@ def test_delays_replace_every_sweeps_delays(tmp_path):
                "--samplers", "COT midpoint-2", "--joins", "switch", "rtc", "--delays", "0", "6",
                "--stem", "delays")  # fmt: skip
     data = json.loads((tmp_path / "delays.json").read_text())
+    # Latencies of every loaded sampler are measured; the report lists the evaluated one.
+    assert len(data["latency_ms"]) > 1
+    section = (tmp_path / "delays.md").read_text().split("## The delay each method")[1]
+    latency_rows = section.split("\n## ")[0].splitlines()
+    listed = [line.split(" | ")[0] for line in latency_rows if line.startswith("| COT ")]
+    assert listed == ["| COT midpoint-2"]
     swept = {(r["join"], r["delay"]) for r in data["results"]}
     assert {("switch", 0), ("switch", 6), ("rtc", 0), ("rtc", 6)} <= swept
     assert {d for _, d in swept} == {0, 6}
