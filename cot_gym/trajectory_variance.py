@@ -36,20 +36,23 @@ def trajectory_variance(trajectories: Sequence[np.ndarray], max_iter: int = 50) 
 
     Uses ``tslearn.barycenters.dtw_barycenter_averaging`` (``max_iter`` iterations, its
     deterministic Euclidean-mean initialisation) and ``tslearn.metrics.dtw``. Needs at least
-    two trajectories of at least one step, all with the same ``d``; 1-D inputs are one
-    dimension. Units: squared (normalised) action units.
+    two trajectories of at least one step, all with the same ``d`` and finite; 1-D inputs
+    are one dimension. Units: squared (normalised) action units.
     """
-    dtw_barycenter_averaging, dtw, to_time_series_dataset = _tslearn()
     series = [np.asarray(t, dtype=np.float64) for t in trajectories]
     series = [s[:, None] if s.ndim == 1 else s for s in series]
     if len(series) < 2:
         raise ValueError(f"trajectory variance needs at least 2 trajectories, got {len(series)}")
-    dims = {s.shape[1] for s in series}
-    if len(dims) != 1 or any(s.ndim != 2 or len(s) == 0 for s in series):
+    if any(s.ndim != 2 or len(s) == 0 for s in series) or len({s.shape[1] for s in series}) != 1:
         shapes = sorted({s.shape for s in series})
         raise ValueError(
             f"expected non-empty (T_i, d) trajectories with one d, got shapes {shapes}"
         )
+    bad = [i for i, s in enumerate(series) if not np.isfinite(s).all()]
+    if bad:
+        raise ValueError(f"trajectories {bad} hold NaN or infinite actions")
+    # Validated first: a bad input fails at once, before tslearn (and numba) load.
+    dtw_barycenter_averaging, dtw, to_time_series_dataset = _tslearn()
     barycenter = dtw_barycenter_averaging(to_time_series_dataset(series), max_iter=max_iter)
     return float(np.mean([dtw(s, barycenter) ** 2 for s in series]))
 

@@ -36,11 +36,17 @@ def test_time_warping_is_not_counted_as_spread():
     assert trajectory_variance(warped) < 0.1 * spread
 
 
-def test_rejects_fewer_than_two_or_mixed_dimensions():
+def test_rejects_fewer_than_two_mixed_dimensions_or_non_finite_actions():
     with pytest.raises(ValueError, match="at least 2"):
         trajectory_variance([np.zeros((5, 2))])
     with pytest.raises(ValueError, match="one d"):
         trajectory_variance([np.zeros((5, 2)), np.zeros((5, 3))])
+    with pytest.raises(ValueError, match="one d"):
+        trajectory_variance([np.zeros((5, 2)), np.zeros((0, 2))])
+    broken = np.zeros((5, 2))
+    broken[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"trajectories \[1\] hold NaN"):
+        trajectory_variance([np.zeros((5, 2)), broken, np.zeros((4, 2))])
 
 
 def test_normalize_actions_maps_bounds_to_unit_interval():
