@@ -30,6 +30,8 @@ SAMPLERS = [
     ("COT-prefix midpoint-2", "cotp", "midpoint", 2),
     # The same with prefix_weighting="balanced" (benchmarks/run_realtime_prefix.sh balanced).
     ("COT-prefix-balanced midpoint-2", "cotpb", "midpoint", 2),
+    # Diffusion Policy trained with prefix_rows, its plain training's "DP ddim-20" beside it.
+    ("DP-prefix ddim-20", "dpp", None, 20),
 ]
 ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
 KEEP_UP_TO = 4  # the delay up to which a joining should keep the d = 0 success

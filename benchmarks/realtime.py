@@ -96,6 +96,7 @@ SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
     "COT-prefix midpoint-2": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4)), ("rtc", (2, 4))],
     "COT-prefix euler-1": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4))],
     "COT-prefix-balanced midpoint-2": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4))],
+    "DP-prefix ddim-20": [("switch", (0, 2, 4)), ("prefix", (0, 1, 2, 4))],
 }
 #: Longer delays swept on tasks with a faster control rate than push-T's (PointMaze's 100
 #: Hz puts the many-step samplers tens of steps late), added to every non-empty sweep.
@@ -197,13 +198,13 @@ def load_agents(models: Path, seed: int = 0) -> tuple[dict[str, Any], dict[str, 
     from agents import CotAgent, DiffusionAgent
 
     agents, budgets, missing = {}, {}, []
-    for name in ("cot", "cfm", "dp", "cotp", "cotpb"):
+    for name in ("cot", "cfm", "dp", "cotp", "cotpb", "dpp"):
         folder = models / f"{name}-s{seed}"
         budget = recipe_budget(folder)
         if budget is None and not trained_by_cli(folder):
             missing.append(name)  # still training or never trained: a later call runs it
             continue
-        cls = DiffusionAgent if name == "dp" else CotAgent
+        cls = DiffusionAgent if name in ("dp", "dpp") else CotAgent
         agents[name] = cls.load(folder / "model.zip", device="cpu")
         budgets[name] = budget or train_budget(folder, agents[name])
     if not agents:
@@ -235,6 +236,7 @@ def quick_agents(bench: Benchmark, seed: int = 0) -> tuple[dict[str, Any], dict[
         "cfm": CotAgent(policy, coupling="independent", **common),
         "dp": DiffusionAgent(policy, **common),
         "cotp": CotAgent(policy, coupling="cot", n_clusters=4, prefix_rows=9, **common),
+        "dpp": DiffusionAgent(policy, prefix_rows=9, **common),
     }
     for agent in agents.values():
         agent.learn(episodes, n_steps=10, progress_bar=False)

@@ -17,9 +17,10 @@
 #   nohup benchmarks/run_realtime_prefix.sh balanced >> runs/realtime/prefix-balanced.log 2>&1 &
 #
 # With the argument `pointmaze`: the same three models (plain, uniform- and balanced-prefix
-# COT) on PointMaze Medium (100 Hz, 8 of 16 actions executed; the small U-Net at batch 64,
-# 4,000 steps, as docs/results/realtime_pointmaze-medium.md trained them), at Euler 1 and
-# midpoint 2, swept at d = 0, 1, 2, 4, 6, 8 on 20 held-out seeds
+# COT) and Diffusion Policy trained plainly and with --prefix-rows 9, on PointMaze Medium
+# (100 Hz, 8 of 16 actions executed; the small U-Net at batch 64, 4,000 steps, as
+# docs/results/realtime_pointmaze-medium.md trained them), COT at Euler 1 and midpoint 2, DP
+# at DDIM 20, swept at d = 0, 1, 2, 4, 6, 8 on 20 held-out seeds
 # (docs/results/realtime_pointmaze-medium-prefix.md):
 #
 #   nohup benchmarks/run_realtime_prefix.sh pointmaze >> runs/realtime/pointmaze-prefix.log 2>&1 &
@@ -39,11 +40,11 @@ case "$mode" in
             episodes=200  # two joinings only: room for 4x the episodes, half the SE
             samplers=("COT midpoint-2" "COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2")
             joins=(switch prefix) ;;
-  pointmaze) OUT=runs/realtime/pointmaze-medium-prefix; models=(cot cotp cotpb)
+  pointmaze) OUT=runs/realtime/pointmaze-medium-prefix; models=(cot cotp cotpb dp dpp)
              task=pointmaze-medium; stem=realtime_pointmaze-medium-prefix; episodes=20
              delays=(--delays 0 1 2 4 6 8); joins=(switch rtc best_of_n prefix)
              samplers=("COT midpoint-2" "COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2"
-                       "COT euler-1" "COT-prefix euler-1")
+                       "COT euler-1" "COT-prefix euler-1" "DP ddim-20" "DP-prefix ddim-20")
              common=(--task pointmaze-medium --method cot --policy UnetPolicy --preset small
                      --batch-size 64 --steps 4000 --eval-episodes 0 --no-progress
                      --checkpoint-every 1000) ;;
@@ -61,6 +62,8 @@ for name in "${models[@]}"; do
   extra=()
   [ "$name" = cotp ] && extra=(--prefix-rows 9)
   [ "$name" = cotpb ] && extra=(--prefix-rows 9 --prefix-weighting balanced)
+  [ "$name" = dp ] && extra=(--method dp)
+  [ "$name" = dpp ] && extra=(--method dp --prefix-rows 9)
   latest=$(ls -v "$OUT/$name-s0"/checkpoints/model_*_steps.zip 2>/dev/null | tail -1 || true)
   if [ -n "$latest" ]; then  # a stopped run continues from its last checkpoint
     cot-gym train --resume "$latest" --eval-episodes 0 --no-progress >> "$OUT/$name.log" 2>&1 &

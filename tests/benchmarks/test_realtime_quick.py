@@ -21,12 +21,14 @@ def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, st
     data = json.loads((tmp_path / f"{stem}.json").read_text())
     assert set(data["latency_ms"]) == {
         "COT euler-1", "COT midpoint-2", "CFM midpoint-4", "DP ddim-20", "DP ddim-100",
-        "COT-prefix euler-1", "COT-prefix midpoint-2",
+        "COT-prefix euler-1", "COT-prefix midpoint-2", "DP-prefix ddim-20",
     }  # fmt: skip
     joins = {(r["sampler"], r["join"]) for r in data["results"]}
     assert {("COT midpoint-2", j) for j in ("switch", "ensemble", "rtc", "best_of_n")} <= joins
-    assert ("COT-prefix midpoint-2", "prefix") in joins  # training-time conditioning
+    # Training-time conditioning, for the flows and for Diffusion Policy.
+    assert {("COT-prefix midpoint-2", "prefix"), ("DP-prefix ddim-20", "prefix")} <= joins
     assert "prefix" in data["latency_ms"]["COT-prefix midpoint-2"]
+    assert "prefix" in data["latency_ms"]["DP-prefix ddim-20"]
     for row in data["results"]:
         assert 0 <= row["success"] <= 1 and row["jerk_max"] >= row["jerk_mean"] >= 0
         # A score only where the task has one (push-T's coverage); PointMaze has success only.
