@@ -80,6 +80,60 @@ def _tslearn() -> tuple:
         for value in vars(module).values()
         if isinstance(value, Dispatcher)
     }
+    closure_cache = _closure_cache_class()
     for kernel in kernels.values():
-        kernel.enable_caching()
+        if kernel.py_func.__closure__ is None:
+            kernel.enable_caching()
+        elif closure_cache is not None:
+            kernel._cache = closure_cache(kernel.py_func)
     return dtw_barycenter_averaging, dtw, to_time_series_dataset
+
+
+def _closure_cache_class() -> type | None:
+    """numba's on-disk function cache, keyed on a closure's captured kernels by name and
+    bytecode; None where numba's cache no longer has the method this overrides.
+
+    Most of tslearn's DTW kernels are closures over other kernels. numba keys a closure's
+    cache entry on the pickle of what it captures, and a pickled kernel holds an id drawn
+    per process: every process missed the cache, compiled again and wrote one more entry
+    beside the others, so the cache folder grew with every evaluation.
+    """
+    import hashlib
+
+    from numba.core.caching import FunctionCache
+
+    if not callable(getattr(FunctionCache, "_index_key", None)):
+        return None
+
+    class ClosureCache(FunctionCache):
+        def _index_key(self, sig: object, codegen: object) -> tuple:
+            captured = [_fingerprint(cell.cell_contents) for cell in self._py_func.__closure__]
+            return (
+                sig,
+                codegen.magic_tuple(),
+                (
+                    hashlib.sha256(self._py_func.__code__.co_code).hexdigest(),
+                    hashlib.sha256(b"\0".join(captured)).hexdigest(),
+                ),
+            )
+
+    return ClosureCache
+
+
+def _fingerprint(value: object) -> bytes:
+    """What a closure captures, as bytes that are the same in every process: a kernel by
+    its module, name and bytecode (with what it captures in turn), a module by its name."""
+    import types
+
+    from numba.core.dispatcher import Dispatcher
+    from numba.core.serialize import dumps
+
+    if isinstance(value, Dispatcher):
+        func = value.py_func
+        inner = [_fingerprint(cell.cell_contents) for cell in func.__closure__ or ()]
+        code = func.__code__
+        parts = [func.__module__, func.__qualname__, code.co_code.hex(), repr(code.co_consts)]
+        return "|".join(parts).encode() + b"(" + b",".join(inner) + b")"
+    if isinstance(value, types.ModuleType):
+        return f"module {value.__name__}".encode()
+    return dumps(value)

@@ -54,3 +54,41 @@ def test_normalize_actions_maps_bounds_to_unit_interval():
     actions = np.array([[0.0, -2.0, 7.0], [512.0, 2.0, -3.0], [256.0, 0.0, 0.0]])
     out = normalize_actions(actions, low, high)
     np.testing.assert_allclose(out, [[-1, -1, 7], [1, 1, -3], [0, 0, 0]])
+
+
+_MEASURE_IN_A_FRESH_PROCESS = """
+import json, sys
+import numpy as np
+from numba.core.dispatcher import Dispatcher
+from cot_gym.trajectory_variance import trajectory_variance
+rng = np.random.default_rng(0)
+tv = trajectory_variance([rng.normal(size=(30, 2)), rng.normal(size=(25, 2))], max_iter=3)
+kernels = [v for n, m in list(sys.modules.items()) if n.startswith("tslearn.")
+           for v in vars(m).values() if isinstance(v, Dispatcher) and v.signatures]
+print(json.dumps({"tv": tv, "misses": sum(sum(k.stats.cache_misses.values()) for k in kernels),
+                  "hits": sum(sum(k.stats.cache_hits.values()) for k in kernels)}))
+"""
+
+
+def test_a_second_process_loads_every_dtw_kernel_from_the_disk_cache(tmp_path):
+    """tslearn's kernels are closures over other kernels: keyed on numba's pickle of what
+    they capture, each process missed the cache, recompiled and added files to it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+
+    def measure() -> dict:
+        out = subprocess.run([sys.executable, "-c", _MEASURE_IN_A_FRESH_PROCESS], env=env,
+                             capture_output=True, text=True, check=True).stdout  # fmt: skip
+        return json.loads(out.splitlines()[-1])
+
+    cold = measure()
+    files = sorted(p.name for p in tmp_path.rglob("*.nbc"))
+    warm = measure()
+    assert cold["misses"] > 0 and files
+    assert warm["misses"] == 0 and warm["hits"] > 0
+    assert sorted(p.name for p in tmp_path.rglob("*.nbc")) == files
+    assert warm["tv"] == cold["tv"]
