@@ -523,9 +523,14 @@ def main(argv: list[str] | None = None) -> None:
             data = {**state, **about, "trained_with": state.get("trained_with",
                                                                about["trained_with"])}  # fmt: skip
             data["results"] = list(load_cache(cache).values())
-        else:  # no cache on this machine: the committed results, in this version's report
+        elif (out / f"{stem}.json").exists():  # no cache here: the committed results, re-rendered
             data = {"command": "python benchmarks/realtime.py", **json.loads(
                 (out / f"{stem}.json").read_text()), **about}  # fmt: skip
+        else:
+            sys.exit(
+                f"--report-only: nothing to report, neither a cache state {state_path} "
+                f"nor a report {out / f'{stem}.json'} (--cache, --out and --stem name them)"
+            )
         report(data, out, stem)
         return
     models = Path(args.models or MODELS[bench.name])

@@ -128,3 +128,11 @@ def test_seeds_evaluate_each_training_seed_and_report_their_mean(tmp_path, monke
     alone = json.loads((tmp_path / "seeds.json").read_text())
     assert {(r["delay"], r["seed"]) for r in alone["results"]} == {(0, 0), (2, 0)}
     assert " ± " not in (tmp_path / "seeds.md").read_text()
+
+
+def test_report_only_without_a_cache_or_a_report_says_what_is_missing(tmp_path):
+    args = ("--task", "pointmaze-medium", "--out", str(tmp_path), "--cache", str(tmp_path / "x"))
+    result = run_script("realtime.py", "--report-only", *args, check=False)
+    assert result.returncode == 1
+    assert f"nor a report {tmp_path / 'realtime_pointmaze-medium.json'}" in result.stderr
+    assert "Traceback" not in result.stderr
