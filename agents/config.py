@@ -150,8 +150,10 @@ class TrainConfig:
             computed, with the network calls of a plain chunk. Set it to
             ``n_obs_steps - 1`` plus the largest delay expected (0: off).
         prefix_weighting: How that loss weighs the free rows (`agents.prefix.row_weights`):
-            ``"uniform"``, or ``"balanced"`` (every row weighs the same over the draws of
-            ``k``, as without a prefix; the first rows are free least often).
+            ``"balanced"`` (the default: every row weighs the same over the draws of ``k``,
+            as without a prefix; the first rows are free least often), or ``"uniform"``
+            (each free row of each chunk weighs 1, so the first rows, which a robot executes
+            at small delays, are trained least).
         image_size: Resize camera frames as they are read: one int (square), ``(H, W)``, or
             a dict of camera key -> either (`agents.common.resize`; Pillow's antialiased
             bilinear). The network is built for that size, and `predict` resizes frames of
@@ -187,7 +189,7 @@ class TrainConfig:
     num_workers: int = 0
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     prefix_rows: int = 0
-    prefix_weighting: str = "uniform"
+    prefix_weighting: str = "balanced"
     image_size: ImageSize | None = None
     frame_store: bool | str = False
     precision: str = "float32"

@@ -44,8 +44,9 @@ FLOW_SAMPLERS = (("euler", 1), ("midpoint", 2), ("midpoint", 4))
 ALONG, ALONG_SAMPLERS = ("cot", "cfm", "ot"), (("euler", 1), ("midpoint", 2))
 #: Methods that are another method's training with options added: ``cotp``, COT trained to
 #: continue a known prefix of up to 9 rows (``n_obs_steps - 1`` + delays up to 8), what
-#: ``benchmarks/realtime.py`` evaluates as "COT-prefix" (its ``cotp-s0`` model).
-VARIANTS = {"cotp": ("cot", ("--prefix-rows", "9"))}
+#: ``benchmarks/realtime.py`` evaluates as "COT-prefix" (its ``cotp-s0`` model), under the
+#: uniform loss weighting its committed seeds were trained with.
+VARIANTS = {"cotp": ("cot", ("--prefix-rows", "9", "--prefix-weighting", "uniform"))}
 #: ``--straightness``: the flows measured, and the file each run keeps it in.
 FLOWS, STRAIGHTNESS = ("cot", "cfm", "ot", "reflow"), "straightness.json"
 

@@ -231,12 +231,14 @@ def quick_agents(bench: Benchmark, seed: int = 0) -> tuple[dict[str, Any], dict[
         horizon=16, n_obs_steps=2, n_action_steps=executed(bench.task), batch_size=16,
         device="cpu", policy_kwargs=kwargs, seed=seed, verbose=0,
     )  # fmt: skip
+    # The committed prefix reports' models were trained under the uniform weighting.
+    prefixed = dict(common, prefix_rows=9, prefix_weighting="uniform")
     agents = {
         "cot": CotAgent(policy, coupling="cot", n_clusters=4, **common),
         "cfm": CotAgent(policy, coupling="independent", **common),
         "dp": DiffusionAgent(policy, **common),
-        "cotp": CotAgent(policy, coupling="cot", n_clusters=4, prefix_rows=9, **common),
-        "dpp": DiffusionAgent(policy, prefix_rows=9, **common),
+        "cotp": CotAgent(policy, coupling="cot", n_clusters=4, **prefixed),
+        "dpp": DiffusionAgent(policy, **prefixed),
     }
     for agent in agents.values():
         agent.learn(episodes, n_steps=10, progress_bar=False)

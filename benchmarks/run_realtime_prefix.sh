@@ -60,10 +60,10 @@ fi
 for name in "${models[@]}"; do
   [ -f "$OUT/$name-s0/model.zip" ] && continue
   extra=()
-  [ "$name" = cotp ] && extra=(--prefix-rows 9)
+  [ "$name" = cotp ] && extra=(--prefix-rows 9 --prefix-weighting uniform)
   [ "$name" = cotpb ] && extra=(--prefix-rows 9 --prefix-weighting balanced)
   [ "$name" = dp ] && extra=(--method dp)
-  [ "$name" = dpp ] && extra=(--method dp --prefix-rows 9)
+  [ "$name" = dpp ] && extra=(--method dp --prefix-rows 9 --prefix-weighting uniform)
   latest=$(ls -v "$OUT/$name-s0"/checkpoints/model_*_steps.zip 2>/dev/null | tail -1 || true)
   if [ -n "$latest" ]; then  # a stopped run continues from its last checkpoint
     cot-gym train --resume "$latest" --eval-episodes 0 --no-progress >> "$OUT/$name.log" 2>&1 &

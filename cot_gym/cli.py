@@ -226,8 +226,9 @@ def _add_train(subparsers: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--prefix-weighting", choices=PREFIX_WEIGHTINGS, default=d.prefix_weighting,
-        help="how the prefix loss weighs the free rows: uniform, or balanced (every row "
-        "weighs the same over the draws of the known rows, as without a prefix)",
+        help="how the prefix loss weighs the free rows: balanced (every row weighs the same "
+        "over the draws of the known rows, as without a prefix), or uniform (each free row "
+        "weighs 1: the first rows are trained least)",
     )  # fmt: skip
     parser.add_argument(
         "--precision",

@@ -232,13 +232,16 @@ def test_balanced_weighting_gives_every_row_the_weight_of_training_without_a_pre
     assert balanced / plain == pytest.approx(horizon * (rows + 1) / weights.sum().item())
 
 
-def test_a_balanced_prefix_agent_continues_its_prefix_and_keeps_the_setting(tmp_path):
+def test_a_uniform_prefix_agent_continues_its_prefix_and_keeps_the_setting(tmp_path):
+    assert CotAgent("MlpPolicy", horizon=H, n_action_steps=2).config.prefix_weighting == (
+        "balanced"
+    )
     agent = trained(CotAgent, coupling="independent", solver="midpoint", nfe=4,
-                    prefix_weighting="balanced")  # fmt: skip
+                    prefix_weighting="uniform")  # fmt: skip
     given, free = continuation_errors(agent)
     assert given < 0.3 * free, (given, free)
-    loaded = CotAgent.load(agent.save(tmp_path / "balanced.zip"), device="cpu")
-    assert loaded.config.prefix_weighting == "balanced"
+    loaded = CotAgent.load(agent.save(tmp_path / "uniform.zip"), device="cpu")
+    assert loaded.config.prefix_weighting == "uniform"
     with pytest.raises(ValueError, match="prefix_weighting must be one of"):
         CotAgent("MlpPolicy", horizon=H, n_action_steps=2, prefix_weighting="rows")
 

@@ -21,7 +21,7 @@ def test_quick_config_runs_each_cell_once_and_reports_seed_means(tmp_path):
     assert all(" cot-gym " in f" {c} " for c in commands)
     # cotp is COT's training with a prefix to continue.
     (prefixed,) = [c for c in commands if "cotp-s0" in c and " train " in c]
-    assert "--method cot " in prefixed and "--prefix-rows 9" in prefixed
+    assert "--method cot " in prefixed and "--prefix-rows 9 --prefix-weighting uniform" in prefixed
 
     report = json.loads((results / "cli_seeds_quick.json").read_text())
     cells = report["summary"]["cells"]

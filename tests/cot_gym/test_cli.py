@@ -361,12 +361,12 @@ def test_train_with_prefix_rows_evaluates_with_join_prefix(trained, tmp_path, ca
     out = tmp_path / "prefix"
     argv = ["train", "--task", "pusht", "--steps", "2", "--episodes", "2", "--policy",
             "UnetPolicy", "--preset", "tiny", "--batch-size", "16", "--prefix-rows", "5",
-            "--prefix-weighting", "balanced",
+            "--prefix-weighting", "uniform",
             "--datasets-dir", str(trained / "data"), "--out", str(out), "--eval-episodes", "0",
             "--device", "cpu", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     config = CotAgent.load(out / "model.zip").config
-    assert (config.prefix_rows, config.prefix_weighting) == (5, "balanced")
+    assert (config.prefix_rows, config.prefix_weighting) == (5, "uniform")
     record = tmp_path / "prefix.json"
     assert main(["eval", "--model", str(out / "model.zip"), "--episodes", "1", "--eval-envs",
                  "1", "--delay", "2", "--join", "prefix", "--json", str(record)]) == 0  # fmt: skip
