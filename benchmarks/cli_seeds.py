@@ -45,8 +45,10 @@ ALONG, ALONG_SAMPLERS = ("cot", "cfm", "ot"), (("euler", 1), ("midpoint", 2))
 #: Methods that are another method's training with options added: ``cotp``, COT trained to
 #: continue a known prefix of up to 9 rows (``n_obs_steps - 1`` + delays up to 8), what
 #: ``benchmarks/realtime.py`` evaluates as "COT-prefix" (its ``cotp-s0`` model), under the
-#: uniform loss weighting its committed seeds were trained with.
-VARIANTS = {"cotp": ("cot", ("--prefix-rows", "9", "--prefix-weighting", "uniform"))}
+#: uniform loss weighting its committed seeds were trained with; ``cotpb``, the same under
+#: the balanced weighting (the library's default), "COT-prefix-balanced" there.
+PREFIX_9 = ("--prefix-rows", "9", "--prefix-weighting")
+VARIANTS = {"cotp": ("cot", (*PREFIX_9, "uniform")), "cotpb": ("cot", (*PREFIX_9, "balanced"))}
 #: ``--straightness``: the flows measured, and the file each run keeps it in.
 FLOWS, STRAIGHTNESS = ("cot", "cfm", "ot", "reflow"), "straightness.json"
 
@@ -81,10 +83,10 @@ CONFIGS: dict[str, Config] = {
         train_args=("--dataset", "cot_gym/pusht-pixels_agent_pos-pool1000-v0",
                     "--datasets-dir", "runs/pusht_pixels/datasets", "--episodes", "1000",
                     "--checkpoint-every", "10000"),
-        seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1, "cotp": 3},
+        seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1, "cotp": 3, "cotpb": 1},
         samplers={"cot": FLOW_SAMPLERS, "cfm": FLOW_SAMPLERS, "ot": FLOW_SAMPLERS,
                   "reflow": (("euler", 1), ("midpoint", 2)), "dp": (("ddim", 20), ("ddim", 100)),
-                  "cotp": (("midpoint", 2),)},
+                  "cotp": (("midpoint", 2),), "cotpb": (("midpoint", 2),)},
         reflow_args=("--steps", "10000", "--teacher-solver", "midpoint", "--teacher-nfe", "2"),
         title="push-T from pixels (CPU image recipe, 1000 demos)",
     ),
