@@ -521,19 +521,20 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     if args.report_only:
         if state_path.exists():
-            state = json.loads(state_path.read_text())
-            data = {**state, **about, "trained_with": state.get("trained_with",
-                                                               about["trained_with"])}  # fmt: skip
-            data["results"] = list(load_cache(cache).values())
+            saved = json.loads(state_path.read_text())
+            saved["results"] = list(load_cache(cache).values())
         elif (out / f"{stem}.json").exists():  # no cache here: the committed results, re-rendered
-            data = {"command": "python benchmarks/realtime.py", **json.loads(
-                (out / f"{stem}.json").read_text()), **about}  # fmt: skip
+            saved = {"command": "python benchmarks/realtime.py",
+                     **json.loads((out / f"{stem}.json").read_text())}  # fmt: skip
         else:
             sys.exit(
                 f"--report-only: nothing to report, neither a cache state {state_path} "
                 f"nor a report {out / f'{stem}.json'} (--cache, --out and --stem name them)"
             )
-        report(data, out, stem)
+        # How the models were trained and how many actions a chunk supplied are the run's,
+        # not this call's defaults (no model is loaded and nothing runs here).
+        kept = {key: saved[key] for key in ("trained_with", "supply") if key in saved}
+        report({**saved, **about, **kept}, out, stem)
         return
     models = Path(args.models or MODELS[bench.name])
     by_seed, budgets = {}, {}

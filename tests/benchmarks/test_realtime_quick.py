@@ -1,9 +1,10 @@
 """The real-time benchmark's quick mode runs end to end and reports every part it measures."""
 
 import json
+import shutil
 
 import pytest
-from benchmark_test_utils import run_script
+from benchmark_test_utils import ROOT, run_script
 
 TASKS = [
     # push-T's quick run is about 3 CPU minutes (its env steps cost most); PointMaze's a
@@ -136,3 +137,18 @@ def test_report_only_without_a_cache_or_a_report_says_what_is_missing(tmp_path):
     assert result.returncode == 1
     assert f"nor a report {tmp_path / 'realtime_pointmaze-medium.json'}" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_report_only_from_a_committed_report_keeps_how_its_models_were_trained(tmp_path):
+    # A fresh clone has no cache: --report-only re-renders the committed JSON, and must not
+    # replace the run's facts (its models' trainer, the actions each chunk supplied) with
+    # this call's defaults.
+    stem = "realtime_pusht-pixels-50k-supply4"
+    shutil.copy(ROOT / "docs" / "results" / f"{stem}.json", tmp_path)
+    args = ("--task", "pusht-pixels", "--out", str(tmp_path), "--stem", stem,
+            "--cache", str(tmp_path / "absent.jsonl"))  # fmt: skip
+    run_script("realtime.py", "--report-only", *args)
+    rendered = json.loads((tmp_path / f"{stem}.json").read_text())
+    assert (rendered["trained_with"], rendered["supply"]) == ("cot-gym train", 4)
+    md = (tmp_path / f"{stem}.md").read_text()
+    assert "trained with `cot-gym train`" in md and "supplying max(4, d) actions" in md
