@@ -287,18 +287,30 @@ def report(name: str, runs: Path, results: Path) -> dict[str, Any]:
     return summary
 
 
+#: The verdicts' comparisons, (method, sampler) against (method, sampler): one Euler step
+#: against CFM's, and few flow calls against Diffusion Policy's many.
+COMPARISONS = (
+    (("cot", "euler-1"), ("cfm", "euler-1")),
+    (("reflow", "euler-1"), ("cfm", "euler-1")),
+    (("cot", "euler-1"), ("dp", "ddim-100")),
+    (("cot", "midpoint-2"), ("dp", "ddim-100")),
+    (("cot", "midpoint-2"), ("dp", "ddim-20")),
+)
+
+
 def verdicts(cells: dict[str, Any]) -> dict[str, Any]:
-    """COT (and its reflow) at Euler 1 against CFM at Euler 1: the difference of seed means
-    and two standard errors of it."""
+    """Each of `COMPARISONS` whose two coverage cells exist: the difference of their means,
+    two standard errors of it (each cell's own, over seeds or, for one seed, episodes),
+    ``ahead`` (difference above two SE) and ``level`` (within two SE either way)."""
     out = {}
-    base = cells.get("cfm", {}).get("euler-1", {}).get("coverage")
-    for method in ("cot", "reflow"):
-        ours = cells.get(method, {}).get("euler-1", {}).get("coverage")
+    for (method, key), (other, other_key) in COMPARISONS:
+        ours = cells.get(method, {}).get(key, {}).get("coverage")
+        base = cells.get(other, {}).get(other_key, {}).get("coverage")
         if ours and base:
             diff, two_se = ours["mean"] - base["mean"], 2 * float(np.hypot(ours["se"], base["se"]))
-            out[f"{method} euler-1 vs cfm euler-1"] = {
+            out[f"{method} {key} vs {other} {other_key}"] = {
                 "diff": diff, "two_se": two_se, "ahead": diff > two_se,
-                "seeds": [ours["seeds"], base["seeds"]],
+                "level": abs(diff) <= two_se, "seeds": [ours["seeds"], base["seeds"]],
             }  # fmt: skip
     return out
 
@@ -329,9 +341,12 @@ def markdown(
             cov, suc = metrics["coverage"], metrics["success"]
             lines.append(f"| {method} | {len(runs)} of {config.seeds[method]} | {key} | "
                          f"{_fmt(cov)} | {_fmt(suc, percent=True)} | {cpu_text} |")  # fmt: skip
-    lines += ["", "## Verdicts", ""]
+    how = ("Coverage, the first cell's mean less the second's; 2 SE from each cell's standard "
+           "error (a one-seed cell's over its episodes).")  # fmt: skip
+    lines += ["", "## Verdicts", "", how, ""]
     for what, v in summary["verdicts"].items():
-        state = "ahead by more than 2 SE" if v["ahead"] else "not ahead by more than 2 SE"
+        state = "level within 2 SE" if v["level"] else "below by more than 2 SE"
+        state = "ahead by more than 2 SE" if v["ahead"] else state
         lines.append(f"- {what}: {v['diff']:+.3f} (2 SE {v['two_se']:.3f}; seeds "
                      f"{v['seeds'][0]} and {v['seeds'][1]}): {state}.")  # fmt: skip
     along = {k: r["along"] for k, r in sorted(records.items()) if r.get("along")}

@@ -7,7 +7,8 @@ cache gone, the report's JSON kept) runs a command again."""
 import json
 import shutil
 
-from benchmark_test_utils import run_script
+import pytest
+from benchmark_test_utils import ROOT, run_script
 
 SCRIPT = "cli_seeds.py"
 
@@ -67,3 +68,25 @@ def test_quick_config_runs_each_cell_once_and_reports_seed_means(tmp_path):
     assert (
         json.loads((results / "cli_seeds_quick.json").read_text())["summary"] == (report["summary"])
     )
+
+
+def test_verdicts_say_ahead_level_or_below_by_two_standard_errors(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from cli_seeds import verdicts
+
+    def coverage(mean, se, seeds=3):
+        return {"coverage": {"mean": mean, "se": se, "seeds": seeds}}
+
+    cells = {
+        "cot": {"euler-1": coverage(0.90, 0.01), "midpoint-2": coverage(0.80, 0.01)},
+        "cfm": {"euler-1": coverage(0.85, 0.01)},
+        "dp": {"ddim-100": coverage(0.79, 0.02, seeds=1), "ddim-20": coverage(0.95, 0.01, 1)},
+    }
+    out = verdicts(cells)
+    assert "reflow euler-1 vs cfm euler-1" not in out  # no reflow cell: no verdict
+    ahead, level, below = (out["cot euler-1 vs cfm euler-1"], out["cot midpoint-2 vs dp ddim-100"],
+                           out["cot midpoint-2 vs dp ddim-20"])  # fmt: skip
+    assert (ahead["ahead"], ahead["level"]) == (True, False)
+    assert ahead["two_se"] == pytest.approx(2 * 0.01 * 2**0.5)
+    assert (level["ahead"], level["level"]) == (False, True) and level["seeds"] == [3, 1]
+    assert (below["ahead"], below["level"]) == (False, False)
