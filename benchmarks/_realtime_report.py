@@ -168,9 +168,17 @@ def _header(data: dict[str, Any]) -> list[str]:
         *(
             f"| {name} | {b['steps']} | {b['train_cpu_min']} | {b['demos']} | {b['network']} | "
             f"{b['batch']} | {b['lr']} |"
-            for name, b in data["budgets"].items()
+            for name, b in _evaluated_budgets(data).items()
         ),
     ]
+
+
+def _evaluated_budgets(data: dict[str, Any]) -> dict[str, Any]:
+    """The budgets of the models whose samplers this report evaluates (the script loads
+    every model it finds, ``<name>`` or ``<name>-s<seed>``)."""
+    evaluated = {row["sampler"] for row in data["results"]}
+    models = {folder for label, folder, *_ in SAMPLERS if label in evaluated}
+    return {k: b for k, b in data["budgets"].items() if k.rsplit("-s", 1)[0] in models}
 
 
 def _evaluated_latencies(data: dict[str, Any]) -> dict[str, Any]:
@@ -329,17 +337,26 @@ def plot(data: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows, measured, key = data["results"], data["measured_delay"], metric(data)
+    joins = {label: [j for j in ALL_JOINS if _rows_of(rows, label, j)] for label, *_ in SAMPLERS}
+    joins = {label: js for label, js in joins.items() if js}
+    # Each method's `switch`, or the one joining it was evaluated with (a run of `prefix`
+    # alone); the second panel every joining of COT midpoint-2, else of the most-joined one.
+    main = {label: "switch" if "switch" in js else js[0] for label, js in joins.items()}
+    focus = max(joins, key=lambda label: len(joins[label]), default=None)
+    focus = "COT midpoint-2" if "COT midpoint-2" in joins else focus
+    only_switch = all(join == "switch" for join in main.values())
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     panels = (
-        (axes[0], lambda label, join: join == "switch", "every method, switch"),
-        (axes[1], lambda label, join: label == "COT midpoint-2", "COT midpoint-2, each joining"),
-    )
+        (axes[0], lambda label, join: join == main[label],
+         "every method, switch" + ("" if only_switch else " (else its one joining)")),
+        (axes[1], lambda label, join: label == focus, f"{focus}, each joining"),
+    )  # fmt: skip
     for ax, keep, title in panels:
-        for label, *_ in SAMPLERS:
-            for join in ALL_JOINS:
-                points = sorted((d, r[key]) for d, r in _rows_of(rows, label, join).items())
-                if not keep(label, join) or not points:
+        for label, evaluated in joins.items():
+            for join in evaluated:
+                if not keep(label, join):
                     continue
+                points = sorted((d, r[key]) for d, r in _rows_of(rows, label, join).items())
                 d, value = zip(*points, strict=True)
                 (line,) = ax.plot(d, value, marker="o", label=f"{label} {join}")
                 if measured[label] in d:

@@ -152,3 +152,5 @@ def test_report_only_from_a_committed_report_keeps_how_its_models_were_trained(t
     assert (rendered["trained_with"], rendered["supply"]) == ("cot-gym train", 4)
     md = (tmp_path / f"{stem}.md").read_text()
     assert "trained with `cot-gym train`" in md and "supplying max(4, d) actions" in md
+    # Only COT midpoint-2 was evaluated: the CFM model the script also loaded is not listed.
+    assert "\n| cot | 50000 |" in md and "\n| cfm |" not in md
