@@ -124,6 +124,15 @@ def make_run_agent(settings: TrainSettings, agent_kwargs: dict[str, Any] | None 
     return type(agent)(config=config, device=settings.device)
 
 
+def _acting(settings: TrainSettings) -> dict[str, Any]:
+    """The settings that change what a run trains: without a prefix (``prefix_rows`` 0) its
+    loss weighting does nothing, so runs recorded before its default changed still match."""
+    acting = asdict(settings)
+    if not settings.prefix_rows:
+        acting.pop("prefix_weighting")
+    return acting
+
+
 def train_run(
     settings: TrainSettings,
     dataset: Path,
@@ -145,7 +154,7 @@ def train_run(
         record = json.loads(record_path.read_text())
         # A setting added since the run was recorded had its default then: fill it in.
         if (
-            asdict(TrainSettings(**record["settings"])) != asdict(settings)
+            _acting(TrainSettings(**record["settings"])) != _acting(settings)
             or record["dataset"] != str(dataset)
             or record.get("agent_kwargs", {}) != (agent_kwargs or {})
         ):
