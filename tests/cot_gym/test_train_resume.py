@@ -87,10 +87,12 @@ def uninterrupted(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("moment", ["step", "save"])
 def test_a_killed_run_resumed_from_its_last_checkpoint_ends_identical(uninterrupted, moment):
     root, run_dir = uninterrupted, uninterrupted / f"killed-{moment}"
-    # Anywhere in the first quarter, after the first checkpoint; a save is killed at its step.
-    kill_step = random.randint(EVERY + 1, STEPS // 4)
+    # Anywhere in the first quarter, after the first checkpoint; a save is killed at its step,
+    # so never the first save's (then no checkpoint would be left to resume from).
     if moment == "save":
-        kill_step -= kill_step % EVERY
+        kill_step = random.randrange(2 * EVERY, STEPS // 4 + 1, EVERY)
+    else:
+        kill_step = random.randint(EVERY + 1, STEPS // 4)
     killed = run(["-c", KILLED_AT, str(kill_step), moment, *train_argv(root, run_dir.name)])
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     assert not (run_dir / "model.zip").exists()
