@@ -1,6 +1,7 @@
 """`realtime.py`'s report: the latency table (and the delay it is at the task's control
 rate), score / success against d per sampler and joining, each joining at its own delay, the
-"does COT keep its d = 0 success" verdicts, the jerk table and the figure.
+"does COT keep its d = 0 success" verdicts, whether a prefix-trained model keeps its plain
+model's synchronous result, the jerk table and the figure.
 
 A result row holds ``success`` and, on a task with a score (push-T's coverage), ``coverage``,
 for one training seed (``seed``, 0 where a row has none); the tables and the figure show each
@@ -13,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from _common import save_figure, write_atomic
 from _stats import mean_se
 
@@ -36,6 +38,9 @@ SAMPLERS = [
 ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
 KEEP_UP_TO = 4  # the delay up to which a joining should keep the d = 0 success
 KEEP_TOLERANCE = 0.05
+#: A prefix-trained model "keeps" its plain model's synchronous cell at d when it reaches
+#: this share of it, within two standard errors.
+KEEP_SHARE = 0.9
 
 
 def metric(data: dict[str, Any]) -> str:
@@ -297,6 +302,58 @@ def _keep_verdicts(data: dict[str, Any]) -> list[str]:
     return lines
 
 
+def standard_error(row: dict[str, Any], key: str) -> float:
+    """A cell's standard error: over training seeds where it has two or more, else over its
+    one seed's episodes."""
+    if f"{key}_se" in row:
+        return row[f"{key}_se"]
+    episodes = np.asarray(row[f"episode_{key}"], dtype=float)
+    return float(episodes.std(ddof=1) / np.sqrt(len(episodes))) if len(episodes) > 1 else 0.0
+
+
+def share_kept(late: dict[str, Any], base: dict[str, Any], key: str) -> str:
+    """``late``'s ``key`` as a share of ``base``'s, and whether it is `KEEP_SHARE` of it
+    within two standard errors of the difference."""
+    if base[key] == 0:
+        return f"{key} {late[key]:.2f} (0 at the reference)"
+    gap = late[key] - KEEP_SHARE * base[key]
+    two_se = 2 * np.hypot(standard_error(late, key), KEEP_SHARE * standard_error(base, key))
+    verdict = "kept" if gap >= -two_se else "not kept"
+    return f"{key} {late[key]:.3f} ({100 * late[key] / base[key]:.0f} %, {verdict})"
+
+
+def _prefix_verdicts(data: dict[str, Any]) -> list[str]:
+    """Each prefix-trained model under the `prefix` joining at d = 1..`KEEP_UP_TO` against
+    its plain model's synchronous cell (same sampler, `switch` at d = 0)."""
+    rows, lines = data["results"], []
+    for label, *_ in SAMPLERS:
+        method, sampler = label.split(" ")
+        points = _rows_of(rows, label, "prefix")
+        base = _rows_of(rows, f"{method.split('-')[0]} {sampler}", "switch").get(0)
+        late = [d for d in sorted(points) if 0 < d <= KEEP_UP_TO]
+        if not late or base is None:
+            continue
+        keys = ("coverage", "success") if metric(data) == "coverage" else ("success",)
+        reference = " / ".join(f"{base[k]:.3f}" for k in keys)
+        checks = "; ".join(
+            f"d={d}: " + ", ".join(share_kept(points[d], base, k) for k in keys) for d in late
+        )
+        lines.append(f"- {label} with `prefix` against {base['sampler']} at d = 0 "
+                     f"({reference}): {checks}.")  # fmt: skip
+    if not lines:
+        return []
+    return [
+        "",
+        "## Does training with the prefix keep the plain model's synchronous result?",
+        "",
+        *lines,
+        "",
+        f"(*kept* = at least {100 * KEEP_SHARE:.0f} % of the plain model's d = 0 value within two "
+        "standard errors of the difference: over training seeds where a cell has two or "
+        "more, else over its episodes.)",
+    ]
+
+
 def _jerk_table(data: dict[str, Any]) -> list[str]:
     return [
         "",
@@ -320,6 +377,7 @@ def report(data: dict[str, Any], out: Path, stem: str) -> None:
         *_latency_tables(cells),
         *_delay_tables(cells),
         *_keep_verdicts(cells),
+        *_prefix_verdicts(cells),
         *_jerk_table(cells),
         "",
         f"![{metric(data)} against delay]({stem}.png)",

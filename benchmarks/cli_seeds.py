@@ -83,7 +83,7 @@ CONFIGS: dict[str, Config] = {
         train_args=("--dataset", "cot_gym/pusht-pixels_agent_pos-pool1000-v0",
                     "--datasets-dir", "runs/pusht_pixels/datasets", "--episodes", "1000",
                     "--checkpoint-every", "10000"),
-        seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1, "cotp": 3, "cotpb": 1},
+        seeds={"cot": 3, "cfm": 3, "reflow": 3, "dp": 1, "ot": 1, "cotp": 1, "cotpb": 3},
         samplers={"cot": FLOW_SAMPLERS, "cfm": FLOW_SAMPLERS, "ot": FLOW_SAMPLERS,
                   "reflow": (("euler", 1), ("midpoint", 2)), "dp": (("ddim", 20), ("ddim", 100)),
                   "cotp": (("midpoint", 2),), "cotpb": (("midpoint", 2),)},

@@ -31,6 +31,8 @@ tasks) + ``.json`` + ``.png`` (`_realtime_report`).
     python benchmarks/realtime.py --task pusht-pixels --delays 0 1 2 4 6 8  # a longer sweep
     python benchmarks/realtime.py --task pusht-pixels --seeds 0 1 2  # mean over training seeds
     python benchmarks/realtime.py --report-only         # tables and figure from the cache
+    python benchmarks/realtime.py --task pusht-pixels --seeds 0 1 2 --report-only \
+        --import-results docs/results/A.json runs/realtime/s1/B.json  # one report of several runs
     python benchmarks/realtime.py --quick --out /tmp/rt # tiny agents, minutes (CI)
 
 The push-T models are keypoint runs of ``benchmarks/pusht_recipe.py`` (``<models>/<method>-s0/
@@ -192,9 +194,12 @@ def trained_by_cli(folder: Path) -> bool:
     return record.exists() and "model" in json.loads(record.read_text())
 
 
-def load_agents(models: Path, seed: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
+def load_agents(
+    models: Path, seed: int = 0, required: bool = True
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """The agents of training seed ``seed`` (folders ``<name>-s<seed>``) by name, and what
-    they were trained with."""
+    they were trained with; none at all exits unless not ``required`` (every cell of the
+    seed imported from a report)."""
     from agents import CotAgent, DiffusionAgent
 
     agents, budgets, missing = {}, {}, []
@@ -207,9 +212,13 @@ def load_agents(models: Path, seed: int = 0) -> tuple[dict[str, Any], dict[str, 
         cls = DiffusionAgent if name in ("dp", "dpp") else CotAgent
         agents[name] = cls.load(folder / "model.zip", device="cpu")
         budgets[name] = budget or train_budget(folder, agents[name])
-    if not agents:
+    if not agents and required:
         sys.exit(f"no model of seed {seed} under {models}: train them as this script's "
                  "docstring says")  # fmt: skip
+    if not agents:
+        print(f"no model of seed {seed} under {models}: only its imported cells are "
+              "reported", flush=True)  # fmt: skip
+        return agents, budgets
     if missing:
         print(f"no finished {', '.join(f'{n}-s{seed}' for n in missing)} under {models}: "
               "their samplers are skipped", flush=True)  # fmt: skip
@@ -464,6 +473,40 @@ def cache_key(label: str, join: str, delay: int, episodes: int, seed: int = 0) -
     return f"{label}|{join}|d{delay}|n{episodes}" + (f"|s{seed}" if seed else "")
 
 
+def import_results(paths: list[Path], about: dict[str, Any], episodes: int) -> dict[str, Any]:
+    """The cells (by key), budgets (``<model>-s<seed>``) and latencies of committed reports
+    (``.json``) of this call's task, episodes, supply and evaluation seeds: cells that other
+    calls evaluated, maybe on machines whose models are gone, counted as done. A report of
+    another run exits naming what differs; a cell two reports hold is taken from the later."""
+    merged: dict[str, Any] = {"results": {}, "budgets": {}, "latency_ms": {}, "first": None}
+    for path in paths:
+        if not path.exists():
+            sys.exit(f"--import-results: no report {path}")
+        saved = json.loads(path.read_text())
+        saved.setdefault("supply", saved.get("executed"))  # reports from before --supply
+        wanted = {"task": about["task"], "supply": about["supply"],
+                  "eval_seed": about["eval_seed"], "episodes": episodes}  # fmt: skip
+        wrong = [f"{k} {saved.get(k)!r}, this call's {v!r}" for k, v in wanted.items()
+                 if saved.get(k) != v]  # fmt: skip
+        if wrong:
+            sys.exit(f"--import-results: {path} is another run's report: " + "; ".join(wrong))
+        seeds = sorted({row.get("seed", 0) for row in saved["results"]})
+        for name, budget in saved["budgets"].items():
+            # A one-seed report names its models without the seed.
+            seeded = name.rsplit("-s", 1)[-1].isdigit() or len(seeds) != 1
+            merged["budgets"][name if seeded else f"{name}-s{seeds[0]}"] = budget
+        merged["results"].update({row["key"]: row for row in saved["results"]})
+        for label, latency in saved["latency_ms"].items():
+            merged["latency_ms"].setdefault(label, latency)
+        merged["first"] = merged["first"] or saved
+    return merged
+
+
+def named_budgets(budgets: dict[str, Any], several: bool) -> dict[str, Any]:
+    """``<model>-s<seed>`` budgets as the report names them: without the seed for one seed."""
+    return budgets if several else {k.rsplit("-s", 1)[0]: b for k, b in budgets.items()}
+
+
 def reported(done: dict[str, Any], episodes: int, seeds: list[int]) -> list[dict[str, Any]]:
     """The cached cells of this call: ``episodes`` episodes, one of the training ``seeds``."""
     return [
@@ -498,6 +541,12 @@ def main(argv: list[str] | None = None) -> None:
         "(default: 0); the report gives the mean over seeds and its standard error",
     )  # fmt: skip
     parser.add_argument(
+        "--import-results", nargs="+", type=Path, default=[], metavar="REPORT_JSON",
+        help="committed reports (.json) of this task, episodes and supply whose cells count "
+        "as done: a seed whose cells they all hold needs no model here; with --report-only, "
+        "one report of their cells and the cache's (e.g. training seeds run on other machines)",
+    )  # fmt: skip
+    parser.add_argument(
         "--supply", type=int,
         help="each chunk supplies max(SUPPLY, d) actions (default: what the task executes "
         "per chunk synchronously); use its own --cache and --stem",
@@ -519,6 +568,17 @@ def main(argv: list[str] | None = None) -> None:
         score_name=task.score_key, eval_seed=EVAL_SEED,
         trained_with=TRAINED_WITH.get(bench.name, "cot-gym train"),
     )  # fmt: skip
+    imported = import_results(args.import_results, about, episodes)
+    if args.report_only and imported["first"]:
+        kept = {k: v for k, v in imported["first"].items() if k not in ("results", "budgets")}
+        cells = {**imported["results"], **load_cache(cache)}  # this machine's runs win
+        several = len({row.get("seed", 0) for row in cells.values()}) > 1
+        saved = {**kept, "latency_ms": imported["latency_ms"], "command": command,
+                 "budgets": named_budgets(imported["budgets"], several),
+                 "results": list(cells.values())}  # fmt: skip
+        report({**saved, **about, **{k: kept[k] for k in ("trained_with",) if k in kept}},
+               out, stem)  # fmt: skip
+        return
     if args.report_only:
         if state_path.exists():
             saved = json.loads(state_path.read_text())
@@ -537,19 +597,23 @@ def main(argv: list[str] | None = None) -> None:
         report({**saved, **about, **kept}, out, stem)
         return
     models = Path(args.models or MODELS[bench.name])
-    by_seed, budgets = {}, {}
+    by_seed, budgets = {}, dict(imported["budgets"])
+    imported_seeds = {row.get("seed", 0) for row in imported["results"].values()}
     for seed in args.seeds:
         by_seed[seed], trained = (
-            quick_agents(bench, seed) if args.quick else load_agents(models, seed)
+            quick_agents(bench, seed) if args.quick
+            else load_agents(models, seed, required=seed not in imported_seeds)
         )  # fmt: skip
-        several = len(args.seeds) > 1
-        budgets.update({f"{name}-s{seed}" if several else name: b for name, b in trained.items()})
-    agents = by_seed[args.seeds[0]]  # latency does not depend on the weights
+        budgets.update({f"{name}-s{seed}": b for name, b in trained.items()})
+    budgets = named_budgets(budgets, len(set(args.seeds) | imported_seeds) > 1)
+    # Latency does not depend on the weights: any seed's agents measure it.
+    agents = next((a for a in by_seed.values() if a), {})
     if not args.quick and not any(recipe_budget(models / f"{n}-s0") for n in agents):
         about["trained_with"] = "cot-gym train"  # --models of cot-gym train runs
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
     resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
+    data["latency_ms"] = {**imported["latency_ms"], **data["latency_ms"]}
     if any(label not in data["latency_ms"] for label, name, *_ in SAMPLERS if name in agents):
         load_before = os.getloadavg()[0]
         data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"])
@@ -562,7 +626,7 @@ def main(argv: list[str] | None = None) -> None:
                         for k, v in data["latency_ms"].items()}, command=command, **about,
     )  # fmt: skip
     write_atomic(state_path, json.dumps(data, indent=1) + "\n")
-    done = load_cache(cache)
+    done = {**imported["results"], **load_cache(cache)}
     configs = grid(data["measured_delay"], task, args.delays and tuple(args.delays))
     if not args.full:
         configs = [c for c in configs if c not in FULL_ONLY]

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 from benchmark_test_utils import ROOT, run_script
@@ -154,3 +155,60 @@ def test_report_only_from_a_committed_report_keeps_how_its_models_were_trained(t
     assert "trained with `cot-gym train`" in md and "supplying max(4, d) actions" in md
     # Only COT midpoint-2 was evaluated: the CFM model the script also loaded is not listed.
     assert "\n| cot | 50000 |" in md and "\n| cfm |" not in md
+
+
+def test_imported_reports_count_as_done_and_merge_training_seeds_run_apart(tmp_path):
+    """Seeds evaluated by separate calls (other machines, whose models are gone) make one
+    report: ``--report-only --import-results`` pools their cells over seeds, and a run that
+    imports them evaluates none of their cells again."""
+    common = ["--quick", "--task", "pointmaze-medium", "--samplers", "COT midpoint-2",
+              "--joins", "switch", "--delays", "0"]  # fmt: skip
+    for seed in (0, 1):
+        run_script(
+            "realtime.py", *common, "--seeds", str(seed), "--out", str(tmp_path / f"s{seed}")
+        )
+    parts = [str(tmp_path / f"s{seed}" / "realtime_pointmaze-medium_quick.json") for seed in (0, 1)]
+    cells = [json.loads(Path(p).read_text())["results"][0] for p in parts]
+    merged = ("--out", str(tmp_path), "--stem", "merged", "--cache", str(tmp_path / "none.jsonl"))
+    run_script("realtime.py", "--report-only", *common, *merged, "--import-results", *parts)
+    data = json.loads((tmp_path / "merged.json").read_text())
+    assert sorted((r["seed"], r["wall_s"]) for r in data["results"]) == [
+        (c["seed"], c["wall_s"]) for c in cells
+    ]
+    assert {"cot-s0", "cot-s1"} <= set(data["budgets"])  # a one-seed report's models, seeded
+    text = (tmp_path / "merged.md").read_text()
+    assert "Training seeds 0, 1" in text and "(2)" in text
+    again = run_script("realtime.py", *common, "--seeds", "0", "1", "--out", str(tmp_path),
+                       "--stem", "again", "--import-results", *parts)  # fmt: skip
+    assert "d=0 seed" not in again.stdout  # nothing evaluated: both cells were imported
+    rows = json.loads((tmp_path / "again.json").read_text())["results"]
+    assert sorted(r["wall_s"] for r in rows) == sorted(c["wall_s"] for c in cells)
+
+
+def test_a_report_of_another_run_is_refused_by_what_differs(tmp_path):
+    report = tmp_path / "other.json"
+    shutil.copy(ROOT / "docs" / "results" / "realtime_pointmaze-medium.json", report)
+    result = run_script("realtime.py", "--report-only", "--task", "pusht-pixels", "--out",
+                        str(tmp_path), "--import-results", str(report), check=False)  # fmt: skip
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert "is another run's report" in result.stderr
+    assert "task 'pointmaze-medium', this call's 'pusht-pixels'" in result.stderr
+
+
+def test_a_prefix_model_is_judged_against_its_plain_models_synchronous_cell(monkeypatch):
+    """90 % of plain COT's d = 0 value within two standard errors is kept; far below is not."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from _realtime_report import _prefix_verdicts
+
+    def row(label, join, d, coverage, se):
+        return {"sampler": label, "join": join, "delay": d, "coverage": coverage,
+                "coverage_se": se, "success": 0.5, "success_se": 0.01, "seeds": 3}  # fmt: skip
+
+    rows = [row("COT midpoint-2", "switch", 0, 0.90, 0.01),
+            row("COT-prefix-balanced midpoint-2", "prefix", 2, 0.80, 0.01),
+            row("COT-prefix-balanced midpoint-2", "prefix", 4, 0.70, 0.01)]  # fmt: skip
+    text = "\n".join(_prefix_verdicts({"results": rows, "score_name": "coverage"}))
+    assert "against COT midpoint-2 at d = 0 (0.900 / 0.500)" in text
+    assert "d=2: coverage 0.800 (89 %, kept)" in text  # 0.81 is 90 %: within 2 SE (0.027)
+    assert "d=4: coverage 0.700 (78 %, not kept)" in text
+    assert "success 0.500 (100 %, kept)" in text
