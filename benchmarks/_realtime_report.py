@@ -35,7 +35,7 @@ SAMPLERS = [
     # Diffusion Policy trained with prefix_rows, its plain training's "DP ddim-20" beside it.
     ("DP-prefix ddim-20", "dpp", None, 20),
 ]
-ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
+ALL_JOINS = ("switch", "ensemble", "rtc", "best_of_n", "bid", "prefix")
 KEEP_UP_TO = 4  # the delay up to which a joining should keep the d = 0 success
 KEEP_TOLERANCE = 0.05
 #: A prefix-trained model "keeps" its plain model's synchronous cell at d when it reaches
@@ -194,7 +194,8 @@ def _evaluated_latencies(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def _latency_tables(data: dict[str, Any]) -> list[str]:
-    hz = data["control_hz"]
+    hz, latencies = data["control_hz"], _evaluated_latencies(data)
+    with_bid = any("bid" in lat for lat in latencies.values())  # not in reports before bid
     if "latency_load" in data:
         before, after = data["latency_load"]
         load = (
@@ -214,14 +215,16 @@ def _latency_tables(data: dict[str, Any]) -> list[str]:
         "calls of this script (the rtc and best_of_n rows most); the fixed-d cells below do "
         "not depend on them:",
         "",
-        "| sampler | path | switch / ensemble ms | rtc ms | best_of_n (8) ms | d (switch) | "
-        "d (rtc) |",
-        "|---|---|---|---|---|---|---|",
+        "| sampler | path | switch / ensemble ms | rtc ms | best_of_n (8) ms | "
+        + ("bid (8 + 8) ms | " if with_bid else "")
+        + "d (switch) | d (rtc) |",
+        "|---|---|---|---|---|---|---|" + ("---|" if with_bid else ""),
     ]
-    for label, lat in _evaluated_latencies(data).items():
+    for label, lat in latencies.items():
+        bid = (f"{lat['bid']:.1f} | " if "bid" in lat else "— | ") if with_bid else ""
         lines.append(
             f"| {label} | {lat['path']} | {lat['switch']:.1f} | {lat['rtc']:.1f} | "
-            f"{lat['best_of_n']:.1f} | {steps_for(lat['switch'] / 1e3, hz)} | "
+            f"{lat['best_of_n']:.1f} | {bid}{steps_for(lat['switch'] / 1e3, hz)} | "
             f"{steps_for(lat['rtc'] / 1e3, hz)} |"
         )
     if not data.get("sizes"):
@@ -259,6 +262,16 @@ def _delay_tables(data: dict[str, Any]) -> list[str]:
             lambda r, d: f"**{cell(r)}**" if d == measured[r["sampler"]] else cell(r),
         ),
     ]
+    bid = [r for r in rows if r["join"] == "bid"]
+    if bid:
+        steps = sorted({r["weak_steps"] for r in bid if r.get("weak_steps") is not None})
+        weak = (
+            f"each model's earliest checkpoint as the weak policy (at step "
+            f"{', '.join(map(str, steps))})" if steps else "no weak policy (no checkpoints)"
+        )  # fmt: skip
+        if steps and any(r.get("weak_steps") is None for r in bid):
+            weak += "; cells of models without checkpoints leave the negative term out"
+        lines += ["", f"`bid` (Bidirectional Decoding) ran with {weak}."]
     lines += [
         "",
         "## At each method's own delay",
@@ -272,7 +285,7 @@ def _delay_tables(data: dict[str, Any]) -> list[str]:
     for label, lat in _evaluated_latencies(data).items():
         for join in ALL_JOINS:
             points = _rows_of(rows, label, join)
-            if points:
+            if points and join in lat:
                 own = steps_for(lat[join] / 1e3, hz)
                 there = cell(points[own]) if own in points else "not run"
                 lines.append(f"| {label} | {join} | {own} | {there} |")
@@ -284,7 +297,7 @@ def _keep_verdicts(data: dict[str, Any]) -> list[str]:
     lines = ["", f"## Does COT keep its d = 0 success up to d = {KEEP_UP_TO}?", ""]
     for label in ("COT midpoint-2", "COT euler-1"):
         switch = _rows_of(rows, label, "switch")
-        for join in ("rtc", "best_of_n"):
+        for join in ("rtc", "best_of_n", "bid"):
             points = _rows_of(rows, label, join)
             if not points:
                 continue  # not in this sweep

@@ -196,13 +196,13 @@ def trained_by_cli(folder: Path) -> bool:
 
 def load_agents(
     models: Path, seed: int = 0, required: bool = True
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The agents of training seed ``seed`` (folders ``<name>-s<seed>``) by name, and what
-    they were trained with; none at all exits unless not ``required`` (every cell of the
-    seed imported from a report)."""
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """The agents of training seed ``seed`` (folders ``<name>-s<seed>``) by name, what they
+    were trained with, and `weak_agent` of each that has checkpoints; none at all exits
+    unless not ``required`` (every cell of the seed imported from a report)."""
     from agents import CotAgent, DiffusionAgent
 
-    agents, budgets, missing = {}, {}, []
+    agents, budgets, weak, missing = {}, {}, {}, []
     for name in ("cot", "cfm", "dp", "cotp", "cotpb", "dpp"):
         folder = models / f"{name}-s{seed}"
         budget = recipe_budget(folder)
@@ -212,22 +212,35 @@ def load_agents(
         cls = DiffusionAgent if name in ("dp", "dpp") else CotAgent
         agents[name] = cls.load(folder / "model.zip", device="cpu")
         budgets[name] = budget or train_budget(folder, agents[name])
+        if (early := weak_agent(folder, cls)) is not None:
+            weak[name] = early
     if not agents and required:
         sys.exit(f"no model of seed {seed} under {models}: train them as this script's "
                  "docstring says")  # fmt: skip
     if not agents:
         print(f"no model of seed {seed} under {models}: only its imported cells are "
               "reported", flush=True)  # fmt: skip
-        return agents, budgets
+        return agents, budgets, weak
     if missing:
         print(f"no finished {', '.join(f'{n}-s{seed}' for n in missing)} under {models}: "
               "their samplers are skipped", flush=True)  # fmt: skip
-    return agents, budgets
+    return agents, budgets, weak
 
 
-def quick_agents(bench: Benchmark, seed: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
+def weak_agent(folder: Path, cls: Any) -> Any | None:
+    """``bid``'s weak policy for the model of ``folder``: its earliest checkpoint
+    (``checkpoints/model_<step>_steps.zip``, as ``cot-gym train --checkpoint-every`` writes
+    them), or None where it has none."""
+    paths = folder.glob("checkpoints/model_*_steps.zip")
+    saved = sorted((int(path.stem.split("_")[1]), path) for path in paths)
+    return cls.load(saved[0][1], device="cpu") if saved else None
+
+
+def quick_agents(
+    bench: Benchmark, seed: int = 0
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
     """Tiny agents trained for a few steps on random actions in ``bench`` (pipeline check),
-    from training seed ``seed``."""
+    from training seed ``seed``, and a weak COT (fewer steps) for ``bid``."""
     from agents import CotAgent, DiffusionAgent
 
     episodes = random_episodes(bench, 3, 30)
@@ -251,9 +264,11 @@ def quick_agents(bench: Benchmark, seed: int = 0) -> tuple[dict[str, Any], dict[
     }
     for agent in agents.values():
         agent.learn(episodes, n_steps=10, progress_bar=False)
+    weak = CotAgent(policy, coupling="cot", n_clusters=4, **common)
+    weak.learn(episodes, n_steps=2, progress_bar=False)
     budget = {"steps": 10, "train_cpu_min": 0.0, "demos": 3, "network": f"{policy} (tiny)",
               "batch": 16, "lr": None, "machine": describe_machine()}  # fmt: skip
-    return agents, {name: budget for name in agents}
+    return agents, {name: budget for name in agents}, {"cot": weak}
 
 
 def random_episodes(bench: Benchmark, n: int, length: int) -> list[dict[str, Any]]:
@@ -304,8 +319,11 @@ def median_ms(call, repeats: int) -> float:
     return float(np.median(times))
 
 
-def join_calls(agent: Any, window: np.ndarray | dict[str, np.ndarray]) -> dict[str, Any]:
-    """One chunk request per joining, as the runtime makes it at batch 1."""
+def join_calls(
+    agent: Any, window: np.ndarray | dict[str, np.ndarray], weak: Any = None
+) -> dict[str, Any]:
+    """One chunk request per joining, as the runtime makes it at batch 1 (``bid``: the
+    candidates of the agent and, where it has one, of its weak policy)."""
     target = agent.predict_chunks(window)
     weights = np.linspace(1, 0, agent.horizon)
     candidates = stack_observations([window] * N_CANDIDATES)
@@ -313,6 +331,7 @@ def join_calls(agent: Any, window: np.ndarray | dict[str, np.ndarray]) -> dict[s
         "switch": lambda: agent.predict_chunks(window),
         "rtc": lambda: agent.predict_inpainted(window, target, weights),
         "best_of_n": lambda: agent.predict_chunks(candidates),
+        "bid": lambda: [a.predict_chunks(candidates) for a in (agent, weak) if a is not None],
     }
     if agent.prefix_rows:
         known = min(agent.prefix_rows, agent.n_obs_steps)
@@ -321,10 +340,16 @@ def join_calls(agent: Any, window: np.ndarray | dict[str, np.ndarray]) -> dict[s
 
 
 def latency_table(
-    agents: dict[str, Any], bench: Benchmark, quick: bool, done: dict[str, Any]
+    agents: dict[str, Any],
+    bench: Benchmark,
+    quick: bool,
+    done: dict[str, Any],
+    weak: dict[str, Any] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Batch-1 latency (ms) per sampler and joining (ensemble's call is switch's), for the
-    samplers of ``agents`` not in ``done`` (measured by an earlier call)."""
+    samplers of ``agents`` not in ``done`` (measured by an earlier call); ``weak``: the
+    models' `weak_agent`, by name."""
+    weak = weak or {}
     out = dict(done)
     for label, name, solver, nfe in SAMPLERS:
         if name not in agents or label in out:
@@ -333,7 +358,10 @@ def latency_table(
         set_sampler(agent, solver, nfe)
         eager_only(agent, nfe, quick)
         repeats = 3 if quick or nfe >= 100 else 15
-        calls = join_calls(agent, window_of(agent, bench))
+        if name in weak:
+            set_sampler(weak[name], solver, nfe)
+            eager_only(weak[name], nfe, quick)
+        calls = join_calls(agent, window_of(agent, bench), weak.get(name))
         out[label] = {join: median_ms(call, repeats) for join, call in calls.items()}
         out[label]["ensemble"] = out[label]["switch"]
         out[label]["path"] = predict_path(agent)
@@ -405,21 +433,26 @@ def jerk(episodes: list[list[np.ndarray]]) -> dict[str, float]:
 
 
 def evaluate_config(
-    agent, bench, sampler, join, delay, episodes, max_steps, supply: int
+    agent, bench, sampler, join, delay, episodes, max_steps, supply: int, weak: Any = None
 ) -> dict[str, Any]:
     """One cell: ``sampler`` under ``join`` at fixed ``delay``, each chunk supplying
-    ``max(supply, delay)`` actions."""
+    ``max(supply, delay)`` actions; ``weak``: ``bid``'s weak policy (ignored by the other
+    joinings), sampled as ``agent`` is."""
     _, _, solver, nfe = sampler
     task = bench.task
-    set_sampler(agent, solver, nfe)
-    eager_only(agent, nfe, quick=False)
-    # Every cell from the same noise stream: a cell does not depend on those run before it.
-    agent.seed_noise()
+    weak = weak if join == "bid" else None
+    for model in (agent, weak) if weak is not None else (agent,):
+        set_sampler(model, solver, nfe)
+        eager_only(model, nfe, quick=False)
+        # Every cell from the same noise stream: a cell does not depend on those run before.
+        model.seed_noise()
     execution = AsyncExecution(
         join=join, n_action_steps=max(supply, delay), n_candidates=N_CANDIDATES
     )
     # LONG_DELAYS reach past the horizon on purpose: the cliff where every chunk is late.
-    runtime = RecordingRuntime(agent, delay, execution, task.control_hz, allow_unusable_delay=True)
+    runtime = RecordingRuntime(
+        agent, delay, execution, task.control_hz, allow_unusable_delay=True, weak_policy=weak
+    )
     if max_steps is not None:
         task = dataclasses.replace(task, max_episode_steps=max_steps)
     seeds = list(range(EVAL_SEED, EVAL_SEED + episodes))
@@ -438,6 +471,7 @@ def evaluate_config(
         **jerk(runtime.episodes),
         "chunk_calls": len(record["latencies_ms"]),
         "wall_s": round(time.perf_counter() - start, 1),
+        **({"weak_steps": weak.num_timesteps} if weak is not None else {}),
     }
 
 
@@ -597,17 +631,18 @@ def main(argv: list[str] | None = None) -> None:
         report({**saved, **about, **kept}, out, stem)
         return
     models = Path(args.models or MODELS[bench.name])
-    by_seed, budgets = {}, dict(imported["budgets"])
+    by_seed, weak_by_seed, budgets = {}, {}, dict(imported["budgets"])
     imported_seeds = {row.get("seed", 0) for row in imported["results"].values()}
     for seed in args.seeds:
-        by_seed[seed], trained = (
+        by_seed[seed], trained, weak_by_seed[seed] = (
             quick_agents(bench, seed) if args.quick
             else load_agents(models, seed, required=seed not in imported_seeds)
         )  # fmt: skip
         budgets.update({f"{name}-s{seed}": b for name, b in trained.items()})
     budgets = named_budgets(budgets, len(set(args.seeds) | imported_seeds) > 1)
     # Latency does not depend on the weights: any seed's agents measure it.
-    agents = next((a for a in by_seed.values() if a), {})
+    seed_of_agents = next((seed for seed, a in by_seed.items() if a), args.seeds[0])
+    agents, weak = by_seed.get(seed_of_agents, {}), weak_by_seed.get(seed_of_agents, {})
     if not args.quick and not any(recipe_budget(models / f"{n}-s0") for n in agents):
         about["trained_with"] = "cot-gym train"  # --models of cot-gym train runs
     # Latencies measured by an earlier call are kept (a resumed run adds the missing ones).
@@ -616,7 +651,7 @@ def main(argv: list[str] | None = None) -> None:
     data["latency_ms"] = {**imported["latency_ms"], **data["latency_ms"]}
     if any(label not in data["latency_ms"] for label, name, *_ in SAMPLERS if name in agents):
         load_before = os.getloadavg()[0]
-        data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"])
+        data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"], weak)
         data["latency_load"] = [load_before, os.getloadavg()[0]]
     if not data["sizes"] and not args.no_sizes:
         data["sizes"] = size_latencies(bench, args.quick)
@@ -647,8 +682,9 @@ def main(argv: list[str] | None = None) -> None:
         if key in done or agent is None:
             continue
         scores = evaluate_config(
-            agent, bench, sampler, join, delay, episodes, max_steps, about["supply"]
-        )
+            agent, bench, sampler, join, delay, episodes, max_steps, about["supply"],
+            weak_by_seed[seed].get(sampler[1]),
+        )  # fmt: skip
         line = {"key": key, "sampler": label, "join": join, "delay": delay, "seed": seed,
                 **scores}  # fmt: skip
         done[key] = line

@@ -444,7 +444,17 @@ def _add_eval(subparsers: argparse._SubParsersAction) -> None:
         default="switch",
         help="with --delay: how a new chunk joins the executing one: switch, ensemble "
         "(temporal ensembling), rtc (Real-Time Chunking's guided inpainting), best_of_n (8 "
-        "drawn, the closest to the executing one kept)",
+        "drawn, the closest to the executing one kept), bid (Bidirectional Decoding: of the 8, "
+        "the half closest to the executing one, then the one nearest the others and farthest "
+        "from --weak-model's), prefix (a model trained with --prefix-rows continues the "
+        "executing rows)",
+    )
+    parser.add_argument(
+        "--weak-model",
+        default=None,
+        help="with --join bid: Bidirectional Decoding's weak policy, whose chunks a good one "
+        "should not resemble: an early checkpoint of the same run (e.g. <run>/checkpoints/"
+        "model_10000_steps.zip), sampled as --model is (default: none, that term left out)",
     )
     _add_async_options(parser)
     parser.add_argument(
@@ -517,6 +527,12 @@ def _eval(args: argparse.Namespace) -> int:
             "asynchronous runs: give --delay too"
         )
     asynchronous = {} if args.delay is None else {"delay": args.delay, "execution": execution}
+    if args.weak_model is not None:
+        if args.join != "bid":
+            raise ValueError(f"--weak-model is for --join bid (got --join {args.join})")
+        weak = load_agent(args.weak_model, device=args.device, **overrides)
+        weak.fast_predict, weak.predict_backend = agent.fast_predict, agent.predict_backend
+        asynchronous["weak_policy"] = weak
     result = evaluate_agent(
         agent, spec.name, args.obs, args.episodes, args.eval_envs, args.eval_seed, gif=args.gif,
         deterministic=args.deterministic, **asynchronous,

@@ -67,6 +67,7 @@ def evaluate(
     delay: int | str | None = None,
     execution: AsyncExecution | None = None,
     control_hz: float | None = None,
+    weak_policy: Any = None,
 ) -> EvalResult:
     """Run one episode per seed with ``policy`` and summarise them.
 
@@ -109,6 +110,8 @@ def evaluate(
             (`cot_gym.wrappers.AsyncExecution`; default: ``join="switch"``).
         control_hz: Control steps per second for ``delay="measured"`` (default: the
             task's ``control_hz``).
+        weak_policy: With ``delay`` and ``execution.join="bid"``: Bidirectional Decoding's
+            weak policy (`cot_gym.wrappers.SimulatedRuntime`).
 
     Raises:
         ValueError: If ``policy.predict`` returns NaN or inf (or not one action per
@@ -129,9 +132,11 @@ def evaluate(
     if delay is not None:
         if isinstance(task, TaskSpec | str) and control_hz is None:
             control_hz = (get_task(task) if isinstance(task, str) else task).control_hz
-        policy = runtime = SimulatedRuntime(policy, delay, execution, control_hz)
-    elif execution is not None:
-        raise ValueError("execution applies to asynchronous runs: give a delay too")
+        policy = runtime = SimulatedRuntime(
+            policy, delay, execution, control_hz, weak_policy=weak_policy
+        )
+    elif execution is not None or weak_policy is not None:
+        raise ValueError("execution and weak_policy apply to asynchronous runs: give a delay too")
     factory, success_fn, score_name, name = _resolve_task(
         task, obs_mode, record, success_fn, score_name, name
     )

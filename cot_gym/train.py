@@ -453,10 +453,11 @@ def evaluate_agent(
     vectorization: str = "async",
     delay: int | str | None = None,
     execution: Any = None,
+    weak_policy: Any = None,
 ) -> EvalResult:
     """``cot_gym.evaluate.evaluate`` of ``task`` (a name or a `TaskSpec`) on seeds ``seed ..
-    seed + episodes - 1``; ``delay`` and ``execution`` (an `AsyncExecution`) run it
-    asynchronously, as `cot_gym.evaluate.evaluate` documents.
+    seed + episodes - 1``; ``delay``, ``execution`` (an `AsyncExecution`) and ``weak_policy``
+    run it asynchronously, as `cot_gym.evaluate.evaluate` documents.
 
     The one place the CLI calls the evaluation harness. The initial noise is drawn afresh for
     every chunk (seeded by the agent, so a run repeats), as Diffusion Policy evaluates:
@@ -479,6 +480,7 @@ def evaluate_agent(
         vectorization=vectorization,
         delay=delay,
         execution=execution,
+        weak_policy=weak_policy,
     )
 
 

@@ -37,6 +37,9 @@ Joining the new chunk with the one executing (``join``):
   and the policy inpaints the chunk by guidance while sampling (``predict_inpainted``).
 - ``"best_of_n"``: ``n_candidates`` chunks are drawn in one batch and the one closest to the
   same weighted target is kept (Bidirectional Decoding's backward coherence).
+- ``"bid"``: Bidirectional Decoding: ``n_candidates`` chunks, the half closest to that target,
+  then the one nearest the other candidates and farthest from a weak policy's samples (the
+  runtime's ``weak_policy``, e.g. an early checkpoint; `cot_gym.wrappers.chunk_choice`).
 - ``"prefix"``: for a policy trained with ``prefix_rows`` (`agents.prefix`), the frozen rows
   (executed, and executing while the chunk is computed) are given to the policy as a known
   prefix it continues (``predict_prefixed``), with the network calls of a plain chunk; as
@@ -55,7 +58,7 @@ import numpy as np
 __all__ = ["JOINS", "AsyncExecution", "ChunkRequest", "ChunkScheduler", "soft_mask"]
 
 #: The ways a new chunk is joined with the one executing.
-JOINS = ("switch", "ensemble", "rtc", "best_of_n", "prefix")
+JOINS = ("switch", "ensemble", "rtc", "best_of_n", "bid", "prefix")
 
 
 @dataclass(frozen=True)
@@ -63,8 +66,8 @@ class AsyncExecution:
     """How chunks are requested and joined while the env keeps stepping.
 
     Attributes:
-        join: ``"switch"``, ``"ensemble"``, ``"rtc"``, ``"best_of_n"`` or ``"prefix"`` (module
-            docstring).
+        join: ``"switch"``, ``"ensemble"``, ``"rtc"``, ``"best_of_n"``, ``"bid"`` or
+            ``"prefix"`` (module docstring).
         n_action_steps: Actions a chunk supplies from its arrival (default: the policy's).
         threshold: Request the next chunk when this many actions remain (default: the
             expected delay: the fixed one, or the estimate over measured ones).
@@ -72,7 +75,8 @@ class AsyncExecution:
         delay_window: Measured delays the estimate looks back over.
         delay_quantile: Which quantile of them is the estimate (1.0: their maximum; 0.5:
             their median), rounded up to whole steps.
-        n_candidates: Chunks drawn per request by ``best_of_n``.
+        n_candidates: Chunks drawn per request by ``best_of_n`` and ``bid`` (and by ``bid``'s
+            weak policy).
         ensemble_k: The ``ensemble`` weight coefficient k.
         max_guidance: The cap on ``rtc``'s guidance weight (RTC's beta).
     """
@@ -140,7 +144,7 @@ class ChunkRequest:
     """A chunk to compute: from ``window`` (ending at ``step``), with the rows to agree with.
 
     ``target`` ``(horizon, A)`` and ``weights`` ``(horizon,)`` are set for ``rtc``,
-    ``best_of_n`` and ``prefix`` once a chunk is executing (None for an episode's first
+    ``best_of_n``, ``bid`` and ``prefix`` once a chunk is executing (None for an episode's first
     request); ``weights`` is 1 on the frozen rows.
     """
 
@@ -240,7 +244,7 @@ class ChunkScheduler:
         if self._chunks and self._plan_end - self.t > threshold:
             return None
         request = ChunkRequest(self.t, self._stacked_window(), delay)
-        if self._chunks and self.execution.join in ("rtc", "best_of_n", "prefix"):
+        if self._chunks and self.execution.join in ("rtc", "best_of_n", "bid", "prefix"):
             request.target, request.weights = self._target(delay)
         self._requested = request
         return request
@@ -339,7 +343,8 @@ class ChunkScheduler:
         return weights @ np.stack(rows) / weights.sum()
 
     def _target(self, delay: int) -> tuple[np.ndarray, np.ndarray]:
-        """The rows a new chunk should agree with and their weights (``rtc``, ``best_of_n``):
+        """The rows a new chunk should agree with and their weights (``rtc``, ``best_of_n``,
+        ``bid``):
         executed and soon-executed actions frozen, the rest of the current chunk softly."""
         first = self.t - (self.n_obs_steps - 1)  # the step of row 0
         origin, chunk = self._chunks[-1]

@@ -36,6 +36,7 @@ from cot_gym.wrappers.async_chunk import (
     ChunkScheduler,
     stack_observations,
 )
+from cot_gym.wrappers.chunk_choice import bidirectional_choice, closest_to_target
 from cot_gym.wrappers.policy_call import BackgroundCall, PolicyCallError, PolicyTimeoutError
 
 __all__ = [
@@ -111,7 +112,7 @@ def steps_for(latency_s: float, control_hz: float) -> int:
     return math.ceil(latency_s * control_hz - 1e-9)
 
 
-def _check_source(policy: Any, join: str) -> None:
+def _check_source(policy: Any, join: str, weak_policy: Any = None) -> None:
     needs = ["predict_chunks", "horizon", "n_obs_steps", "n_action_steps"]
     needs += {"rtc": ["predict_inpainted"], "prefix": ["predict_prefixed", "prefix_rows"]}.get(
         join, []
@@ -127,6 +128,20 @@ def _check_source(policy: Any, join: str) -> None:
             "join='prefix' needs a policy trained with prefix_rows > 0 (this one has 0); "
             "train with prefix_rows = n_obs_steps - 1 + the largest delay, or use join='rtc'"
         )
+    if weak_policy is None:
+        return
+    if join != "bid":
+        raise ValueError(f"weak_policy is BID's negatives: it needs join='bid', got {join!r}")
+    if not hasattr(weak_policy, "predict_chunks"):
+        raise TypeError(f"weak_policy must have predict_chunks; {type(weak_policy).__name__} "
+                        "has not")  # fmt: skip
+    ours = (policy.horizon, policy.n_obs_steps)
+    theirs = (getattr(weak_policy, "horizon", None), getattr(weak_policy, "n_obs_steps", None))
+    if theirs != ours:
+        raise ValueError(
+            f"weak_policy must draw chunks of the same shape from the same windows: "
+            f"(horizon, n_obs_steps) {theirs}, the policy's {ours}"
+        )
 
 
 def compute_chunks(
@@ -134,14 +149,15 @@ def compute_chunks(
     requests: list[ChunkRequest],
     execution: AsyncExecution,
     deterministic: bool,
+    weak_policy: ChunkSource | None = None,
 ) -> np.ndarray:
     """The chunks ``(len(requests), horizon, A)`` of ``requests``, in one batched call.
 
     ``rtc`` requests with a target are inpainted, the others sampled plainly; ``prefix``
     requests continue their frozen rows (plain sampling, which is ``n_known = 0`` for a
-    prefix-trained network, when none has any); ``best_of_n``
-    draws ``n_candidates`` per request in the same batch and keeps the one with the least
-    weighted squared distance to the request's target (the first when it has none).
+    prefix-trained network, when none has any); ``best_of_n`` and ``bid`` draw
+    ``n_candidates`` per request in the same batch (``bid``'s ``weak_policy`` as many) and keep
+    one (`cot_gym.wrappers.chunk_choice`).
     """
     windows = stack_observations([r.window for r in requests])
     guided = [r.target is not None for r in requests]
@@ -158,19 +174,24 @@ def compute_chunks(
         return policy.predict_prefixed(
             windows, *_known_prefixes(requests, policy), deterministic=deterministic
         )
-    if execution.join != "best_of_n":
+    if execution.join not in ("best_of_n", "bid"):
         return policy.predict_chunks(windows, deterministic)
     n = execution.n_candidates
     repeated = stack_observations([r.window for r in requests for _ in range(n)])
-    candidates = policy.predict_chunks(repeated, deterministic)
-    candidates = candidates.reshape(len(requests), n, *candidates.shape[1:])
+
+    def per_request(source: ChunkSource) -> np.ndarray:
+        chunks = source.predict_chunks(repeated, deterministic)
+        return chunks.reshape(len(requests), n, *chunks.shape[1:])
+
+    candidates = per_request(policy)
+    weak = [None] * len(requests) if weak_policy is None else per_request(weak_policy)
     chosen = []
-    for request, options in zip(requests, candidates, strict=True):
-        if request.target is None:
-            chosen.append(options[0])
-            continue
-        cost = (request.weights[None, :, None] * (options - request.target) ** 2).sum((1, 2))
-        chosen.append(options[int(np.argmin(cost))])
+    for request, options, negatives in zip(requests, candidates, weak, strict=True):
+        if execution.join == "best_of_n":
+            index = closest_to_target(options, request.target, request.weights)
+        else:
+            index = bidirectional_choice(options, request.target, request.weights, negatives)
+        chosen.append(options[index])
     return np.stack(chosen)
 
 
@@ -208,6 +229,9 @@ class SimulatedRuntime:
             ``"measured"``).
         allow_unusable_delay: Accept a fixed delay after which no chunk row is left
             (`check_delay`), to evaluate that cliff.
+        weak_policy: With ``join="bid"``: the `ChunkSource` whose samples are Bidirectional
+            Decoding's negatives (an early checkpoint of the same training); None leaves
+            that term out.
 
     Attributes:
         latencies_ms: Wall time of every chunk call, in milliseconds.
@@ -221,9 +245,11 @@ class SimulatedRuntime:
         execution: AsyncExecution | None = None,
         control_hz: float | None = None,
         allow_unusable_delay: bool = False,
+        weak_policy: ChunkSource | None = None,
     ) -> None:
         self.execution = execution or AsyncExecution()
-        _check_source(policy, self.execution.join)
+        _check_source(policy, self.execution.join, weak_policy)
+        self.weak_policy = weak_policy
         self.delay = check_delay(delay, policy.horizon, policy.n_obs_steps, allow_unusable_delay)
         if self.delay == "measured" and not (control_hz and control_hz > 0):
             raise ValueError(
@@ -274,7 +300,7 @@ class SimulatedRuntime:
         if requests:
             begin = time.perf_counter()
             chunks = compute_chunks(self.policy, [r for _, r in requests], self.execution,
-                                    deterministic)  # fmt: skip
+                                    deterministic, self.weak_policy)  # fmt: skip
             latency = time.perf_counter() - begin
             delay = self.delay if expected is not None else steps_for(latency, self.control_hz)
             self.latencies_ms.append(1e3 * latency)
@@ -349,6 +375,8 @@ class ThreadedRuntime:
         max_misses: Given-up calls in a row before `PolicyTimeoutError`.
         safe_action: An action ``(act_dim,)`` executed while the policy does not deliver
             (after a given-up or failed call, or before a first chunk), instead of holding.
+        weak_policy: With ``join="bid"``: Bidirectional Decoding's weak `ChunkSource`, called
+            in the same background call as the policy (its time counts in the delay).
 
     Example:
         >>> clock = ControlClock(10.0)  # doctest: +SKIP
@@ -371,9 +399,11 @@ class ThreadedRuntime:
         timeout_s: float = 1.0,
         max_misses: int = 3,
         safe_action: np.ndarray | None = None,
+        weak_policy: ChunkSource | None = None,
     ) -> None:
         self.execution = execution or AsyncExecution()
-        _check_source(policy, self.execution.join)
+        _check_source(policy, self.execution.join, weak_policy)
+        self.weak_policy = weak_policy
         self.delay = check_delay(delay, policy.horizon, policy.n_obs_steps)
         self.control_hz = _check_rate(control_hz, self.delay)
         if isinstance(timeout_s, bool) or not (
@@ -459,7 +489,9 @@ class ThreadedRuntime:
         return scheduler.act(self.safe_action if self._failing else None)
 
     def _compute(self, request: ChunkRequest) -> np.ndarray:
-        return compute_chunks(self.policy, [request], self.execution, self.deterministic)[0]
+        return compute_chunks(
+            self.policy, [request], self.execution, self.deterministic, self.weak_policy
+        )[0]
 
     def _collect(self) -> None:
         call, request, scheduler = self._call, self.scheduler.waiting, self.scheduler

@@ -26,7 +26,12 @@ def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, st
         "COT-prefix euler-1", "COT-prefix midpoint-2", "DP-prefix ddim-20",
     }  # fmt: skip
     joins = {(r["sampler"], r["join"]) for r in data["results"]}
-    assert {("COT midpoint-2", j) for j in ("switch", "ensemble", "rtc", "best_of_n")} <= joins
+    assert {
+        ("COT midpoint-2", j) for j in ("switch", "ensemble", "rtc", "best_of_n", "bid")
+    } <= joins
+    # Bidirectional Decoding with a weak policy (the quick COT trained fewer steps).
+    assert {r["weak_steps"] for r in data["results"] if r["join"] == "bid"} == {2}
+    assert "bid" in data["latency_ms"]["COT midpoint-2"]
     # Training-time conditioning, for the flows and for Diffusion Policy.
     assert {("COT-prefix midpoint-2", "prefix"), ("DP-prefix ddim-20", "prefix")} <= joins
     assert "prefix" in data["latency_ms"]["COT-prefix midpoint-2"]
@@ -40,6 +45,7 @@ def test_realtime_quick_mode_writes_latencies_curves_and_jerk(tmp_path, task, st
     text = (tmp_path / f"{stem}.md").read_text()
     assert f"control steps at {data['rate_title']}'s {rate}" in text
     assert "Does COT keep its d = 0 success up to d = 4?" in text
+    assert "`bid` (Bidirectional Decoding) ran with each model's earliest checkpoint" in text
     assert (tmp_path / f"{stem}.png").stat().st_size > 0
     # Resumable: a second call finds every cell cached and evaluates nothing.
     again = run_script("realtime.py", "--quick", "--task", task, "--out", str(tmp_path))

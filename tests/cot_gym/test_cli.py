@@ -357,6 +357,18 @@ def test_eval_with_a_delay_records_it_and_rejects_bad_ones(trained, capsys):
         main(["eval", "--model", str(model), "--delay", "soon"])
 
 
+def test_eval_with_join_bid_takes_an_early_checkpoint_as_the_weak_policy(trained, capsys):
+    run, out = trained / "run", trained / "eval_bid.json"
+    weak = run / "checkpoints" / "model_2_steps.zip"
+    common = ["eval", "--model", str(run / "model.zip"), "--episodes", "1", "--eval-envs", "1",
+              "--delay", "2", "--weak-model", str(weak)]  # fmt: skip
+    assert main([*common, "--join", "bid", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["realtime"]["execution"]["join"] == "bid"
+    with pytest.raises(SystemExit):
+        main([*common, "--join", "best_of_n"])
+    assert "--weak-model is for --join bid (got --join best_of_n)" in capsys.readouterr().err
+
+
 def test_train_with_prefix_rows_evaluates_with_join_prefix(trained, tmp_path, capsys):
     out = tmp_path / "prefix"
     argv = ["train", "--task", "pusht", "--steps", "2", "--episodes", "2", "--policy",

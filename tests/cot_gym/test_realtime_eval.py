@@ -81,7 +81,7 @@ def test_bad_delays_fail_before_any_episode(tmp_path_factory):
         run(agent, execution=AsyncExecution(join="rtc"))
 
 
-@pytest.mark.parametrize("join", ["switch", "rtc", "best_of_n"])
+@pytest.mark.parametrize("join", ["switch", "rtc", "best_of_n", "bid"])
 @pytest.mark.parametrize("kind", ["cot", "dp"])
 def test_threaded_runtime_executes_the_simulated_actions(kind, join, tmp_path_factory):
     execution, delay = AsyncExecution(join=join, n_candidates=3), 2
@@ -119,6 +119,7 @@ class RecordingSource:
     def __init__(self, agent):
         self.agent, self.chunks = agent, []
         self.horizon, self.n_obs_steps = agent.horizon, agent.n_obs_steps
+        self.n_action_steps = agent.n_action_steps
         self.n_action_steps = agent.n_action_steps
 
     def predict_chunks(self, windows, deterministic=False):
@@ -179,3 +180,39 @@ def test_each_executed_action_comes_from_the_last_chunk_arrived_delay_steps_afte
             np.testing.assert_array_equal(action, chunk[to - 1 + t - r], err_msg=f"step {t}")
         else:
             np.testing.assert_array_equal(action, executed[t - 1], err_msg=f"step {t}")
+
+
+class Counting:
+    """A `ChunkSource` that counts the windows it is asked for."""
+
+    def __init__(self, agent):
+        self.agent, self.windows = agent, 0
+        self.horizon, self.n_obs_steps = agent.horizon, agent.n_obs_steps
+        self.n_action_steps = agent.n_action_steps
+
+    def predict_chunks(self, windows, deterministic=False):
+        self.windows += len(windows)
+        return self.agent.predict_chunks(windows, deterministic)
+
+
+def test_bid_draws_from_the_weak_policy_as_many_chunks_as_from_the_policy(tmp_path_factory):
+    policy, weak = Counting(fresh("cot", tmp_path_factory)), Counting(fresh("dp", tmp_path_factory))
+    execution = AsyncExecution(join="bid", n_candidates=4)
+    result = run(policy, delay=2, execution=execution, weak_policy=weak)
+    # 4 candidates of each per request (one call serves every env's due request).
+    assert weak.windows == policy.windows > 0 and policy.windows % 4 == 0
+    assert policy.windows >= 4 * len(result.realtime["latencies_ms"])
+    assert result.realtime["execution"]["join"] == "bid"
+
+
+def test_a_weak_policy_needs_join_bid_and_the_policys_chunk_shape(tmp_path_factory):
+    agent, weak = fresh("cot", tmp_path_factory), fresh("dp", tmp_path_factory)
+    with pytest.raises(ValueError, match="weak_policy is BID's negatives: it needs join='bid'"):
+        SimulatedRuntime(agent, 2, AsyncExecution(join="best_of_n"), weak_policy=weak)
+    weak.horizon = 16
+    with pytest.raises(
+        ValueError, match=r"\(horizon, n_obs_steps\) \(16, 2\), the policy's \(8, 2\)"
+    ):
+        ThreadedRuntime(agent, 2, AsyncExecution(join="bid"), weak_policy=weak)
+    with pytest.raises(ValueError, match="give a delay"):
+        run(agent, weak_policy=weak)
