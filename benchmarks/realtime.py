@@ -90,7 +90,7 @@ EVAL_SEED = 100_000
 #: flows under every joining, the slow samplers where their cost allows.
 SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
     "COT midpoint-2": [(join, (0, 2, 4, 1)) for join in ALL_JOINS if join != "prefix"],
-    "COT euler-1": [(join, (0, 2, 4)) for join in ("switch", "rtc", "best_of_n")],
+    "COT euler-1": [(join, (0, 2, 4)) for join in ("switch", "rtc", "best_of_n", "bid")],
     # rtc on DDIM costs a backward pass per network call: at the measured d only.
     "CFM midpoint-4": [("switch", (0, 2, 4)), ("rtc", (2, 4))],
     "DP ddim-20": [("switch", (0, 2, 4)), ("rtc", ())],
@@ -339,6 +339,13 @@ def join_calls(
     return calls
 
 
+def missing_latencies(agent: Any, measured: dict[str, Any]) -> list[str]:
+    """The joinings of ``agent`` whose latency ``measured`` lacks (``bid`` in reports written
+    before it)."""
+    joins = ["switch", "rtc", "best_of_n", "bid"] + (["prefix"] if agent.prefix_rows else [])
+    return [join for join in joins if join not in measured]
+
+
 def latency_table(
     agents: dict[str, Any],
     bench: Benchmark,
@@ -347,12 +354,12 @@ def latency_table(
     weak: dict[str, Any] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Batch-1 latency (ms) per sampler and joining (ensemble's call is switch's), for the
-    samplers of ``agents`` not in ``done`` (measured by an earlier call); ``weak``: the
-    models' `weak_agent`, by name."""
+    samplers of ``agents`` and joinings not in ``done`` (measured by an earlier call, kept);
+    ``weak``: the models' `weak_agent`, by name."""
     weak = weak or {}
-    out = dict(done)
+    out = {label: dict(latencies) for label, latencies in done.items()}
     for label, name, solver, nfe in SAMPLERS:
-        if name not in agents or label in out:
+        if name not in agents or not missing_latencies(agents[name], out.get(label, {})):
             continue
         agent = agents[name]
         set_sampler(agent, solver, nfe)
@@ -362,9 +369,12 @@ def latency_table(
             set_sampler(weak[name], solver, nfe)
             eager_only(weak[name], nfe, quick)
         calls = join_calls(agent, window_of(agent, bench), weak.get(name))
-        out[label] = {join: median_ms(call, repeats) for join, call in calls.items()}
-        out[label]["ensemble"] = out[label]["switch"]
-        out[label]["path"] = predict_path(agent)
+        kept = out.get(label, {})
+        out[label] = {
+            join: kept[join] if join in kept else median_ms(call, repeats)
+            for join, call in calls.items()
+        }
+        out[label].update(ensemble=out[label]["switch"], path=kept.get("path", predict_path(agent)))
         print(f"latency {label}: {json.dumps(out[label])}",
               flush=True)  # fmt: skip
     return out
@@ -649,7 +659,10 @@ def main(argv: list[str] | None = None) -> None:
     resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
     data["latency_ms"] = {**imported["latency_ms"], **data["latency_ms"]}
-    if any(label not in data["latency_ms"] for label, name, *_ in SAMPLERS if name in agents):
+    if any(
+        missing_latencies(agents[name], data["latency_ms"].get(label, {}))
+        for label, name, *_ in SAMPLERS if name in agents
+    ):  # fmt: skip
         load_before = os.getloadavg()[0]
         data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"], weak)
         data["latency_load"] = [load_before, os.getloadavg()[0]]

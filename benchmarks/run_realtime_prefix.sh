@@ -20,7 +20,8 @@
 # COT) and Diffusion Policy trained plainly and with --prefix-rows 9, on PointMaze Medium
 # (100 Hz, 8 of 16 actions executed; the small U-Net at batch 64, 4,000 steps, as
 # docs/results/realtime_pointmaze-medium.md trained them), COT at Euler 1 and midpoint 2, DP
-# at DDIM 20, swept at d = 0, 1, 2, 4, 6, 8 on 20 held-out seeds
+# at DDIM 20, swept at d = 0, 1, 2, 4, 6, 8 on 20 held-out seeds (`bid` with each model's
+# 1,000-step checkpoint as its weak policy)
 # (docs/results/realtime_pointmaze-medium-prefix.md):
 #
 #   nohup benchmarks/run_realtime_prefix.sh pointmaze >> runs/realtime/pointmaze-prefix.log 2>&1 &
@@ -42,7 +43,7 @@ case "$mode" in
             joins=(switch prefix) ;;
   pointmaze) OUT=runs/realtime/pointmaze-medium-prefix; models=(cot cotp cotpb dp dpp)
              task=pointmaze-medium; stem=realtime_pointmaze-medium-prefix; episodes=20
-             delays=(--delays 0 1 2 4 6 8); joins=(switch rtc best_of_n prefix)
+             delays=(--delays 0 1 2 4 6 8); joins=(switch rtc best_of_n bid prefix)
              samplers=("COT midpoint-2" "COT-prefix midpoint-2" "COT-prefix-balanced midpoint-2"
                        "COT euler-1" "COT-prefix euler-1" "DP ddim-20" "DP-prefix ddim-20")
              common=(--task pointmaze-medium --method cot --policy UnetPolicy --preset small
