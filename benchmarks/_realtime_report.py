@@ -155,10 +155,14 @@ def _header(data: dict[str, Any]) -> list[str]:
         "one without is seed 0 alone."
         if len(trained) > 1 else ""
     )  # fmt: skip
+    sources = "".join(
+        f" Cells imported from `{source['report']}`, written by `{source['command']}`."
+        for source in data.get("imported_from", [])
+    )
     return [
         f"# Real-time control on {task}: success against inference delay",
         "",
-        f"Written by `{data['command']}`. Machine: {data['machine']}. Evaluation: "
+        f"Written by `{data['command']}`.{sources} Machine: {data['machine']}. Evaluation: "
         f"{data['episodes']} held-out seeds ({seeds}), fresh seeded noise per chunk, the "
         f"simulated runtime at fixed d (deterministic), each chunk supplying max({supply}, "
         f"d) actions (the task executes {executed} per chunk synchronously), the last action "

@@ -522,7 +522,9 @@ def import_results(paths: list[Path], about: dict[str, Any], episodes: int) -> d
     (``.json``) of this call's task, episodes, supply and evaluation seeds: cells that other
     calls evaluated, maybe on machines whose models are gone, counted as done. A report of
     another run exits naming what differs; a cell two reports hold is taken from the later."""
-    merged: dict[str, Any] = {"results": {}, "budgets": {}, "latency_ms": {}, "first": None}
+    merged: dict[str, Any] = {
+        "results": {}, "budgets": {}, "latency_ms": {}, "first": None, "sources": []
+    }  # fmt: skip
     for path in paths:
         if not path.exists():
             sys.exit(f"--import-results: no report {path}")
@@ -543,7 +545,28 @@ def import_results(paths: list[Path], about: dict[str, Any], episodes: int) -> d
         for label, latency in saved["latency_ms"].items():
             merged["latency_ms"].setdefault(label, latency)
         merged["first"] = merged["first"] or saved
+        # Where the cells came from, through earlier imports too.
+        merged["sources"] += [
+            *saved.get("imported_from", []),
+            {"report": str(path), "command": saved.get("command", "?")},
+        ]
     return merged
+
+
+def same_model(name: str, here: dict[str, Any], imported: dict[str, Any] | None) -> dict[str, Any]:
+    """The budget to report for model ``name``, loaded here and maybe also in an imported
+    report: the imported one (its cells were evaluated first) where the two runs differ in
+    CPU time only (a retraining by the same command on a busier machine); exits where they
+    differ in anything else (its cells and this call's would be of two models)."""
+    if imported is None:
+        return here
+    ignored = ("train_cpu_min", "machine")
+    differ = {k: (imported.get(k), v) for k, v in here.items()
+              if k not in ignored and imported.get(k) != v}  # fmt: skip
+    if differ:
+        sys.exit(f"--import-results: the imported cells of {name} are of another model than "
+                 f"the one here: (imported, here) {differ}")  # fmt: skip
+    return imported
 
 
 def named_budgets(budgets: dict[str, Any], several: bool) -> dict[str, Any]:
@@ -618,6 +641,7 @@ def main(argv: list[str] | None = None) -> None:
         cells = {**imported["results"], **load_cache(cache)}  # this machine's runs win
         several = len({row.get("seed", 0) for row in cells.values()}) > 1
         saved = {**kept, "latency_ms": imported["latency_ms"], "command": command,
+                 "imported_from": imported["sources"],
                  "budgets": named_budgets(imported["budgets"], several),
                  "results": list(cells.values())}  # fmt: skip
         report({**saved, **about, **{k: kept[k] for k in ("trained_with",) if k in kept}},
@@ -648,7 +672,10 @@ def main(argv: list[str] | None = None) -> None:
             quick_agents(bench, seed) if args.quick
             else load_agents(models, seed, required=seed not in imported_seeds)
         )  # fmt: skip
-        budgets.update({f"{name}-s{seed}": b for name, b in trained.items()})
+        for name, budget in trained.items():
+            budgets[f"{name}-s{seed}"] = same_model(
+                f"{name}-s{seed}", budget, imported["budgets"].get(f"{name}-s{seed}")
+            )
     budgets = named_budgets(budgets, len(set(args.seeds) | imported_seeds) > 1)
     # Latency does not depend on the weights: any seed's agents measure it.
     seed_of_agents = next((seed for seed, a in by_seed.items() if a), args.seeds[0])
@@ -659,13 +686,16 @@ def main(argv: list[str] | None = None) -> None:
     resumed = state_path.exists()
     data = json.loads(state_path.read_text()) if resumed else {"latency_ms": {}, "sizes": {}}
     data["latency_ms"] = {**imported["latency_ms"], **data["latency_ms"]}
+    if "latency_load" in (imported["first"] or {}):
+        data.setdefault("latency_load", imported["first"]["latency_load"])
     if any(
         missing_latencies(agents[name], data["latency_ms"].get(label, {}))
         for label, name, *_ in SAMPLERS if name in agents
     ):  # fmt: skip
         load_before = os.getloadavg()[0]
         data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"], weak)
-        data["latency_load"] = [load_before, os.getloadavg()[0]]
+        # The load of the first latencies measured: those added later only fill gaps.
+        data.setdefault("latency_load", [load_before, os.getloadavg()[0]])
     if not data["sizes"] and not args.no_sizes:
         data["sizes"] = size_latencies(bench, args.quick)
     data.update(
@@ -673,6 +703,8 @@ def main(argv: list[str] | None = None) -> None:
         measured_delay={k: steps_for(v["switch"] / 1e3, task.control_hz)
                         for k, v in data["latency_ms"].items()}, command=command, **about,
     )  # fmt: skip
+    if imported["sources"]:
+        data["imported_from"] = imported["sources"]
     write_atomic(state_path, json.dumps(data, indent=1) + "\n")
     done = {**imported["results"], **load_cache(cache)}
     configs = grid(data["measured_delay"], task, args.delays and tuple(args.delays))

@@ -218,3 +218,17 @@ def test_a_prefix_model_is_judged_against_its_plain_models_synchronous_cell(monk
     assert "d=2: coverage 0.800 (89 %, kept)" in text  # 0.81 is 90 %: within 2 SE (0.027)
     assert "d=4: coverage 0.700 (78 %, not kept)" in text
     assert "success 0.500 (100 %, kept)" in text
+
+
+def test_a_model_loaded_here_must_be_the_one_whose_cells_are_imported(monkeypatch):
+    """A retraining by the same command (CPU time aside) keeps the imported budget; one of
+    other settings would put two models' cells in one row, and is refused by name."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from realtime import same_model
+
+    first = {"steps": 4000, "train_cpu_min": "3.6", "demos": 200, "network": "UnetPolicy"}
+    again = {**first, "train_cpu_min": "4.7"}
+    assert same_model("cot-s0", again, first) is first
+    assert same_model("cot-s0", again, None) is again
+    with pytest.raises(SystemExit, match=r"cot-s0 are of another model .*'steps': \(4000, 2000\)"):
+        same_model("cot-s0", {**first, "steps": 2000}, first)
