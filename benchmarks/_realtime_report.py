@@ -191,8 +191,8 @@ def _evaluated_budgets(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def _evaluated_latencies(data: dict[str, Any]) -> dict[str, Any]:
-    """The measured latencies of the samplers this report evaluates: the script measures
-    (and keeps) every sampler whose model it loads, whatever ``--samplers`` asks for."""
+    """The measured latencies of the samplers this report evaluates: a cache or an import
+    keeps those of samplers other calls asked for."""
     evaluated = {row["sampler"] for row in data["results"]}
     return {k: v for k, v in data["latency_ms"].items() if k in evaluated}
 

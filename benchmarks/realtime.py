@@ -352,14 +352,17 @@ def latency_table(
     quick: bool,
     done: dict[str, Any],
     weak: dict[str, Any] | None = None,
+    labels: set[str] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Batch-1 latency (ms) per sampler and joining (ensemble's call is switch's), for the
-    samplers of ``agents`` and joinings not in ``done`` (measured by an earlier call, kept);
-    ``weak``: the models' `weak_agent`, by name."""
+    samplers of ``agents`` (only ``labels`` where given) and joinings not in ``done``
+    (measured by an earlier call, kept); ``weak``: the models' `weak_agent`, by name."""
     weak = weak or {}
     out = {label: dict(latencies) for label, latencies in done.items()}
     for label, name, solver, nfe in SAMPLERS:
-        if name not in agents or not missing_latencies(agents[name], out.get(label, {})):
+        if name not in agents or (labels is not None and label not in labels):
+            continue
+        if not missing_latencies(agents[name], out.get(label, {})):
             continue
         agent = agents[name]
         set_sampler(agent, solver, nfe)
@@ -688,12 +691,17 @@ def main(argv: list[str] | None = None) -> None:
     data["latency_ms"] = {**imported["latency_ms"], **data["latency_ms"]}
     if "latency_load" in (imported["first"] or {}):
         data.setdefault("latency_load", imported["first"]["latency_load"])
+    # Only the samplers asked for: a loaded DDIM 100 model costs minutes of latency calls.
+    wanted = set(args.samplers) if args.samplers else None
     if any(
         missing_latencies(agents[name], data["latency_ms"].get(label, {}))
-        for label, name, *_ in SAMPLERS if name in agents
+        for label, name, *_ in SAMPLERS
+        if name in agents and (wanted is None or label in wanted)
     ):  # fmt: skip
         load_before = os.getloadavg()[0]
-        data["latency_ms"] = latency_table(agents, bench, args.quick, data["latency_ms"], weak)
+        data["latency_ms"] = latency_table(
+            agents, bench, args.quick, data["latency_ms"], weak, wanted
+        )
         # The load of the first latencies measured: those added later only fill gaps.
         data.setdefault("latency_load", [load_before, os.getloadavg()[0]])
     if not data["sizes"] and not args.no_sizes:

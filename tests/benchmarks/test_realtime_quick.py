@@ -73,8 +73,9 @@ def test_delays_replace_every_sweeps_delays(tmp_path):
                "--samplers", "COT midpoint-2", "--joins", "switch", "rtc", "--delays", "0", "6",
                "--stem", "delays")  # fmt: skip
     data = json.loads((tmp_path / "delays.json").read_text())
-    # Latencies of every loaded sampler are measured; the report lists the evaluated one.
-    assert len(data["latency_ms"]) > 1
+    # Only the latencies of the samplers asked for are measured (a loaded DDIM 100 model's
+    # cost minutes), and the report lists them.
+    assert set(data["latency_ms"]) == {"COT midpoint-2"}
     section = (tmp_path / "delays.md").read_text().split("## The delay each method")[1]
     latency_rows = section.split("\n## ")[0].splitlines()
     listed = [line.split(" | ")[0] for line in latency_rows if line.startswith("| COT ")]
