@@ -165,13 +165,17 @@ def evaluate(
 
 
 def realtime_record(runtime: SimulatedRuntime) -> dict[str, Any]:
-    """What an asynchronous evaluation used: its delay setting, joining and every chunk
-    call's latency (ms) and delay (control steps)."""
-    execution = runtime.execution
+    """What an asynchronous evaluation used: its delay setting, joining (and ``bid``'s weak
+    policy: its type and training steps), and every chunk call's latency (ms) and delay
+    (control steps)."""
+    execution, weak = runtime.execution, runtime.weak_policy
     return {
         "delay": runtime.delay,
         "control_hz": runtime.control_hz,
         "execution": dataclasses.asdict(execution),
+        "weak_policy": None
+        if weak is None
+        else {"type": type(weak).__name__, "steps": getattr(weak, "num_timesteps", None)},
         "latencies_ms": [round(v, 3) for v in runtime.latencies_ms],
         "delays": list(runtime.delays),
     }

@@ -56,6 +56,11 @@ def bidirectional_choice(
     """``bid``: the index in ``candidates`` ``(N, H, A)`` of the chunk BID keeps (module
     docstring); ``negatives`` ``(M, H, A)`` are the weak policy's samples for the same request,
     or None. An episode's first request (no target) skips the backward step."""
+    if negatives is not None and negatives.shape[1:] != candidates.shape[1:]:
+        raise ValueError(
+            f"the weak policy's chunks must have the policy's shape (horizon, act_dim): got "
+            f"{negatives.shape[1:]}, the policy's {candidates.shape[1:]}"
+        )
     n = len(candidates)
     kept = np.arange(n)
     if target is not None and n > 1:

@@ -3,6 +3,7 @@
 and away from a weak policy's samples."""
 
 import numpy as np
+import pytest
 
 from cot_gym.wrappers.chunk_choice import backward_costs, bidirectional_choice, closest_to_target
 
@@ -46,3 +47,9 @@ def test_bid_moves_away_from_the_weak_policys_samples():
 
 def test_bid_with_one_candidate_returns_it():
     assert bidirectional_choice(chunks(3.0), np.zeros((H, A)), np.ones(H)) == 0
+
+
+def test_bid_refuses_weak_chunks_of_another_shape():
+    weak = np.zeros((3, H, A + 1), np.float32)
+    with pytest.raises(ValueError, match=r"got \(4, 3\), the policy's \(4, 2\)"):
+        bidirectional_choice(chunks(1.0, 2.0), None, None, negatives=weak)

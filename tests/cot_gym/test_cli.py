@@ -363,7 +363,9 @@ def test_eval_with_join_bid_takes_an_early_checkpoint_as_the_weak_policy(trained
     common = ["eval", "--model", str(run / "model.zip"), "--episodes", "1", "--eval-envs", "1",
               "--delay", "2", "--weak-model", str(weak)]  # fmt: skip
     assert main([*common, "--join", "bid", "--json", str(out)]) == 0
-    assert json.loads(out.read_text())["realtime"]["execution"]["join"] == "bid"
+    realtime = json.loads(out.read_text())["realtime"]
+    assert realtime["execution"]["join"] == "bid"
+    assert realtime["weak_policy"] == {"type": "CotAgent", "steps": 2}
     with pytest.raises(SystemExit):
         main([*common, "--join", "best_of_n"])
     assert "--weak-model is for --join bid (got --join best_of_n)" in capsys.readouterr().err
