@@ -84,6 +84,7 @@ nav:
       - "Real-time control, push-T pixels, prefix-trained chunks": results/realtime_pusht-pixels-prefix.md
       - "Real-time control, push-T pixels, prefix-trained chunks, 4 actions a chunk": results/realtime_pusht-pixels-prefix-supply4.md
       - "Real-time control, push-T pixels, prefix-trained chunks, balanced weighting": results/realtime_pusht-pixels-prefix-balanced.md
+      - "Real-time control, push-T pixels, prefix-trained chunks, balanced weighting, three seeds": results/realtime_pusht-pixels-prefix-balanced-seeds.md
       - Real-time control, PointMaze: results/realtime_pointmaze-medium.md
       - Real-time control, prefix-trained chunks: results/realtime_prefix.md
       - "Real-time control, prefix loss weighting": results/realtime_prefix_balanced.md
