@@ -105,6 +105,10 @@ SWEEPS: dict[str, list[tuple[str, tuple[int, ...]]]] = {
 LONG_DELAYS = (8, 16)
 #: Cells left out unless --full: DDIM 100 synchronously is 100 network calls per chunk.
 FULL_ONLY = {("DP ddim-100", "switch", 0)}
+#: The model folders whose samplers a sweep runs under ``bid``: only they need a weak policy.
+BID_MODELS = {
+    folder for label, folder, *_ in SAMPLERS if any(j == "bid" for j, _ in SWEEPS.get(label, []))
+}
 N_CANDIDATES = 8
 NETWORK_SIZES = ("small", "cpu", "dp")
 
@@ -212,7 +216,7 @@ def load_agents(
         cls = DiffusionAgent if name in ("dp", "dpp") else CotAgent
         agents[name] = cls.load(folder / "model.zip", device="cpu")
         budgets[name] = budget or train_budget(folder, agents[name])
-        if (early := weak_agent(folder, cls)) is not None:
+        if name in BID_MODELS and (early := weak_agent(folder, cls)) is not None:
             weak[name] = early
     if not agents and required:
         sys.exit(f"no model of seed {seed} under {models}: train them as this script's "
